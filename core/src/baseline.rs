@@ -1,0 +1,351 @@
+//! The baseline of Kegeleirs et al. (ALGORITHM.md section 6): distance-threshold clustering on
+//! ingestion, helped by the tracker's track ids, and the same threshold rule to fuse a peer's
+//! cluster database on a meeting. No unknown manager, no optimisation.
+
+use crate::config::{BaselineConfig, ExchangeConfig};
+use crate::engine::{Decision, Engine, GallerySnapshot, SnapshotClass, Stats};
+use crate::ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
+use crate::kernels;
+use crate::offer::{BoundedMap, BoundedSet, ClassSummary, Embedding, MergeReport, Offer, OfferRequest, SharedSample};
+use crate::sample::{Observation, Sample, SampleMeta};
+use std::collections::{HashMap, VecDeque};
+
+#[derive(Clone, Debug)]
+struct Cluster {
+    key: ClassKey,
+    swarm_id: ClassKey,
+    /// Sum of every absorbed embedding (f64); the centroid is its direction.
+    sum: Vec<f64>,
+    absorbed: u64,
+    centroid: Vec<f32>,
+    members: VecDeque<(Vec<f32>, SampleMeta)>,
+    updated_at: SimTime,
+}
+
+impl Cluster {
+    fn absorb(&mut self, x: &[f32], weight: f64) {
+        for (s, &v) in self.sum.iter_mut().zip(x) {
+            *s += weight * f64::from(v);
+        }
+        let norm = self.sum.iter().map(|s| s * s).sum::<f64>().sqrt();
+        if norm > 1e-12 {
+            for (c, s) in self.centroid.iter_mut().zip(&self.sum) {
+                *c = (s / norm) as f32;
+            }
+        }
+    }
+}
+
+/// One robot's baseline gallery.
+#[derive(Debug)]
+pub struct BaselineGallery {
+    cfg: BaselineConfig,
+    xcfg: ExchangeConfig,
+    robot: RobotId,
+    dim: usize,
+    clusters: Vec<Cluster>,
+    centroids: Vec<f32>,
+    by_key: HashMap<ClassKey, usize>,
+    /// Remote cluster key -> (local index, remote size already absorbed).
+    aliases: BoundedMap<ClassKey, (usize, u32)>,
+    seen: BoundedSet<(RobotId, ObservationId)>,
+    tracks: BoundedMap<(RobotId, TrackId), usize>,
+    next_counter: u32,
+    stats: Stats,
+}
+
+impl BaselineGallery {
+    pub fn new(robot: RobotId, dim: usize, cfg: BaselineConfig, xcfg: ExchangeConfig) -> BaselineGallery {
+        BaselineGallery {
+            aliases: BoundedMap::new(xcfg.max_aliases),
+            seen: BoundedSet::new(xcfg.max_seen),
+            tracks: BoundedMap::new(cfg.max_tracks),
+            cfg,
+            xcfg,
+            robot,
+            dim,
+            clusters: Vec::new(),
+            centroids: Vec::new(),
+            by_key: HashMap::new(),
+            next_counter: 0,
+            stats: Stats::default(),
+        }
+    }
+
+    /// The nearest cluster to `x` if its centroid distance is below theta.
+    fn nearest(&self, x: &[f32]) -> Option<usize> {
+        if self.clusters.is_empty() {
+            return None;
+        }
+        let mut sims = vec![0.0f32; self.clusters.len()];
+        kernels::dots_rows(&self.centroids, x, &mut sims);
+        let best = crate::class::argmax(&sims);
+        (1.0 - sims[best] < self.cfg.theta).then_some(best)
+    }
+
+    fn new_cluster(&mut self, key: ClassKey, swarm_id: ClassKey, now: SimTime) -> usize {
+        let i = self.clusters.len();
+        self.clusters.push(Cluster {
+            key,
+            swarm_id,
+            sum: vec![0.0; self.dim],
+            absorbed: 0,
+            centroid: vec![0.0; self.dim],
+            members: VecDeque::new(),
+            updated_at: now,
+        });
+        self.centroids.resize(self.centroids.len() + self.dim, 0.0);
+        self.by_key.insert(key, i);
+        i
+    }
+
+    fn own_cluster(&mut self, now: SimTime) -> usize {
+        let key = ClassKey { origin: self.robot, counter: self.next_counter };
+        self.next_counter += 1;
+        self.stats.classes_created += 1;
+        self.new_cluster(key, key, now)
+    }
+
+    /// Store a member (bounded, oldest out) and optionally fold it into the centroid.
+    fn add_member(&mut self, i: usize, x: Vec<f32>, meta: SampleMeta, absorb: bool, now: SimTime) {
+        let c = &mut self.clusters[i];
+        if absorb {
+            c.absorb(&x, 1.0);
+            c.absorbed += 1;
+        }
+        c.members.push_back((x, meta));
+        while c.members.len() > self.cfg.memory_per_cluster {
+            c.members.pop_front();
+            self.stats.evictions += 1;
+        }
+        c.updated_at = now;
+        let d = self.dim;
+        self.centroids[i * d..(i + 1) * d].copy_from_slice(&self.clusters[i].centroid);
+    }
+
+    fn refresh_centroid_row(&mut self, i: usize) {
+        let d = self.dim;
+        self.centroids[i * d..(i + 1) * d].copy_from_slice(&self.clusters[i].centroid);
+    }
+
+    fn merge_cluster(&mut self, summary: &ClassSummary, now: SimTime, report: &mut MergeReport) {
+        let mut centroid = summary.centroid.to_f32();
+        if centroid.len() != self.dim || centroid.iter().any(|v| !v.is_finite()) || !kernels::normalize(&mut centroid) {
+            report.samples_rejected += 1;
+            return;
+        }
+        // Aliases (remote keys, adopted ones included) carry how much of the remote cluster was
+        // already fused; our own keys echoed back are never fused again.
+        let known =
+            self.aliases.get(&summary.key).copied().or_else(|| self.by_key.get(&summary.key).map(|&i| (i, u32::MAX)));
+        let (i, absorbed_before) = match known {
+            Some(k) => {
+                report.classes_updated += 1;
+                k
+            }
+            None => match self.nearest(&centroid) {
+                Some(i) => {
+                    report.classes_merged += 1;
+                    (i, 0)
+                }
+                None => {
+                    report.classes_added += 1;
+                    (self.new_cluster(summary.key, summary.swarm_id, now), 0)
+                }
+            },
+        };
+        // Fuse the remote centroid, weighted by the samples it summarises that were not yet
+        // absorbed here: a repeated offer adds nothing.
+        if absorbed_before != u32::MAX {
+            let new = summary.size.saturating_sub(absorbed_before);
+            if new > 0 {
+                self.clusters[i].absorb(&centroid, f64::from(new));
+                self.clusters[i].absorbed += u64::from(new);
+                self.clusters[i].updated_at = now;
+                self.refresh_centroid_row(i);
+            }
+            self.aliases.insert(summary.key, (i, absorbed_before.max(summary.size)));
+        }
+        if summary.swarm_id < self.clusters[i].swarm_id {
+            self.clusters[i].swarm_id = summary.swarm_id;
+        }
+        let cap = self.xcfg.k_share.max(self.cfg.memory_per_cluster);
+        report.truncated += summary.members.len().saturating_sub(cap) as u32;
+        for s in summary.members.iter().take(cap) {
+            match s.to_sample(self.dim, self.cfg.joints_total) {
+                Ok(x) if x.meta.joints_visible > 0 => {
+                    let key = (x.meta.origin, x.meta.id);
+                    if x.meta.origin == self.robot || !self.seen.insert(key) {
+                        report.samples_duplicate += 1;
+                        continue;
+                    }
+                    report.samples_taken += 1;
+                    let (v, meta) = x.into_parts();
+                    // Already counted in the fused centroid.
+                    self.add_member(i, v, meta, false, now);
+                }
+                _ => report.samples_rejected += 1,
+            }
+        }
+    }
+}
+
+impl Engine for BaselineGallery {
+    fn robot(&self) -> RobotId {
+        self.robot
+    }
+
+    fn dim(&self) -> usize {
+        self.dim
+    }
+
+    fn observe(&mut self, now: SimTime, obs: Observation) -> Decision {
+        let decision = match Sample::from_observation(obs, self.dim, self.cfg.joints_total) {
+            Err(e) => Decision::Rejected(e.reason()),
+            Ok(s) if s.meta.joints_visible == 0 => Decision::Filtered,
+            Ok(s) => {
+                let track = s.meta.track.filter(|_| self.cfg.use_tracks).map(|t| (s.meta.origin, t));
+                let bound = track.and_then(|t| self.tracks.get(&t).copied());
+                let i = match bound.or_else(|| self.nearest(s.embedding())) {
+                    Some(i) => i,
+                    None => self.own_cluster(now),
+                };
+                if let Some(t) = track {
+                    self.tracks.insert(t, i);
+                }
+                let key = self.clusters[i].key;
+                let (v, meta) = s.into_parts();
+                self.add_member(i, v, meta, true, now);
+                Decision::Accepted { class: key, stored: true }
+            }
+        };
+        self.stats.count(&decision);
+        decision
+    }
+
+    fn offer(&mut self, now: SimTime, req: &OfferRequest) -> Offer {
+        self.stats.offers_built += 1;
+        let q = self.xcfg.quantize_f16;
+        let mut classes = Vec::new();
+        if let Some(since) = req.classes_since {
+            let mut picked: Vec<&Cluster> = self.clusters.iter().filter(|c| c.updated_at >= since).collect();
+            picked.sort_by(|a, b| b.updated_at.cmp(&a.updated_at).then(a.key.cmp(&b.key)));
+            picked.truncate(self.xcfg.max_classes_per_offer);
+            picked.sort_by_key(|c| c.key);
+            classes = picked
+                .into_iter()
+                .map(|c| ClassSummary {
+                    key: c.key,
+                    swarm_id: c.swarm_id,
+                    size: c.absorbed.min(u64::from(u32::MAX)) as u32,
+                    centroid: Embedding::encode(&c.centroid, q),
+                    // The most recent members: the baseline keeps no diversity information.
+                    members: c
+                        .members
+                        .iter()
+                        .rev()
+                        .take(self.xcfg.k_share)
+                        .map(|(v, m)| SharedSample { meta: *m, embedding: Embedding::encode(v, q) })
+                        .collect(),
+                })
+                .collect();
+        }
+        Offer {
+            from: self.robot,
+            created_at: now,
+            classes,
+            unknowns: Vec::new(),
+            unknowns_high_water: req.unknowns_after.unwrap_or(0),
+        }
+    }
+
+    fn merge(&mut self, now: SimTime, offer: &Offer) -> MergeReport {
+        let mut report = MergeReport::default();
+        if offer.from == self.robot {
+            return report;
+        }
+        let n = offer.classes.len().min(self.xcfg.max_classes_per_offer);
+        report.truncated += (offer.classes.len() - n + offer.unknowns.len()) as u32;
+        for summary in &offer.classes[..n] {
+            self.merge_cluster(summary, now, &mut report);
+        }
+        self.stats.offers_merged += 1;
+        self.stats.merge.add(&report);
+        report
+    }
+
+    fn snapshot(&self) -> GallerySnapshot {
+        let mut classes: Vec<SnapshotClass> = self
+            .clusters
+            .iter()
+            .filter(|c| !c.members.is_empty())
+            .map(|c| SnapshotClass {
+                key: c.key,
+                swarm_id: c.swarm_id,
+                members: c.members.iter().map(|(_, m)| *m).collect(),
+                embeddings: c.members.iter().flat_map(|(v, _)| v.iter().copied()).collect(),
+            })
+            .collect();
+        classes.sort_by_key(|c| c.key);
+        GallerySnapshot { robot: self.robot, dim: self.dim, classes, pending: 0 }
+    }
+
+    fn stats(&self) -> &Stats {
+        &self.stats
+    }
+
+    fn class_count(&self) -> usize {
+        self.clusters.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ids::ObservationId;
+
+    fn obs(v: &[f32], id: u64, track: Option<u64>) -> Observation {
+        Observation {
+            embedding: v.to_vec(),
+            meta: SampleMeta {
+                id: ObservationId(id),
+                origin: RobotId(1),
+                joints_visible: 17,
+                observed_at: SimTime(id),
+                track: track.map(TrackId),
+            },
+        }
+    }
+
+    #[test]
+    fn threshold_clustering_and_tracks() {
+        let mut g = BaselineGallery::new(RobotId(1), 2, BaselineConfig::default(), ExchangeConfig::default());
+        g.observe(SimTime(0), obs(&[1.0, 0.0], 0, None));
+        g.observe(SimTime(1), obs(&[1.0, 0.1], 1, None));
+        assert_eq!(g.class_count(), 1);
+        g.observe(SimTime(2), obs(&[0.0, 1.0], 2, Some(7)));
+        assert_eq!(g.class_count(), 2);
+        // Far from cluster 1's centroid, but its track is bound to it.
+        g.observe(SimTime(3), obs(&[1.0, 0.2], 3, Some(7)));
+        assert_eq!(g.class_count(), 2);
+        assert_eq!(g.snapshot().classes[1].members.len(), 2);
+    }
+
+    #[test]
+    fn fusion_is_idempotent() {
+        let x = ExchangeConfig::default();
+        let mut a = BaselineGallery::new(RobotId(1), 2, BaselineConfig::default(), x.clone());
+        let mut b = BaselineGallery::new(RobotId(2), 2, BaselineConfig::default(), x);
+        a.observe(SimTime(0), obs(&[1.0, 0.0], 0, None));
+        let mut o = obs(&[0.0, 1.0], 1, None);
+        o.meta.origin = RobotId(2);
+        b.observe(SimTime(0), o);
+        let offer = a.offer(SimTime(1), &OfferRequest { classes_since: Some(SimTime::ZERO), unknowns_after: None });
+        b.merge(SimTime(1), &offer);
+        let once = b.snapshot();
+        let r = b.merge(SimTime(2), &offer);
+        assert!(!r.changed());
+        assert_eq!(b.snapshot(), once);
+        assert_eq!(b.class_count(), 2);
+    }
+}

@@ -1,0 +1,288 @@
+//! Validated configuration of the galleries and of the swarm exchange.
+//!
+//! Defaults are those of `shared/ALGORITHM.md` (the reference implementation of Casao et al.);
+//! fields marked *chosen* are ours. `serde` is used only to read these plain structs from a
+//! config file (`deny_unknown_fields`, so a typo is an error, not a silent default);
+//! [`GalleryConfig::validate`] and friends report every out-of-range value at once.
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// Every bad value of a config, each as `field: what is wrong`.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub struct ConfigErrors(pub Vec<String>);
+
+impl fmt::Display for ConfigErrors {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "invalid config: {}", self.0.join("; "))
+    }
+}
+
+/// Collects range violations so they can be reported together.
+#[derive(Debug, Default)]
+pub struct Checker {
+    errors: Vec<String>,
+    prefix: String,
+}
+
+impl Checker {
+    pub fn new(prefix: &str) -> Checker {
+        Checker { errors: Vec::new(), prefix: prefix.to_owned() }
+    }
+    fn push(&mut self, field: &str, msg: String) {
+        self.errors.push(format!("{}{field}: {msg}", self.prefix));
+    }
+    /// `lo <= v <= hi` and finite.
+    pub fn range(&mut self, field: &str, v: f64, lo: f64, hi: f64) {
+        if !(v.is_finite() && v >= lo && v <= hi) {
+            self.push(field, format!("{v} is not in [{lo}, {hi}]"));
+        }
+    }
+    /// `lo < v <= hi` and finite.
+    pub fn range_open_low(&mut self, field: &str, v: f64, lo: f64, hi: f64) {
+        if !(v.is_finite() && v > lo && v <= hi) {
+            self.push(field, format!("{v} is not in ({lo}, {hi}]"));
+        }
+    }
+    pub fn at_least(&mut self, field: &str, v: usize, min: usize) {
+        if v < min {
+            self.push(field, format!("{v} is less than {min}"));
+        }
+    }
+    pub fn check(&mut self, ok: bool, field: &str, msg: &str) {
+        if !ok {
+            self.push(field, msg.to_owned());
+        }
+    }
+    pub fn merge(&mut self, other: Checker) {
+        self.errors.extend(other.errors);
+    }
+    pub fn finish(self) -> Result<(), ConfigErrors> {
+        if self.errors.is_empty() { Ok(()) } else { Err(ConfigErrors(self.errors)) }
+    }
+}
+
+/// Which member the optimisation drops from a class over budget.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EvictionRule {
+    /// The reference implementation: argmin of `gamma * H_loo(x) / ln N + (1 - gamma) * D_i(x)`,
+    /// `H_loo(x)` the summed entropy of the other members after removing `x`.
+    #[default]
+    Reference,
+    /// The paper's Eq. 9 read literally: argmax of `gamma * H(x) * ln(1/N) - (1 - gamma) * D_i(x)`,
+    /// `H(x)` the entropy of `x`'s own class probabilities.
+    PaperEq9,
+}
+
+/// The Swarm-ReID open-world gallery (ALGORITHM.md sections 1-4).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GalleryConfig {
+    /// J, the skeleton's joint count (17 COCO keypoints).
+    pub joints_total: u8,
+    /// Samples below this visible-joint fraction may be classified but never enter a candidate
+    /// class or the unknown buffer.
+    pub min_joint_fraction: f32,
+    /// Initialisation: join the candidate class whose nearest member is within this distance.
+    pub eps_init: f32,
+    /// l: a candidate class of this size is promotable; also the minimum size of a DBSCAN
+    /// cluster that becomes a candidate new class.
+    pub min_class_size: usize,
+    /// Initialisation ends when this many candidate classes are promotable...
+    pub min_classes: usize,
+    /// ...or (*chosen*) when this much time has passed since the first sample and at least one
+    /// candidate is promotable: a robot may never see `min_classes` people.
+    pub init_timeout_secs: f64,
+    /// nu, the softmax temperature.
+    pub nu: f32,
+    /// tau, the top-1 / top-2 probability ratio needed to accept a classification.
+    pub tau: f32,
+    /// Run DBSCAN on the unknown buffer after this many new unknowns.
+    pub cluster_every: usize,
+    /// DBSCAN neighbourhood radius (cosine distance).
+    pub dbscan_eps: f32,
+    /// DBSCAN core-point threshold (the point itself included, as scikit-learn counts).
+    pub dbscan_min_samples: usize,
+    /// alpha: a new cluster closer than this (Eq. 5) to a class is merged into it.
+    pub alpha_merge: f32,
+    /// How many candidate classes Eq. 5 is evaluated against (the reference: 3).
+    pub merge_candidates: usize,
+    /// *chosen*: the unknown buffer's capacity; when full the oldest sample is dropped.
+    pub unknown_capacity: usize,
+    /// Apply the optimisation (diversity gate and memory budget).
+    pub optimize: bool,
+    /// Memory budget per class, in samples.
+    pub memory_per_class: usize,
+    /// gamma, the entropy / diversity balance of the eviction rule.
+    pub gamma: f32,
+    pub eviction: EvictionRule,
+    /// *chosen*: with `optimize = false` a class still keeps at most this many members (oldest
+    /// dropped first), so memory stays bounded on long runs.
+    pub max_members_unoptimized: usize,
+}
+
+impl Default for GalleryConfig {
+    fn default() -> Self {
+        GalleryConfig {
+            joints_total: 17,
+            min_joint_fraction: 0.5,
+            eps_init: 0.1,
+            min_class_size: 20,
+            min_classes: 20,
+            init_timeout_secs: 60.0,
+            nu: 0.1,
+            tau: 2.0,
+            cluster_every: 100,
+            dbscan_eps: 0.1,
+            dbscan_min_samples: 2,
+            alpha_merge: 0.1,
+            merge_candidates: 3,
+            unknown_capacity: 2000,
+            optimize: true,
+            memory_per_class: 50,
+            gamma: 0.6,
+            eviction: EvictionRule::Reference,
+            max_members_unoptimized: 1000,
+        }
+    }
+}
+
+impl GalleryConfig {
+    pub fn validate(&self) -> Result<(), ConfigErrors> {
+        let mut c = Checker::new("gallery.");
+        self.check(&mut c);
+        c.finish()
+    }
+
+    pub fn check(&self, c: &mut Checker) {
+        c.check(self.joints_total >= 1, "joints_total", "must be at least 1");
+        c.range("min_joint_fraction", f64::from(self.min_joint_fraction), 0.0, 1.0);
+        c.range("eps_init", f64::from(self.eps_init), 0.0, 2.0);
+        c.at_least("min_class_size", self.min_class_size, 1);
+        c.at_least("min_classes", self.min_classes, 1);
+        c.range("init_timeout_secs", self.init_timeout_secs, 0.0, 1e9);
+        // Below 0.01 exp(cos / nu) leaves the f64 range on the way to the softmax.
+        c.range("nu", f64::from(self.nu), 0.01, 100.0);
+        c.range("tau", f64::from(self.tau), 1.0, 1e6);
+        c.at_least("cluster_every", self.cluster_every, 1);
+        c.range("dbscan_eps", f64::from(self.dbscan_eps), 0.0, 2.0);
+        c.at_least("dbscan_min_samples", self.dbscan_min_samples, 1);
+        c.range("alpha_merge", f64::from(self.alpha_merge), 0.0, 2.0);
+        c.at_least("merge_candidates", self.merge_candidates, 1);
+        c.at_least("unknown_capacity", self.unknown_capacity, 1);
+        c.at_least("memory_per_class", self.memory_per_class, 2);
+        c.range("gamma", f64::from(self.gamma), 0.0, 1.0);
+        c.at_least("max_members_unoptimized", self.max_members_unoptimized, 1);
+    }
+
+    /// Smallest visible-joint count that passes the person filter's quality bar.
+    pub(crate) fn good_joints(&self, joints: u8) -> bool {
+        f32::from(joints) >= self.min_joint_fraction * f32::from(self.joints_total)
+    }
+}
+
+/// The baseline of Kegeleirs et al. (ALGORITHM.md section 6).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BaselineConfig {
+    pub joints_total: u8,
+    /// theta (*chosen*, BoT-SORT's appearance threshold): join the nearest cluster if its
+    /// centroid is closer than this cosine distance, on ingestion and on fusion.
+    pub theta: f32,
+    /// Follow the tracker: a sample of a track already bound to a cluster joins that cluster.
+    pub use_tracks: bool,
+    /// *chosen*: members kept per cluster for the gallery (oldest dropped first); the centroid
+    /// still averages every sample the cluster ever took.
+    pub memory_per_cluster: usize,
+    /// *chosen*: at most this many live track bindings (oldest forgotten first).
+    pub max_tracks: usize,
+}
+
+impl Default for BaselineConfig {
+    fn default() -> Self {
+        BaselineConfig { joints_total: 17, theta: 0.25, use_tracks: true, memory_per_cluster: 100, max_tracks: 4096 }
+    }
+}
+
+impl BaselineConfig {
+    pub fn validate(&self) -> Result<(), ConfigErrors> {
+        let mut c = Checker::new("baseline.");
+        self.check(&mut c);
+        c.finish()
+    }
+    pub fn check(&self, c: &mut Checker) {
+        c.check(self.joints_total >= 1, "joints_total", "must be at least 1");
+        c.range("theta", f64::from(self.theta), 0.0, 2.0);
+        c.at_least("memory_per_cluster", self.memory_per_cluster, 1);
+        c.at_least("max_tracks", self.max_tracks, 1);
+    }
+}
+
+/// What offers carry and how merges stay bounded (ALGORITHM.md section 5; all *chosen*).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ExchangeConfig {
+    /// Members shared per class (the most diverse ones).
+    pub k_share: usize,
+    /// At most this many classes in one offer (the most recently updated first).
+    pub max_classes_per_offer: usize,
+    /// At most this many unknowns in one offer (the oldest unsent first).
+    pub max_unknowns_per_offer: usize,
+    /// Quantise offered vectors to f16.
+    pub quantize_f16: bool,
+    /// Remote class ids remembered for idempotent re-merges (oldest forgotten first).
+    pub max_aliases: usize,
+    /// Remote observations remembered so a re-offered sample is not taken twice (oldest
+    /// forgotten first).
+    pub max_seen: usize,
+}
+
+impl Default for ExchangeConfig {
+    fn default() -> Self {
+        ExchangeConfig {
+            k_share: 10,
+            max_classes_per_offer: 256,
+            max_unknowns_per_offer: 256,
+            quantize_f16: false,
+            max_aliases: 8192,
+            max_seen: 262_144,
+        }
+    }
+}
+
+impl ExchangeConfig {
+    pub fn validate(&self) -> Result<(), ConfigErrors> {
+        let mut c = Checker::new("exchange.");
+        self.check(&mut c);
+        c.finish()
+    }
+    pub fn check(&self, c: &mut Checker) {
+        c.at_least("k_share", self.k_share, 1);
+        c.at_least("max_classes_per_offer", self.max_classes_per_offer, 1);
+        c.at_least("max_aliases", self.max_aliases, 1);
+        c.at_least("max_seen", self.max_seen, 1);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid() {
+        GalleryConfig::default().validate().unwrap();
+        BaselineConfig::default().validate().unwrap();
+        ExchangeConfig::default().validate().unwrap();
+    }
+
+    #[test]
+    fn every_bad_value_is_reported_at_once() {
+        let cfg = GalleryConfig { nu: 0.0, tau: 0.5, memory_per_class: 1, gamma: f32::NAN, ..Default::default() };
+        let err = cfg.validate().unwrap_err();
+        assert_eq!(err.0.len(), 4, "{err}");
+        for f in ["gallery.nu", "gallery.tau", "gallery.memory_per_class", "gallery.gamma"] {
+            assert!(err.to_string().contains(f), "{err} lacks {f}");
+        }
+    }
+}

@@ -1,0 +1,154 @@
+//! The interface every re-id method offers its drivers, so the simulator, the replay command and
+//! the daemon can run the Swarm-ReID gallery or the baseline interchangeably.
+
+use crate::ids::{ClassKey, RobotId, SimTime};
+use crate::offer::{MergeReport, Offer, OfferRequest};
+use crate::sample::{Observation, RejectReason, Rejections, SampleMeta};
+
+/// What happened to one observation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Decision {
+    /// Invalid input, refused and counted.
+    Rejected(RejectReason),
+    /// No joints visible: not a person (person filter).
+    Filtered,
+    /// Initialisation: the sample joined (or started) a candidate class.
+    Candidate,
+    /// Initialisation: too few joints to seed a candidate; dropped.
+    CandidateRefused,
+    /// Confidently classified into `class`; `stored` is false when the optimisation's diversity
+    /// gate kept it out of the class.
+    Accepted { class: ClassKey, stored: bool },
+    /// Not confidently classified; `buffered` is false when too few joints were visible for the
+    /// unknown buffer.
+    Unknown { buffered: bool },
+}
+
+impl Decision {
+    /// Stable name of the outcome, a metrics label.
+    pub fn outcome(&self) -> &'static str {
+        match self {
+            Decision::Rejected(_) => "rejected",
+            Decision::Filtered => "filtered",
+            Decision::Candidate => "candidate",
+            Decision::CandidateRefused => "candidate_refused",
+            Decision::Accepted { stored: true, .. } => "accepted_stored",
+            Decision::Accepted { stored: false, .. } => "accepted_not_stored",
+            Decision::Unknown { buffered: true } => "unknown",
+            Decision::Unknown { buffered: false } => "unknown_dropped",
+        }
+    }
+}
+
+/// Running counters of an engine. Plain numbers: drivers export them as metrics.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Stats {
+    pub observed: u64,
+    pub rejected: Rejections,
+    pub filtered: u64,
+    pub candidates: u64,
+    pub candidate_refused: u64,
+    pub accepted: u64,
+    pub stored: u64,
+    pub gate_refused: u64,
+    pub unknown: u64,
+    pub unknown_dropped: u64,
+    /// Unknowns dropped because the buffer was full (oldest first).
+    pub unknown_overflow: u64,
+    pub clustering_runs: u64,
+    /// Unknowns deleted as DBSCAN noise.
+    pub noise_deleted: u64,
+    pub classes_created: u64,
+    pub clusters_merged: u64,
+    pub evictions: u64,
+    pub offers_built: u64,
+    pub offers_merged: u64,
+    pub merge: MergeTotals,
+}
+
+/// [`MergeReport`]s summed over the life of an engine.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct MergeTotals {
+    pub classes_added: u64,
+    pub classes_merged: u64,
+    pub classes_updated: u64,
+    pub samples_taken: u64,
+    pub samples_duplicate: u64,
+    pub samples_rejected: u64,
+    pub truncated: u64,
+}
+
+impl MergeTotals {
+    pub fn add(&mut self, r: &MergeReport) {
+        self.classes_added += u64::from(r.classes_added);
+        self.classes_merged += u64::from(r.classes_merged);
+        self.classes_updated += u64::from(r.classes_updated);
+        self.samples_taken += u64::from(r.samples_taken);
+        self.samples_duplicate += u64::from(r.samples_duplicate);
+        self.samples_rejected += u64::from(r.samples_rejected);
+        self.truncated += u64::from(r.truncated);
+    }
+}
+
+impl Stats {
+    pub(crate) fn count(&mut self, d: &Decision) {
+        self.observed += 1;
+        match *d {
+            Decision::Rejected(r) => self.rejected.count(r),
+            Decision::Filtered => self.filtered += 1,
+            Decision::Candidate => self.candidates += 1,
+            Decision::CandidateRefused => self.candidate_refused += 1,
+            Decision::Accepted { stored, .. } => {
+                self.accepted += 1;
+                if stored {
+                    self.stored += 1;
+                } else {
+                    self.gate_refused += 1;
+                }
+            }
+            Decision::Unknown { buffered: true } => self.unknown += 1,
+            Decision::Unknown { buffered: false } => self.unknown_dropped += 1,
+        }
+    }
+}
+
+/// One class of a gallery snapshot.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SnapshotClass {
+    pub key: ClassKey,
+    pub swarm_id: ClassKey,
+    pub members: Vec<SampleMeta>,
+    /// `members.len() x dim`, row-major, unit rows.
+    pub embeddings: Vec<f32>,
+}
+
+/// Everything a gallery holds that evaluation or persistence needs, classes sorted by key.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GallerySnapshot {
+    pub robot: RobotId,
+    pub dim: usize,
+    pub classes: Vec<SnapshotClass>,
+    /// Samples waiting in the unknown buffer (or initialisation candidates).
+    pub pending: usize,
+}
+
+impl GallerySnapshot {
+    pub fn samples(&self) -> usize {
+        self.classes.iter().map(|c| c.members.len()).sum()
+    }
+}
+
+/// A re-id method as the drivers see it: observations and peer offers in, decisions and offers
+/// out, time as an argument.
+pub trait Engine: Send {
+    fn robot(&self) -> RobotId;
+    fn dim(&self) -> usize;
+    fn observe(&mut self, now: SimTime, obs: Observation) -> Decision;
+    /// Build an offer. Counted in [`Stats::offers_built`], hence `&mut`.
+    fn offer(&mut self, now: SimTime, req: &OfferRequest) -> Offer;
+    fn merge(&mut self, now: SimTime, offer: &Offer) -> MergeReport;
+    fn snapshot(&self) -> GallerySnapshot;
+    fn stats(&self) -> &Stats;
+    /// Number of gallery classes now.
+    fn class_count(&self) -> usize;
+}

@@ -1,0 +1,273 @@
+//! Evaluation of a gallery a robot built (ALGORITHM.md section 7).
+//!
+//! Every stored sample is labelled with its class's label, the majority true identity of the
+//! class's members (ties: the smallest id), so mis-clustering costs accuracy. Queries are ranked
+//! against all labelled samples by cosine distance (ties by gallery index); CMC@k and AP follow
+//! torchreid's `eval_market1501`: a query whose identity has no sample in the gallery is skipped
+//! (and counted), CMC is the cumulative first-hit indicator, AP the mean of the precision at each
+//! relevant rank. When both query and gallery cameras are given, gallery samples of the query's
+//! label seen by the query's camera are removed first, as torchreid does. The *strict* CMC@1
+//! counts skipped queries as misses.
+//!
+//! Ground truth is a function the caller supplies: the core never stores it.
+
+use crate::engine::GallerySnapshot;
+use crate::kernels;
+use crate::sample::SampleMeta;
+use std::collections::{BTreeMap, BTreeSet};
+
+/// A gallery with every sample labelled.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LabelledGallery {
+    pub dim: usize,
+    /// `len x dim`, row-major, unit rows.
+    pub features: Vec<f32>,
+    /// The class-majority label of each sample.
+    pub labels: Vec<i64>,
+    /// The true identity of each sample.
+    pub truths: Vec<i64>,
+    /// Class index (into the snapshot's classes) of each sample.
+    pub class_of: Vec<usize>,
+    pub n_classes: usize,
+    /// Camera of each sample, if known (for torchreid's same-camera filter).
+    pub cams: Option<Vec<i64>>,
+}
+
+impl LabelledGallery {
+    pub fn len(&self) -> usize {
+        self.labels.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.labels.is_empty()
+    }
+}
+
+/// Label a snapshot: `truth` maps a sample's provenance to its true identity.
+pub fn label_snapshot(snapshot: &GallerySnapshot, truth: impl Fn(&SampleMeta) -> i64) -> LabelledGallery {
+    let mut g = LabelledGallery {
+        dim: snapshot.dim,
+        features: Vec::with_capacity(snapshot.samples() * snapshot.dim),
+        labels: Vec::new(),
+        truths: Vec::new(),
+        class_of: Vec::new(),
+        n_classes: snapshot.classes.len(),
+        cams: None,
+    };
+    for (c, class) in snapshot.classes.iter().enumerate() {
+        let truths: Vec<i64> = class.members.iter().map(&truth).collect();
+        let label = majority(&truths);
+        g.features.extend_from_slice(&class.embeddings);
+        g.labels.extend(std::iter::repeat_n(label, truths.len()));
+        g.class_of.extend(std::iter::repeat_n(c, truths.len()));
+        g.truths.extend(truths);
+    }
+    g
+}
+
+/// The most frequent value, the smallest on ties; -1 for an empty slice.
+pub fn majority(values: &[i64]) -> i64 {
+    let mut counts: BTreeMap<i64, usize> = BTreeMap::new();
+    for &v in values {
+        *counts.entry(v).or_default() += 1;
+    }
+    // BTreeMap iterates in ascending key order; max_by_key keeps the last maximum, so compare
+    // on (count, Reverse(key)) to keep the smallest id.
+    counts.into_iter().max_by_key(|&(k, n)| (n, std::cmp::Reverse(k))).map(|(k, _)| k).unwrap_or(-1)
+}
+
+/// Retrieval scores of one gallery against one query set.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scores {
+    /// `cmc[k - 1]` = CMC@k over the evaluated (not skipped) queries.
+    pub cmc: Vec<f64>,
+    pub map: f64,
+    /// CMC@1 with skipped queries counted as misses.
+    pub strict_cmc1: f64,
+    pub skipped_fraction: f64,
+    pub queries: usize,
+    pub evaluated: usize,
+}
+
+impl Scores {
+    /// CMC@k (1-based); 0 if k is beyond the computed ranks or nothing was evaluated.
+    pub fn cmc_at(&self, k: usize) -> f64 {
+        if k == 0 { 0.0 } else { self.cmc.get(k - 1).copied().unwrap_or(0.0) }
+    }
+}
+
+/// Score `queries` (row-major `labels.len() x dim`, unit rows) against `gallery`, CMC up to
+/// `max_rank`.
+pub fn evaluate(
+    gallery: &LabelledGallery,
+    queries: &[f32],
+    query_labels: &[i64],
+    query_cams: Option<&[i64]>,
+    max_rank: usize,
+) -> Scores {
+    let nq = query_labels.len();
+    let ng = gallery.len();
+    let d = gallery.dim;
+    let mut cmc_hits = vec![0u64; max_rank];
+    let mut ap_sum = 0.0;
+    let mut evaluated = 0usize;
+    let mut strict_hits = 0usize;
+    const BLOCK: usize = 128;
+    let mut sims = Vec::new();
+    let mut order: Vec<u32> = Vec::with_capacity(ng);
+    for start in (0..nq).step_by(BLOCK) {
+        let end = (start + BLOCK).min(nq);
+        sims.clear();
+        sims.resize((end - start) * ng, 0.0);
+        if ng > 0 {
+            kernels::gemm_nt(&queries[start * d..end * d], &gallery.features, d, &mut sims);
+        }
+        for q in start..end {
+            let row = &sims[(q - start) * ng..(q - start + 1) * ng];
+            let ql = query_labels[q];
+            let qc = query_cams.map(|c| c[q]);
+            order.clear();
+            order.extend((0..ng as u32).filter(|&g| match (qc, &gallery.cams) {
+                (Some(qc), Some(gc)) => !(gallery.labels[g as usize] == ql && gc[g as usize] == qc),
+                _ => true,
+            }));
+            // Ascending distance = descending similarity; ties by gallery index.
+            order.sort_unstable_by(|&a, &b| row[b as usize].total_cmp(&row[a as usize]).then(a.cmp(&b)));
+            let mut first_hit = None;
+            let mut hits = 0usize;
+            let mut precision_sum = 0.0;
+            for (rank, &g) in order.iter().enumerate() {
+                if gallery.labels[g as usize] == ql {
+                    hits += 1;
+                    precision_sum += hits as f64 / (rank + 1) as f64;
+                    first_hit.get_or_insert(rank);
+                }
+            }
+            let Some(first) = first_hit else { continue };
+            evaluated += 1;
+            ap_sum += precision_sum / hits as f64;
+            if first == 0 {
+                strict_hits += 1;
+            }
+            for h in cmc_hits.iter_mut().skip(first) {
+                *h += 1;
+            }
+        }
+    }
+    let frac = |x: f64, n: usize| if n == 0 { 0.0 } else { x / n as f64 };
+    Scores {
+        cmc: cmc_hits.iter().map(|&h| frac(h as f64, evaluated)).collect(),
+        map: frac(ap_sum, evaluated),
+        strict_cmc1: frac(strict_hits as f64, nq),
+        skipped_fraction: frac((nq - evaluated) as f64, nq),
+        queries: nq,
+        evaluated,
+    }
+}
+
+/// How well the classes match the true identities.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Quality {
+    pub classes: usize,
+    /// Distinct true identities among the stored samples (negative ids, used for false
+    /// positives, excluded).
+    pub identities: usize,
+    /// Share of stored samples whose true identity is their class's majority.
+    pub purity: f64,
+    /// Classes per distinct class label: 1 when no identity is split over several classes.
+    pub fragmentation: f64,
+    pub samples: usize,
+}
+
+pub fn quality(g: &LabelledGallery) -> Quality {
+    let identities: BTreeSet<i64> = g.truths.iter().copied().filter(|&t| t >= 0).collect();
+    let pure = g.labels.iter().zip(&g.truths).filter(|(l, t)| l == t).count();
+    let class_labels: BTreeSet<i64> = (0..g.len()).map(|i| g.labels[i]).collect();
+    let nonempty: BTreeSet<usize> = g.class_of.iter().copied().collect();
+    Quality {
+        classes: g.n_classes,
+        identities: identities.len(),
+        purity: if g.is_empty() { 0.0 } else { pure as f64 / g.len() as f64 },
+        fragmentation: if class_labels.is_empty() { 0.0 } else { nonempty.len() as f64 / class_labels.len() as f64 },
+        samples: g.len(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gallery(features: &[[f32; 2]], labels: &[i64]) -> LabelledGallery {
+        LabelledGallery {
+            dim: 2,
+            features: features
+                .iter()
+                .flat_map(|f| {
+                    let mut v = f.to_vec();
+                    kernels::normalize(&mut v);
+                    v
+                })
+                .collect(),
+            labels: labels.to_vec(),
+            truths: labels.to_vec(),
+            class_of: labels.iter().map(|&l| l as usize).collect(),
+            n_classes: 3,
+            cams: None,
+        }
+    }
+
+    /// Hand-computed: the query [1, 0] ranks the gallery by angle:
+    /// g0 (0 deg, label 1), g1 (~5.7 deg, label 2), g2 (~11.3 deg, label 1), g3 (90 deg, label 2).
+    /// Query label 1: hits at ranks 1 and 3 -> AP = (1/1 + 2/3) / 2 = 5/6, CMC@1 = 1.
+    /// Query label 2: hits at ranks 2 and 4 -> AP = (1/2 + 2/4) / 2 = 1/2, CMC@1 = 0, CMC@2 = 1.
+    /// Query label 3: no sample -> skipped.
+    #[test]
+    fn golden_cmc_and_map() {
+        let g = gallery(&[[1.0, 0.0], [1.0, 0.1], [1.0, 0.2], [0.0, 1.0]], &[1, 2, 1, 2]);
+        let q = [1.0, 0.0, 1.0, 0.0, 1.0, 0.0];
+        let s = evaluate(&g, &q, &[1, 2, 3], None, 3);
+        assert_eq!(s.evaluated, 2);
+        assert!((s.cmc_at(1) - 0.5).abs() < 1e-12);
+        assert!((s.cmc_at(2) - 1.0).abs() < 1e-12);
+        assert!((s.map - (5.0 / 6.0 + 0.5) / 2.0).abs() < 1e-12);
+        assert!((s.strict_cmc1 - 1.0 / 3.0).abs() < 1e-12);
+        assert!((s.skipped_fraction - 1.0 / 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn ties_rank_by_gallery_index() {
+        // Two identical vectors: the lower index ranks first.
+        let g = gallery(&[[1.0, 0.0], [1.0, 0.0]], &[5, 6]);
+        let s = evaluate(&g, &[1.0, 0.0], &[6], None, 2);
+        assert_eq!(s.cmc_at(1), 0.0);
+        assert_eq!(s.cmc_at(2), 1.0);
+        assert!((s.map - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn same_camera_samples_of_the_query_identity_are_removed() {
+        let mut g = gallery(&[[1.0, 0.0], [0.0, 1.0]], &[1, 1]);
+        g.cams = Some(vec![0, 1]);
+        let s = evaluate(&g, &[1.0, 0.0], &[1], Some(&[0]), 1);
+        // g0 (same cam, same label) is removed: the only hit is g1, at rank 1.
+        assert_eq!(s.cmc_at(1), 1.0);
+    }
+
+    #[test]
+    fn majority_breaks_ties_to_smallest() {
+        assert_eq!(majority(&[3, 2, 3, 2]), 2);
+        assert_eq!(majority(&[7, 7, 1]), 7);
+        assert_eq!(majority(&[]), -1);
+    }
+
+    #[test]
+    fn quality_of_a_split_identity() {
+        let mut g = gallery(&[[1.0, 0.0], [1.0, 0.1], [0.0, 1.0], [0.0, 1.0]], &[1, 1, 1, 2]);
+        g.class_of = vec![0, 0, 1, 1];
+        g.labels = vec![1, 1, 1, 1]; // class 1 is {1, 2}: tie -> label 1
+        g.n_classes = 2;
+        let q = quality(&g);
+        assert_eq!(q.identities, 2);
+        assert!((q.purity - 0.75).abs() < 1e-12);
+        assert!((q.fragmentation - 2.0).abs() < 1e-12);
+    }
+}

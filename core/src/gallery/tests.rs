@@ -1,0 +1,372 @@
+//! Stage-by-stage tests of the Swarm-ReID gallery on small hand-built cases.
+
+use super::*;
+use crate::sample::RejectReason;
+
+pub(crate) fn meta(id: u64, origin: u32, joints: u8) -> SampleMeta {
+    SampleMeta {
+        id: ObservationId(id),
+        origin: RobotId(origin),
+        joints_visible: joints,
+        observed_at: SimTime(id),
+        track: None,
+    }
+}
+
+fn obs(v: Vec<f32>, id: u64) -> Observation {
+    Observation { embedding: v, meta: meta(id, 1, 17) }
+}
+
+/// A unit vector at `deg` degrees in the plane of axes `a` and `b` of a `dim`-d space.
+fn at(dim: usize, a: usize, b: usize, deg: f32) -> Vec<f32> {
+    let mut v = vec![0.0; dim];
+    let r = deg.to_radians();
+    v[a] = r.cos();
+    v[b] += r.sin();
+    v
+}
+
+fn small_cfg() -> GalleryConfig {
+    GalleryConfig { min_class_size: 3, min_classes: 2, cluster_every: 4, ..GalleryConfig::default() }
+}
+
+fn gallery(cfg: GalleryConfig) -> SwarmReidGallery {
+    cfg.validate().unwrap();
+    SwarmReidGallery::new(RobotId(1), 4, cfg, ExchangeConfig::default())
+}
+
+/// Feed two people (axes 0 and 1, a few degrees of jitter) until initialisation ends.
+fn two_people(g: &mut SwarmReidGallery) -> u64 {
+    let mut id = 0;
+    for k in 0..3 {
+        for axis in [0, 1] {
+            g.observe(SimTime(id), obs(at(4, axis, 2, k as f32 * 2.0), id));
+            id += 1;
+        }
+    }
+    id
+}
+
+#[test]
+fn two_well_separated_people_become_two_classes() {
+    let mut g = gallery(small_cfg());
+    two_people(&mut g);
+    assert!(g.initialised());
+    assert_eq!(g.class_count(), 2);
+    let snap = g.snapshot();
+    assert_eq!(snap.classes[0].members.len(), 3);
+    // Observation ids alternate between the people: even ids are person 0.
+    assert!(snap.classes[0].members.iter().all(|m| m.id.0 % 2 == 0));
+    assert!(snap.classes[1].members.iter().all(|m| m.id.0 % 2 == 1));
+    // A new sample of person 1 is classified into its class.
+    let d = g.observe(SimTime(100), obs(at(4, 1, 3, 3.0), 100));
+    assert!(matches!(d, Decision::Accepted { class, .. } if class == snap.classes[1].key), "{d:?}");
+}
+
+#[test]
+fn a_sample_halfway_between_two_classes_goes_to_the_unknowns() {
+    let mut g = gallery(small_cfg());
+    two_people(&mut g);
+    let mut half = vec![1.0, 1.0, 0.0, 0.0];
+    kernels::normalize(&mut half);
+    let d = g.observe(SimTime(50), obs(half, 50));
+    assert_eq!(d, Decision::Unknown { buffered: true });
+    assert_eq!(g.unknown_len(), 1);
+}
+
+#[test]
+fn a_low_quality_unknown_is_classified_but_not_buffered() {
+    let mut g = gallery(small_cfg());
+    two_people(&mut g);
+    let mut half = vec![1.0, 1.0, 0.0, 0.0];
+    kernels::normalize(&mut half);
+    let d = g.observe(SimTime(50), Observation { embedding: half, meta: meta(50, 1, 5) });
+    assert_eq!(d, Decision::Unknown { buffered: false });
+    assert_eq!(g.unknown_len(), 0);
+    let d = g.observe(SimTime(51), Observation { embedding: at(4, 0, 2, 1.0), meta: meta(51, 1, 0) });
+    assert_eq!(d, Decision::Filtered);
+}
+
+#[test]
+fn unknowns_cluster_into_a_new_class() {
+    let mut g = gallery(small_cfg());
+    let mut id = two_people(&mut g);
+    // A third person on axis 3: four close samples trigger clustering (cluster_every = 4).
+    for k in 0..4 {
+        let d = g.observe(SimTime(id), obs(at(4, 3, 2, k as f32), id));
+        assert!(matches!(d, Decision::Unknown { buffered: true }), "{d:?}");
+        id += 1;
+    }
+    assert_eq!(g.class_count(), 3);
+    assert_eq!(g.unknown_len(), 0);
+    assert_eq!(g.stats().classes_created, 3);
+}
+
+#[test]
+fn a_cluster_close_to_a_class_is_merged_into_it() {
+    let mut g = gallery(GalleryConfig { tau: 1e6, alpha_merge: 0.1, ..small_cfg() });
+    let mut id = two_people(&mut g);
+    // tau is huge, so nothing is accepted: samples near person 0 go to the unknowns, cluster,
+    // and Eq. 5 finds them within alpha of class 0.
+    for k in 0..4 {
+        g.observe(SimTime(id), obs(at(4, 0, 3, 1.0 + k as f32), id));
+        id += 1;
+    }
+    assert_eq!(g.class_count(), 2);
+    assert_eq!(g.stats().clusters_merged, 1);
+    assert_eq!(g.snapshot().classes[0].members.len(), 7);
+}
+
+#[test]
+fn dbscan_noise_is_deleted_small_clusters_wait() {
+    let cfg = GalleryConfig { min_class_size: 3, min_classes: 2, cluster_every: 3, ..GalleryConfig::default() };
+    let mut g = gallery(cfg);
+    let mut id = two_people(&mut g);
+    // Two close samples on axis 3 (a cluster of 2 < min_class_size) and one lone sample
+    // between axes 2 and 3 (noise).
+    let mut lone = vec![0.0, 0.0, 1.0, 1.0];
+    kernels::normalize(&mut lone);
+    for v in [at(4, 3, 2, -30.0), at(4, 3, 2, -31.0), lone] {
+        g.observe(SimTime(id), obs(v, id));
+        id += 1;
+    }
+    assert_eq!(g.stats().clustering_runs, 1);
+    assert_eq!(g.stats().noise_deleted, 1);
+    assert_eq!(g.unknown_len(), 2);
+}
+
+#[test]
+fn initialisation_times_out_for_a_lone_person() {
+    let cfg = GalleryConfig { min_class_size: 3, min_classes: 20, init_timeout_secs: 10.0, ..GalleryConfig::default() };
+    let mut g = gallery(cfg);
+    for k in 0..5u64 {
+        g.observe(SimTime::from_secs_f64(k as f64), obs(at(4, 0, 1, k as f32), k));
+    }
+    assert!(!g.initialised());
+    g.observe(SimTime::from_secs_f64(11.0), obs(at(4, 0, 1, 0.5), 5));
+    assert!(g.initialised());
+    assert_eq!(g.class_count(), 1);
+}
+
+#[test]
+fn invalid_samples_are_rejected_and_counted() {
+    let mut g = gallery(small_cfg());
+    let cases = [
+        (vec![1.0, 0.0, 0.0], 17, RejectReason::WrongDimension),
+        (vec![f32::NAN, 0.0, 0.0, 0.0], 17, RejectReason::NonFinite),
+        (vec![f32::INFINITY, 0.0, 0.0, 0.0], 17, RejectReason::NonFinite),
+        (vec![0.0; 4], 17, RejectReason::ZeroNorm),
+        (vec![1.0, 0.0, 0.0, 0.0], 18, RejectReason::JointsOutOfRange),
+    ];
+    for (i, (v, joints, reason)) in cases.into_iter().enumerate() {
+        let d = g.observe(SimTime(0), Observation { embedding: v, meta: meta(i as u64, 1, joints) });
+        assert_eq!(d, Decision::Rejected(reason));
+    }
+    assert_eq!(g.stats().rejected.total(), 5);
+    assert_eq!(g.stats().rejected.get(RejectReason::NonFinite), 2);
+    // Huge finite values are normalised, not overflowed.
+    let d = g.observe(SimTime(0), Observation { embedding: vec![f32::MAX, f32::MAX, 0.0, 0.0], meta: meta(9, 1, 17) });
+    assert_eq!(d, Decision::Candidate);
+}
+
+/// One class only: the entropy term vanishes, so the member with the smallest distance to its
+/// nearest neighbour goes. Members at 0, 30, 33 and 90 degrees: the 30/33 pair is closest
+/// (1 - cos 3 deg); the rule takes the first of the tie in storage order, the 30-degree member.
+#[test]
+fn eviction_with_one_class_drops_the_most_redundant_member() {
+    let mut g = gallery(GalleryConfig { memory_per_class: 3, ..small_cfg() });
+    let i = g.new_class(
+        ClassKey { origin: RobotId(1), counter: 0 },
+        ClassKey { origin: RobotId(1), counter: 0 },
+        SimTime(0),
+    );
+    let mut data = Vec::new();
+    let mut metas = Vec::new();
+    for (k, deg) in [0.0, 30.0, 33.0, 90.0].into_iter().enumerate() {
+        data.extend(at(4, 0, 1, deg));
+        metas.push(meta(k as u64, 1, 17));
+    }
+    g.extend_class(i, &data, &metas, SimTime(1));
+    let kept: Vec<u64> = g.snapshot().classes[0].members.iter().map(|m| m.id.0).collect();
+    let mut kept_sorted = kept.clone();
+    kept_sorted.sort();
+    assert_eq!(kept_sorted, vec![0, 2, 3], "kept {kept:?}");
+    assert_eq!(g.stats().evictions, 1);
+}
+
+/// The reference rule computed the slow, literal way: for each candidate, rebuild the class
+/// without it, recompute its centroid and sum the entropies of the other members.
+fn oracle_victim(g: &SwarmReidGallery, i: usize) -> usize {
+    let d = g.dim;
+    let nu = f64::from(g.cfg.nu);
+    let gamma = f64::from(g.cfg.gamma);
+    let class = &g.classes[i];
+    let n = class.len();
+    let ln_n = (g.classes.len() as f64).ln();
+    let dotf = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| f64::from(*x) * f64::from(*y)).sum::<f64>();
+    let mut best = (f64::INFINITY, 0);
+    for x in 0..n {
+        let mut c = vec![0.0f64; d];
+        for m in (0..n).filter(|&m| m != x) {
+            for (cj, &v) in c.iter_mut().zip(class.member(m)) {
+                *cj += f64::from(class.weight(m)) * f64::from(v);
+            }
+        }
+        let norm = c.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let c: Vec<f32> = c.iter().map(|v| (v / norm) as f32).collect();
+        let mut h = 0.0;
+        for m in (0..n).filter(|&m| m != x) {
+            let xm = class.member(m);
+            let logits: Vec<f64> = (0..g.classes.len())
+                .map(|k| if k == i { dotf(&c, xm) / nu } else { dotf(g.classes[k].centroid(), xm) / nu })
+                .collect();
+            let z: f64 = logits.iter().map(|l| l.exp()).sum();
+            h -= logits.iter().map(|l| (l.exp() / z) * (l.exp() / z).ln()).sum::<f64>();
+        }
+        let div = (0..n)
+            .filter(|&j| j != x)
+            .map(|j| 1.0 - dotf(class.member(x), class.member(j)))
+            .fold(f64::INFINITY, f64::min);
+        let score = gamma * h / ln_n + (1.0 - gamma) * div;
+        if score < best.0 {
+            best = (score, x);
+        }
+    }
+    best.1
+}
+
+#[test]
+fn eviction_matches_the_literal_rule() {
+    let dim = 8;
+    let cfg = GalleryConfig { memory_per_class: 50, ..GalleryConfig::default() };
+    let mut g = SwarmReidGallery::new(RobotId(1), dim, cfg, ExchangeConfig::default());
+    let mut state = 12345u32;
+    let mut rnd = || {
+        state ^= state << 13;
+        state ^= state >> 17;
+        state ^= state << 5;
+        state as f32 / u32::MAX as f32 - 0.5
+    };
+    for c in 0..3 {
+        let key = ClassKey { origin: RobotId(1), counter: c };
+        let i = g.new_class(key, key, SimTime(0));
+        let mut data = Vec::new();
+        let mut metas = Vec::new();
+        for m in 0..7u64 {
+            let mut v: Vec<f32> = (0..dim).map(|j| if j == c as usize { 1.0 } else { 0.0 } + 0.6 * rnd()).collect();
+            kernels::normalize(&mut v);
+            data.extend(v);
+            metas.push(meta(u64::from(c) * 100 + m, 1, 9 + (m as u8)));
+        }
+        g.extend_class(i, &data, &metas, SimTime(0));
+    }
+    for i in 0..3 {
+        assert_eq!(g.eviction_victim(i), oracle_victim(&g, i), "class {i}");
+    }
+}
+
+fn offer_all(g: &mut SwarmReidGallery) -> Offer {
+    g.offer(SimTime(1000), &OfferRequest { classes_since: Some(SimTime::ZERO), unknowns_after: Some(0) })
+}
+
+#[test]
+fn merging_the_same_offer_twice_changes_nothing() {
+    let mut a = gallery(small_cfg());
+    two_people(&mut a);
+    let mut half = vec![1.0, 1.0, 0.0, 0.0];
+    kernels::normalize(&mut half);
+    a.observe(SimTime(60), obs(half, 60));
+    let offer = offer_all(&mut a);
+    assert_eq!(offer.classes.len(), 2);
+    assert_eq!(offer.unknowns.len(), 1);
+
+    let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
+    let first = b.merge(SimTime(2000), &offer);
+    assert_eq!(first.classes_added, 2);
+    let snap = b.snapshot();
+    let unknowns = b.unknown_len();
+    let again = b.merge(SimTime(3000), &offer);
+    assert!(!again.changed(), "{again:?}");
+    assert_eq!(again.classes_updated, 2);
+    assert_eq!(b.snapshot(), snap);
+    assert_eq!(b.unknown_len(), unknowns);
+}
+
+#[test]
+fn swarm_ids_converge_to_the_smallest_key() {
+    // Robot 2 and robot 1 each see the same two people and exchange: both end with the same
+    // swarm id per person, robot 1's keys (the smaller robot id).
+    let mut a = gallery(small_cfg());
+    two_people(&mut a);
+    let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
+    let mut id = 1000;
+    for k in 0..3 {
+        for axis in [0, 1] {
+            b.observe(SimTime(id), Observation { embedding: at(4, axis, 3, 1.0 + k as f32), meta: meta(id, 2, 17) });
+            id += 1;
+        }
+    }
+    assert_eq!(b.class_count(), 2);
+    let to_a = offer_all(&mut b);
+    let to_b = offer_all(&mut a);
+    b.merge(SimTime(2000), &to_b);
+    a.merge(SimTime(2000), &to_a);
+    assert_eq!(a.class_count(), 2, "the remote classes merge into the local ones");
+    assert_eq!(b.class_count(), 2);
+    let ids = |g: &SwarmReidGallery| g.class_summaries().iter().map(|c| c.1).collect::<Vec<_>>();
+    assert_eq!(ids(&a), ids(&b));
+    assert!(ids(&a).iter().all(|k| k.origin == RobotId(1)));
+}
+
+#[test]
+fn invalid_remote_samples_are_refused_and_counted() {
+    let mut a = gallery(small_cfg());
+    two_people(&mut a);
+    let mut offer = offer_all(&mut a);
+    offer.classes[0].members[0].embedding = Embedding::F32(vec![f32::NAN; 4]);
+    offer.classes[1].members[0].embedding = Embedding::F32(vec![1.0; 3]);
+    offer.classes[1].centroid = Embedding::F32(vec![0.0; 4]);
+    let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
+    let r = b.merge(SimTime(1), &offer);
+    assert_eq!(r.samples_rejected, 2);
+    assert_eq!(b.snapshot().samples(), 4);
+}
+
+#[test]
+fn f16_offers_round_trip_closely() {
+    let mut a = SwarmReidGallery::new(
+        RobotId(1),
+        4,
+        small_cfg(),
+        ExchangeConfig { quantize_f16: true, ..ExchangeConfig::default() },
+    );
+    two_people(&mut a);
+    let offer = offer_all(&mut a);
+    assert!(matches!(offer.classes[0].centroid, Embedding::F16(_)));
+    let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
+    b.merge(SimTime(1), &offer);
+    let sa = a.snapshot();
+    let sb = b.snapshot();
+    assert_eq!(sb.samples(), sa.samples());
+    for (ca, cb) in sa.classes.iter().zip(&sb.classes) {
+        for (mb, yb) in cb.members.iter().zip(cb.embeddings.chunks_exact(4)) {
+            let ma = ca.members.iter().position(|m| m.id == mb.id).unwrap();
+            let xa = &ca.embeddings[ma * 4..ma * 4 + 4];
+            assert!(xa.iter().zip(yb).all(|(x, y)| (x - y).abs() < 1e-3), "{xa:?} vs {yb:?}");
+        }
+    }
+}
+
+#[test]
+fn unknowns_are_offered_once_per_high_water_mark() {
+    let mut a = gallery(small_cfg());
+    two_people(&mut a);
+    let mut half = vec![1.0, 1.0, 0.0, 0.0];
+    kernels::normalize(&mut half);
+    a.observe(SimTime(60), obs(half.clone(), 60));
+    let o1 = a.offer(SimTime(61), &OfferRequest { classes_since: None, unknowns_after: Some(0) });
+    assert_eq!(o1.unknowns.len(), 1);
+    let o2 = a.offer(SimTime(62), &OfferRequest { classes_since: None, unknowns_after: Some(o1.unknowns_high_water) });
+    assert!(o2.unknowns.is_empty());
+    assert_eq!(o2.unknowns_high_water, o1.unknowns_high_water);
+}

@@ -1,0 +1,31 @@
+//! `swarm-reid-core`: the pure heart of Swarm-ReID.
+//!
+//! One robot's open-world person re-identification gallery ([`SwarmReidGallery`], paper
+//! Section III-B), the baseline it is compared with ([`BaselineGallery`]), the exchange of gallery
+//! summaries and unknown samples between robots ([`Offer`], paper III-C) and the evaluation
+//! ([`eval`]). Both galleries implement [`Engine`], the interface the simulator, the replay tool
+//! and the daemon drive.
+//!
+//! **Architecture Invariant:** this crate does no I/O: no file system, network, async runtime or
+//! clock. Time arrives as [`SimTime`] arguments; bad input becomes a value
+//! ([`Decision::Rejected`], [`MergeReport::samples_rejected`]), never a panic.
+
+pub mod baseline;
+mod class;
+pub mod config;
+pub mod dbscan;
+pub mod engine;
+pub mod eval;
+pub mod gallery;
+pub mod ids;
+pub mod kernels;
+pub mod offer;
+pub mod sample;
+
+pub use baseline::BaselineGallery;
+pub use config::{BaselineConfig, ConfigErrors, EvictionRule, ExchangeConfig, GalleryConfig};
+pub use engine::{Decision, Engine, GallerySnapshot, SnapshotClass, Stats};
+pub use gallery::SwarmReidGallery;
+pub use ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
+pub use offer::{ClassSummary, Embedding, MergeReport, Offer, OfferRequest, SharedSample};
+pub use sample::{Observation, RejectReason, Sample, SampleError, SampleMeta};

@@ -1,0 +1,199 @@
+//! What robots exchange: gallery summaries and unknown samples (ALGORITHM.md section 5).
+//!
+//! These are core types, not wire types: `proto/` converts them at the boundary. An [`Offer`] is
+//! built by [`crate::Engine::offer`] and merged by [`crate::Engine::merge`], a pure function of
+//! (engine state, offer, now). Merges are idempotent (a remote class id is aliased to the local
+//! class it went into; a remote observation is taken once) and bounded (at most so many classes,
+//! members and unknowns are read from one offer, and the alias and seen tables have a capacity).
+
+use crate::ids::{ClassKey, RobotId, SimTime};
+use crate::sample::{Sample, SampleError, SampleMeta};
+use half::f16;
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::hash::Hash;
+
+/// An offered vector, full precision or quantised to IEEE half precision.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Embedding {
+    F32(Vec<f32>),
+    F16(Vec<f16>),
+}
+
+impl Embedding {
+    pub fn encode(v: &[f32], quantize_f16: bool) -> Embedding {
+        if quantize_f16 {
+            Embedding::F16(v.iter().map(|&x| f16::from_f32(x)).collect())
+        } else {
+            Embedding::F32(v.to_vec())
+        }
+    }
+
+    pub fn to_f32(&self) -> Vec<f32> {
+        match self {
+            Embedding::F32(v) => v.clone(),
+            Embedding::F16(v) => v.iter().map(|x| x.to_f32()).collect(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        match self {
+            Embedding::F32(v) => v.len(),
+            Embedding::F16(v) => v.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Payload size in bytes (what the vector costs on the wire).
+    pub fn payload_bytes(&self) -> usize {
+        match self {
+            Embedding::F32(v) => 4 * v.len(),
+            Embedding::F16(v) => 2 * v.len(),
+        }
+    }
+}
+
+/// One shared sample: provenance plus vector.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SharedSample {
+    pub meta: SampleMeta,
+    pub embedding: Embedding,
+}
+
+impl SharedSample {
+    /// Validate and normalise, exactly as a local observation is.
+    pub fn to_sample(&self, dim: usize, joints_total: u8) -> Result<Sample, SampleError> {
+        Sample::new(self.embedding.to_f32(), self.meta, dim, joints_total)
+    }
+}
+
+/// The compact summary of one class.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClassSummary {
+    /// Swarm-unique id of the class lineage (see [`ClassKey`]).
+    pub key: ClassKey,
+    pub swarm_id: ClassKey,
+    /// Members the class holds (or, for the baseline, samples it has absorbed).
+    pub size: u32,
+    pub centroid: Embedding,
+    /// Up to `k_share` members, the most diverse first.
+    pub members: Vec<SharedSample>,
+}
+
+/// One robot's offer to a peer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Offer {
+    pub from: RobotId,
+    pub created_at: SimTime,
+    pub classes: Vec<ClassSummary>,
+    pub unknowns: Vec<SharedSample>,
+    /// Sequence number of the newest unknown included; pass it back as
+    /// [`OfferRequest::unknowns_after`] next time to send only newer ones.
+    pub unknowns_high_water: u64,
+}
+
+impl Offer {
+    pub fn is_empty(&self) -> bool {
+        self.classes.is_empty() && self.unknowns.is_empty()
+    }
+
+    /// Vector payload in bytes (an estimate of the wire size without framing).
+    pub fn payload_bytes(&self) -> usize {
+        let per_sample = |s: &SharedSample| s.embedding.payload_bytes() + 32;
+        self.classes
+            .iter()
+            .map(|c| c.centroid.payload_bytes() + 24 + c.members.iter().map(per_sample).sum::<usize>())
+            .sum::<usize>()
+            + self.unknowns.iter().map(per_sample).sum::<usize>()
+    }
+}
+
+/// What to put in an offer.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct OfferRequest {
+    /// Include the classes updated at or after this time (`Some(SimTime::ZERO)`: all).
+    pub classes_since: Option<SimTime>,
+    /// Include own unknowns with a sequence number above this (`Some(0)`: all).
+    pub unknowns_after: Option<u64>,
+}
+
+/// What a merge did, for metrics and tests.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct MergeReport {
+    /// Remote classes added as classes of their own.
+    pub classes_added: u32,
+    /// Remote classes merged into an existing local class (first contact).
+    pub classes_merged: u32,
+    /// Remote classes already aliased: their news went into the known local class.
+    pub classes_updated: u32,
+    /// Remote samples stored (class members or unknowns).
+    pub samples_taken: u32,
+    /// Remote samples already seen (or our own, echoed back): ignored.
+    pub samples_duplicate: u32,
+    /// Remote samples refused as invalid (wrong dimension, NaN, ...).
+    pub samples_rejected: u32,
+    /// Classes or samples beyond the per-offer bounds: ignored.
+    pub truncated: u32,
+}
+
+impl MergeReport {
+    pub fn changed(&self) -> bool {
+        self.classes_added + self.classes_merged + self.samples_taken > 0
+    }
+}
+
+/// A set with a capacity: when full, the oldest entry is forgotten.
+#[derive(Clone, Debug)]
+pub(crate) struct BoundedSet<T: Eq + Hash + Clone> {
+    set: HashSet<T>,
+    order: VecDeque<T>,
+    cap: usize,
+}
+
+impl<T: Eq + Hash + Clone> BoundedSet<T> {
+    pub fn new(cap: usize) -> Self {
+        BoundedSet { set: HashSet::new(), order: VecDeque::new(), cap: cap.max(1) }
+    }
+    /// Returns false if it was already there.
+    pub fn insert(&mut self, t: T) -> bool {
+        if !self.set.insert(t.clone()) {
+            return false;
+        }
+        self.order.push_back(t);
+        while self.order.len() > self.cap {
+            if let Some(old) = self.order.pop_front() {
+                self.set.remove(&old);
+            }
+        }
+        true
+    }
+}
+
+/// A map with a capacity: when full, the oldest key is forgotten.
+#[derive(Clone, Debug)]
+pub(crate) struct BoundedMap<K: Eq + Hash + Clone, V> {
+    map: HashMap<K, V>,
+    order: VecDeque<K>,
+    cap: usize,
+}
+
+impl<K: Eq + Hash + Clone, V> BoundedMap<K, V> {
+    pub fn new(cap: usize) -> Self {
+        BoundedMap { map: HashMap::new(), order: VecDeque::new(), cap: cap.max(1) }
+    }
+    pub fn get(&self, k: &K) -> Option<&V> {
+        self.map.get(k)
+    }
+    pub fn insert(&mut self, k: K, v: V) {
+        if self.map.insert(k.clone(), v).is_none() {
+            self.order.push_back(k);
+            while self.order.len() > self.cap {
+                if let Some(old) = self.order.pop_front() {
+                    self.map.remove(&old);
+                }
+            }
+        }
+    }
+}
