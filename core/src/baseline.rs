@@ -37,7 +37,7 @@ impl Cluster {
 }
 
 /// One robot's baseline gallery.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub struct BaselineGallery {
     cfg: BaselineConfig,
     xcfg: ExchangeConfig,

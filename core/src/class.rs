@@ -25,8 +25,12 @@ pub(crate) struct Class {
     centroid: Vec<f32>,
     /// `gram[m][j] = dot(x_m, x_j)`; kept only when the optimisation is on.
     gram: Option<Vec<Vec<f32>>>,
+    /// The largest off-diagonal Gram entry (the closest pair), kept with the Gram matrix.
+    closest_pair: f32,
     /// `other[m][k] = (dot(x_m, centroid_k), version of centroid k when computed)`.
     pub(crate) other: Vec<Vec<(f32, u64)>>,
+    /// `(version, min_m dot(x_m, centroid))`: the class's angular radius, for pruning Eq. 5.
+    pub(crate) radius: (u64, f32),
 }
 
 impl Class {
@@ -43,7 +47,9 @@ impl Class {
             wsum: vec![0.0; dim],
             centroid: vec![0.0; dim],
             gram: track_gram.then(Vec::new),
+            closest_pair: f32::NEG_INFINITY,
             other: Vec::new(),
+            radius: (u64::MAX, 0.0),
         }
     }
 
@@ -98,6 +104,7 @@ impl Class {
                 }
             };
             let self_dot = kernels::dot(x, x);
+            self.closest_pair = dots.iter().copied().fold(self.closest_pair, f32::max);
             if let Some(gram) = self.gram.as_mut() {
                 for (row, &d) in gram.iter_mut().zip(dots) {
                     row.push(d);
@@ -137,6 +144,14 @@ impl Class {
             for row in gram.iter_mut() {
                 row.swap_remove(m);
             }
+            self.closest_pair = f32::NEG_INFINITY;
+            for (a, row) in gram.iter().enumerate() {
+                for (b, &s) in row.iter().enumerate() {
+                    if a != b && s > self.closest_pair {
+                        self.closest_pair = s;
+                    }
+                }
+            }
         }
         let meta = self.metas.swap_remove(m);
         self.updated_at = now;
@@ -173,18 +188,7 @@ impl Class {
     /// without a Gram matrix.
     pub fn diversity(&self) -> Option<f32> {
         let gram = self.gram.as_ref()?;
-        if gram.len() < 2 {
-            return None;
-        }
-        let mut best = f32::NEG_INFINITY;
-        for (m, row) in gram.iter().enumerate() {
-            for (j, &s) in row.iter().enumerate() {
-                if j != m && s > best {
-                    best = s;
-                }
-            }
-        }
-        Some(1.0 - best)
+        (gram.len() >= 2).then_some(1.0 - self.closest_pair)
     }
 
     /// `D_i(x_m)`: member m's distance to its nearest other member (2.0 if alone).

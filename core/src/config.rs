@@ -98,6 +98,10 @@ pub struct GalleryConfig {
     pub nu: f32,
     /// tau, the top-1 / top-2 probability ratio needed to accept a classification.
     pub tau: f32,
+    /// *chosen*, off by default (the paper has only the ratio test): also require the top
+    /// class's centroid within this cosine distance. Without it, a new person whose similarity
+    /// gap between the two nearest classes happens to reach `nu * ln(tau)` is absorbed.
+    pub accept_max_distance: Option<f32>,
     /// Run DBSCAN on the unknown buffer after this many new unknowns.
     pub cluster_every: usize,
     /// DBSCAN neighbourhood radius (cosine distance).
@@ -133,6 +137,7 @@ impl Default for GalleryConfig {
             init_timeout_secs: 60.0,
             nu: 0.1,
             tau: 2.0,
+            accept_max_distance: None,
             cluster_every: 100,
             dbscan_eps: 0.1,
             dbscan_min_samples: 2,
@@ -165,6 +170,9 @@ impl GalleryConfig {
         // Below 0.01 exp(cos / nu) leaves the f64 range on the way to the softmax.
         c.range("nu", f64::from(self.nu), 0.01, 100.0);
         c.range("tau", f64::from(self.tau), 1.0, 1e6);
+        if let Some(d) = self.accept_max_distance {
+            c.range("accept_max_distance", f64::from(d), 0.0, 2.0);
+        }
         c.at_least("cluster_every", self.cluster_every, 1);
         c.range("dbscan_eps", f64::from(self.dbscan_eps), 0.0, 2.0);
         c.at_least("dbscan_min_samples", self.dbscan_min_samples, 1);

@@ -46,7 +46,7 @@ enum Placement {
 }
 
 /// One robot's Swarm-ReID gallery.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub struct SwarmReidGallery {
     cfg: GalleryConfig,
     xcfg: ExchangeConfig,
@@ -226,7 +226,8 @@ impl SwarmReidGallery {
             // p1 / p2 = exp((s1 - s2) / nu) >= tau, in the log domain.
             (t1, f64::from(sims[t1] - sims[t2]) / f64::from(self.cfg.nu) >= f64::from(self.cfg.tau).ln())
         };
-        if !accept {
+        let near_enough = self.cfg.accept_max_distance.is_none_or(|m| 1.0 - sims[top] <= m);
+        if !(accept && near_enough) {
             return self.to_unknown(sample, good, now);
         }
         let stored = self.insert_accepted(top, sample, &sims, now);
@@ -305,22 +306,44 @@ impl SwarmReidGallery {
         }
     }
 
-    /// Bring class i's cache of member-to-other-centroid similarities up to date.
+    /// Bring class i's cache of member-to-other-centroid similarities up to date. Stale
+    /// columns (centroids that moved since) are recomputed for all members in one product.
     fn refresh_other_cache(&mut self, i: usize) {
         let n_classes = self.classes.len();
-        let versions: Vec<u64> = self.classes.iter().map(|c| c.version).collect();
         let d = self.dim;
+        let class = &self.classes[i];
+        let stale: Vec<usize> = (0..n_classes)
+            .filter(|&k| k != i && class.other.iter().any(|row| row.get(k).is_none_or(|e| e.1 != self.classes[k].version)))
+            .collect();
+        if stale.is_empty() {
+            return;
+        }
+        let mut block = Vec::with_capacity(stale.len() * d);
+        for &k in &stale {
+            block.extend_from_slice(&self.centroids[k * d..(k + 1) * d]);
+        }
+        let mut sims = vec![0.0f32; class.len() * stale.len()];
+        kernels::gemm_nt(class.data(), &block, d, &mut sims);
+        let versions: Vec<u64> = stale.iter().map(|&k| self.classes[k].version).collect();
         let class = &mut self.classes[i];
-        for m in 0..class.len() {
-            let x = class.member(m).to_vec();
-            let row = &mut class.other[m];
+        for (row, s) in class.other.iter_mut().zip(sims.chunks_exact(stale.len())) {
             row.resize(n_classes, (0.0, u64::MAX));
-            for (k, entry) in row.iter_mut().enumerate() {
-                if k != i && entry.1 != versions[k] {
-                    *entry = (kernels::dot(&x, &self.centroids[k * d..(k + 1) * d]), versions[k]);
-                }
+            for ((&k, &v), &sim) in stale.iter().zip(&versions).zip(s) {
+                row[k] = (sim, v);
             }
         }
+    }
+
+    /// Class k's angular radius `min_m dot(x_m, centroid_k)`, cached per centroid version.
+    fn radius(&mut self, k: usize) -> f32 {
+        let class = &mut self.classes[k];
+        if class.radius.0 != class.version {
+            let mut dots = Vec::new();
+            class.member_dots(class.centroid(), &mut dots);
+            let r = dots.iter().copied().fold(1.0f32, f32::min);
+            class.radius = (class.version, r);
+        }
+        class.radius.1
     }
 
     /// The member of class i the eviction rule removes (ALGORITHM.md section 4).
@@ -446,7 +469,7 @@ impl SwarmReidGallery {
 
     /// Eq. 5, restricted to the candidate classes: where a new cluster `C_w` (rows of `data`)
     /// belongs.
-    fn place_cluster(&self, data: &[f32]) -> Placement {
+    fn place_cluster(&mut self, data: &[f32]) -> Placement {
         let n_classes = self.classes.len();
         let n = data.len() / self.dim;
         if n_classes == 0 || n == 0 {
@@ -469,16 +492,28 @@ impl SwarmReidGallery {
         let mut cands: Vec<usize> = (0..n_classes).filter(|&k| votes[k] > 0).collect();
         cands.sort_by(|&a, &b| votes[b].cmp(&votes[a]).then(a.cmp(&b)));
         cands.truncate(self.cfg.merge_candidates);
-        // D = min over candidate classes and all sample pairs of (1 - cos).
+        // D = min over candidate classes and all sample pairs of (1 - cos). Exact pruning:
+        // angular distance is a metric, so a sample x whose angle to centroid k exceeds class
+        // k's angular radius plus acos(1 - alpha) has no member of k within alpha; only the
+        // remaining pairs are computed. Pruned pairs are all farther than alpha, so the
+        // decision (and the nearest class, when it is within alpha) is the same as without.
+        let reach = f64::from(1.0 - self.cfg.alpha_merge).clamp(-1.0, 1.0).acos() + 1e-3;
         let mut best: Option<(f32, usize)> = None;
         let mut pair = Vec::new();
         for k in cands {
+            let radius = f64::from(self.radius(k)).clamp(-1.0, 1.0).acos();
             let class = &self.classes[k];
-            pair.clear();
-            pair.resize(n * class.len(), 0.0);
-            kernels::gemm_nt(data, class.data(), self.dim, &mut pair);
-            let dist = 1.0 - pair.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            if best.is_none_or(|(b, _)| dist < b) {
+            let mut nearest = f32::NEG_INFINITY;
+            for (x, row) in data.chunks_exact(self.dim).zip(sims.chunks_exact(n_classes)) {
+                let to_centroid = f64::from(row[k]).clamp(-1.0, 1.0).acos();
+                if to_centroid - radius > reach {
+                    continue;
+                }
+                class.member_dots(x, &mut pair);
+                nearest = pair.iter().copied().fold(nearest, f32::max);
+            }
+            let dist = 1.0 - nearest;
+            if nearest.is_finite() && best.is_none_or(|(b, _)| dist < b) {
                 best = Some((dist, k));
             }
         }

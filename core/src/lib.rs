@@ -21,6 +21,7 @@ pub mod ids;
 pub mod kernels;
 pub mod offer;
 pub mod sample;
+pub mod synth;
 
 pub use baseline::BaselineGallery;
 pub use config::{BaselineConfig, ConfigErrors, EvictionRule, ExchangeConfig, GalleryConfig};

@@ -370,3 +370,68 @@ fn unknowns_are_offered_once_per_high_water_mark() {
     assert!(o2.unknowns.is_empty());
     assert_eq!(o2.unknowns_high_water, o1.unknowns_high_water);
 }
+
+/// Eq. 5 without pruning: every pair of every candidate class.
+fn brute_placement(g: &SwarmReidGallery, data: &[f32]) -> Placement {
+    let d = g.dim;
+    let n_classes = g.classes.len();
+    let mut votes = vec![0u32; n_classes];
+    for x in data.chunks_exact(d) {
+        let mut order: Vec<usize> = (0..n_classes).collect();
+        order.sort_by(|&a, &b| {
+            kernels::dot(g.classes[b].centroid(), x).total_cmp(&kernels::dot(g.classes[a].centroid(), x)).then(a.cmp(&b))
+        });
+        for &k in order.iter().take(3) {
+            votes[k] += 1;
+        }
+    }
+    let mut cands: Vec<usize> = (0..n_classes).filter(|&k| votes[k] > 0).collect();
+    cands.sort_by(|&a, &b| votes[b].cmp(&votes[a]).then(a.cmp(&b)));
+    cands.truncate(g.cfg.merge_candidates);
+    let mut best: Option<(f32, usize)> = None;
+    for k in cands {
+        let c = &g.classes[k];
+        let dist = data
+            .chunks_exact(d)
+            .flat_map(|x| (0..c.len()).map(move |m| 1.0 - kernels::dot(x, c.member(m))))
+            .fold(f32::INFINITY, f32::min);
+        if best.is_none_or(|(b, _)| dist < b) {
+            best = Some((dist, k));
+        }
+    }
+    match best {
+        Some((dist, k)) if dist < g.cfg.alpha_merge => Placement::Into(k),
+        _ => Placement::New,
+    }
+}
+
+#[test]
+fn pruned_placement_equals_brute_force() {
+    let dim = 24;
+    let mut rng = crate::synth::SplitMix64::new(99);
+    let mut g = SwarmReidGallery::new(RobotId(1), dim, GalleryConfig::default(), ExchangeConfig::default());
+    let centres: Vec<Vec<f32>> = (0..12).map(|_| rng.unit(dim)).collect();
+    let mut noisy = |rng: &mut crate::synth::SplitMix64, c: &[f32], s: f32| {
+        let mut v: Vec<f32> = c.iter().map(|x| x + s * rng.normal() as f32 / (dim as f32).sqrt()).collect();
+        kernels::normalize(&mut v);
+        v
+    };
+    for (c, centre) in centres.iter().enumerate() {
+        let key = ClassKey { origin: RobotId(1), counter: c as u32 };
+        let i = g.new_class(key, key, SimTime(0));
+        let data: Vec<f32> = (0..10).flat_map(|_| noisy(&mut rng, centre, 0.35)).collect();
+        let metas: Vec<SampleMeta> = (0..10).map(|m| meta(c as u64 * 100 + m, 1, 17)).collect();
+        g.extend_class(i, &data, &metas, SimTime(0));
+    }
+    let mut placed = [0, 0];
+    for trial in 0..200 {
+        // Clusters near a class (at varying noise) and clusters of new people.
+        let centre = if trial % 2 == 0 { centres[trial % 12].clone() } else { rng.unit(dim) };
+        let spread = 0.1 + 0.5 * rng.next_f64() as f32;
+        let data: Vec<f32> = (0..5).flat_map(|_| noisy(&mut rng, &centre, spread)).collect();
+        let expect = brute_placement(&g, &data);
+        assert_eq!(g.place_cluster(&data), expect, "trial {trial}");
+        placed[usize::from(expect == Placement::New)] += 1;
+    }
+    assert!(placed[0] > 10 && placed[1] > 10, "both outcomes exercised: {placed:?}");
+}

@@ -1,0 +1,155 @@
+//! Property tests of the core's invariants (proptest).
+
+use proptest::prelude::*;
+use std::collections::BTreeSet;
+use swarm_reid_core::eval::{self, LabelledGallery};
+use swarm_reid_core::synth::{self, SplitMix64, SynthConfig};
+use swarm_reid_core::{
+    ClassKey, Engine, ExchangeConfig, GalleryConfig, Observation, ObservationId, OfferRequest, RobotId, SampleMeta,
+    SimTime, SwarmReidGallery, kernels,
+};
+
+fn feed(g: &mut SwarmReidGallery, s: &synth::SynthStream, robot: u32, id_base: u64) {
+    for i in 0..s.len() {
+        let meta = SampleMeta {
+            id: ObservationId(id_base + i as u64),
+            origin: RobotId(robot),
+            joints_visible: s.joints[i],
+            observed_at: SimTime(i as u64 * 100_000),
+            track: None,
+        };
+        g.observe(meta.observed_at, Observation { embedding: s.row(i).to_vec(), meta });
+    }
+}
+
+fn small(budget: usize, optimize: bool) -> GalleryConfig {
+    GalleryConfig {
+        min_class_size: 3,
+        min_classes: 2,
+        cluster_every: 5,
+        memory_per_class: budget,
+        max_members_unoptimized: budget,
+        optimize,
+        init_timeout_secs: 2.0,
+        ..GalleryConfig::default()
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+    #[test]
+    fn classes_stay_within_budget_and_vectors_unit_norm(
+        seed in any::<u64>(), identities in 2usize..7, samples in 50usize..400, budget in 2usize..12, optimize in any::<bool>(),
+    ) {
+        let s = synth::generate(&SynthConfig { identities, samples, dim: 16, seed, noise: 0.2, view_spread: 0.1, ..SynthConfig::default() });
+        let mut g = SwarmReidGallery::new(RobotId(1), 16, small(budget, optimize), ExchangeConfig::default());
+        feed(&mut g, &s, 1, 0);
+        let snap = g.snapshot();
+        for c in &snap.classes {
+            prop_assert!(c.members.len() <= budget, "class of {} > {budget}", c.members.len());
+            for row in c.embeddings.chunks_exact(16) {
+                prop_assert!((kernels::dot(row, row) - 1.0).abs() < 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn metrics_lie_in_unit_interval_and_cmc_is_monotone(
+        seed in any::<u64>(), n in 1usize..60, nq in 1usize..30, labels in 1i64..6,
+    ) {
+        let mut rng = SplitMix64::new(seed);
+        let dim = 8;
+        let g = LabelledGallery {
+            dim,
+            features: (0..n).flat_map(|_| rng.unit(dim)).collect(),
+            labels: (0..n).map(|_| rng.below(labels as usize) as i64).collect(),
+            truths: (0..n).map(|_| rng.below(labels as usize) as i64).collect(),
+            class_of: (0..n).map(|_| rng.below(4)).collect(),
+            n_classes: 4,
+            cams: None,
+        };
+        let q: Vec<f32> = (0..nq).flat_map(|_| rng.unit(dim)).collect();
+        let ql: Vec<i64> = (0..nq).map(|_| rng.below(labels as usize + 1) as i64).collect();
+        let s = eval::evaluate(&g, &q, &ql, None, 10);
+        for v in s.cmc.iter().chain([&s.map, &s.strict_cmc1, &s.skipped_fraction]) {
+            prop_assert!((0.0..=1.0).contains(v), "{v}");
+        }
+        prop_assert!(s.cmc.windows(2).all(|w| w[0] <= w[1]));
+        prop_assert!(s.strict_cmc1 <= s.cmc_at(1) + 1e-12);
+        let quality = eval::quality(&g);
+        prop_assert!((0.0..=1.0).contains(&quality.purity));
+    }
+
+    #[test]
+    fn a_perfect_gallery_scores_one(seed in any::<u64>(), ids in 1usize..8, per in 1usize..6) {
+        let mut rng = SplitMix64::new(seed);
+        let dim = 16;
+        let noisy = |rng: &mut SplitMix64, i: usize| {
+            let mut v: Vec<f32> = (0..dim).map(|j| if j == i { 1.0 } else { 0.05 * rng.normal() as f32 }).collect();
+            kernels::normalize(&mut v);
+            v
+        };
+        let mut g = LabelledGallery { dim, features: vec![], labels: vec![], truths: vec![], class_of: vec![], n_classes: ids, cams: None };
+        for i in 0..ids {
+            for _ in 0..per {
+                g.features.extend(noisy(&mut rng, i));
+                g.labels.push(i as i64);
+                g.truths.push(i as i64);
+                g.class_of.push(i);
+            }
+        }
+        let q: Vec<f32> = (0..ids).flat_map(|i| noisy(&mut rng, i)).collect();
+        let ql: Vec<i64> = (0..ids as i64).collect();
+        let s = eval::evaluate(&g, &q, &ql, None, 5);
+        prop_assert_eq!(s.cmc_at(1), 1.0);
+        prop_assert_eq!(s.map, 1.0);
+        prop_assert_eq!(s.strict_cmc1, 1.0);
+        prop_assert_eq!(eval::quality(&g).purity, 1.0);
+    }
+
+    #[test]
+    fn merging_disjoint_offers_in_either_order_gives_the_same_classes(seed in any::<u64>()) {
+        // Robots 2 and 3 see different people (disjoint halves of the axes of a 32-d space).
+        let dim = 32;
+        let people = |axes: std::ops::Range<usize>, robot: u32, seed: u64| {
+            let mut rng = SplitMix64::new(seed);
+            let mut g = SwarmReidGallery::new(RobotId(robot), dim, small(8, true), ExchangeConfig::default());
+            let mut id = 0u64;
+            for _ in 0..12 {
+                for a in axes.clone() {
+                    let mut v: Vec<f32> = (0..dim).map(|j| if j == a { 1.0 } else { 0.01 * rng.normal() as f32 }).collect();
+                    kernels::normalize(&mut v);
+                    let meta = SampleMeta { id: ObservationId(id), origin: RobotId(robot), joints_visible: 17, observed_at: SimTime(id), track: None };
+                    g.observe(SimTime(id), Observation { embedding: v, meta });
+                    id += 1;
+                }
+            }
+            g
+        };
+        let mut r2 = people(0..3, 2, seed);
+        let mut r3 = people(8..11, 3, seed.wrapping_add(1));
+        let all = OfferRequest { classes_since: Some(SimTime::ZERO), unknowns_after: None };
+        let o2 = r2.offer(SimTime(1), &all);
+        let o3 = r3.offer(SimTime(1), &all);
+        prop_assert_eq!(o2.classes.len(), 3);
+        prop_assert_eq!(o3.classes.len(), 3);
+        let receiver = || people(20..22, 1, seed.wrapping_add(2));
+        let mut a = receiver();
+        a.merge(SimTime(5), &o2);
+        a.merge(SimTime(5), &o3);
+        let mut b = receiver();
+        b.merge(SimTime(5), &o3);
+        b.merge(SimTime(5), &o2);
+        let classes = |g: &SwarmReidGallery| -> BTreeSet<(ClassKey, ClassKey, Vec<(RobotId, ObservationId)>)> {
+            g.snapshot().classes.into_iter().map(|c| {
+                let mut m: Vec<_> = c.members.iter().map(|m| (m.origin, m.id)).collect();
+                m.sort();
+                (c.key, c.swarm_id, m)
+            }).collect()
+        };
+        prop_assert_eq!(a.class_count(), 8);
+        prop_assert_eq!(classes(&a), classes(&b));
+    }
+}
+
