@@ -8,6 +8,8 @@
 //!
 //! Run: `cargo bench -p swarm-reid-core`.
 
+#![allow(clippy::unwrap_used)] // a test: a failed unwrap is a failed test
+
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
 use nalgebra::{DMatrixView, DVector};
 use std::hint::black_box;
@@ -80,17 +82,21 @@ fn bench_kernels(c: &mut Criterion) {
     });
     let a: Vec<f32> = (0..1000).flat_map(|_| rng.unit(D)).collect();
     let mut gram = vec![0.0f32; 1000 * 1000];
-    group.bench_function("gram_1000x512/slices", |b| b.iter(|| kernels::gemm_nt_slices(black_box(&a), &a, D, &mut gram)));
+    group.bench_function("gram_1000x512/slices", |b| {
+        b.iter(|| kernels::gemm_nt_slices(black_box(&a), &a, D, &mut gram))
+    });
     group.bench_function("gram_1000x512/nalgebra", |b| b.iter(|| kernels::gemm_nt(black_box(&a), &a, D, &mut gram)));
     group.finish();
 }
 
 fn bench_observe(c: &mut Criterion) {
     let (g, centres, mut rng) = full_gallery(1, 2);
-    let random: Vec<Vec<f32>> = (0..4096).map(|_| {
-        let p = rng.below(50);
-        sample_of(&mut rng, &centres, p)
-    }).collect();
+    let random: Vec<Vec<f32>> = (0..4096)
+        .map(|_| {
+            let p = rng.below(50);
+            sample_of(&mut rng, &centres, p)
+        })
+        .collect();
     let dwell: Vec<Vec<f32>> = (0..4096).map(|i| sample_of(&mut rng, &centres, (i / 25) % 50)).collect();
     let mut group = c.benchmark_group("gallery");
     for (name, stream) in [("observe_random_person", &random), ("observe_dwell_25", &dwell)] {
@@ -115,7 +121,8 @@ fn bench_observe(c: &mut Criterion) {
 }
 
 fn bench_dbscan(c: &mut Criterion) {
-    let s = synth::generate(&SynthConfig { identities: 50, samples: 1000, query_fraction: 0.0, ..SynthConfig::default() });
+    let s =
+        synth::generate(&SynthConfig { identities: 50, samples: 1000, query_fraction: 0.0, ..SynthConfig::default() });
     assert_eq!(s.len(), 1000);
     let labels = dbscan::dbscan(&s.features, D, 0.1, 2);
     eprintln!("dbscan 1000x512: {} clusters", labels.n_clusters);

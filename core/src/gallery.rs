@@ -204,7 +204,7 @@ impl SwarmReidGallery {
         let n = self.classes.len();
         let good = self.cfg.good_joints(sample.meta.joints_visible);
         if n == 0 {
-            return self.to_unknown(sample, good, now);
+            return self.send_to_unknowns(sample, good, now);
         }
         let mut sims = vec![0.0f32; n];
         kernels::dots_rows(&self.centroids, sample.embedding(), &mut sims);
@@ -228,13 +228,13 @@ impl SwarmReidGallery {
         };
         let near_enough = self.cfg.accept_max_distance.is_none_or(|m| 1.0 - sims[top] <= m);
         if !(accept && near_enough) {
-            return self.to_unknown(sample, good, now);
+            return self.send_to_unknowns(sample, good, now);
         }
         let stored = self.insert_accepted(top, sample, &sims, now);
         Decision::Accepted { class: self.classes[top].key, stored }
     }
 
-    fn to_unknown(&mut self, sample: Sample, good: bool, now: SimTime) -> Decision {
+    fn send_to_unknowns(&mut self, sample: Sample, good: bool, now: SimTime) -> Decision {
         if !good {
             return Decision::Unknown { buffered: false };
         }
@@ -313,7 +313,9 @@ impl SwarmReidGallery {
         let d = self.dim;
         let class = &self.classes[i];
         let stale: Vec<usize> = (0..n_classes)
-            .filter(|&k| k != i && class.other.iter().any(|row| row.get(k).is_none_or(|e| e.1 != self.classes[k].version)))
+            .filter(|&k| {
+                k != i && class.other.iter().any(|row| row.get(k).is_none_or(|e| e.1 != self.classes[k].version))
+            })
             .collect();
         if stale.is_empty() {
             return;

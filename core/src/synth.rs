@@ -54,6 +54,13 @@ pub struct SynthConfig {
     pub dim: usize,
     /// Samples in all (gallery stream and queries).
     pub samples: usize,
+    /// Cosine similarity of any two people's identity vectors: a component every person shares
+    /// (real re-id embeddings of different people are far from orthogonal).
+    pub common: f32,
+    /// People come in look-alike groups of `group` whose own components share this much
+    /// (cosine), on top of `common`.
+    pub lookalike: f32,
+    pub group: usize,
     /// Norm of the per-sample noise relative to the unit identity vector.
     pub noise: f32,
     /// Norm of each identity's per-view offsets.
@@ -72,6 +79,9 @@ impl Default for SynthConfig {
             identities: 30,
             dim: 512,
             samples: 20_000,
+            common: 0.0,
+            lookalike: 0.0,
+            group: 1,
             noise: 0.25,
             view_spread: 0.2,
             views: 3,
@@ -109,9 +119,15 @@ impl SynthStream {
 pub fn generate(cfg: &SynthConfig) -> SynthStream {
     let mut rng = SplitMix64::new(cfg.seed);
     let d = cfg.dim;
+    let shared = rng.unit(d);
+    let (wc, wi) = (cfg.common.clamp(0.0, 1.0).sqrt(), (1.0 - cfg.common.clamp(0.0, 1.0)).sqrt());
+    let (wg, wo) = (cfg.lookalike.clamp(0.0, 1.0).sqrt(), (1.0 - cfg.lookalike.clamp(0.0, 1.0)).sqrt());
+    let groups: Vec<Vec<f32>> = (0..cfg.identities.div_ceil(cfg.group.max(1))).map(|_| rng.unit(d)).collect();
     let views: Vec<Vec<Vec<f32>>> = (0..cfg.identities)
-        .map(|_| {
-            let base = rng.unit(d);
+        .map(|p| {
+            let mine = rng.unit(d);
+            let own: Vec<f32> = groups[p / cfg.group.max(1)].iter().zip(&mine).map(|(g, m)| wg * g + wo * m).collect();
+            let base: Vec<f32> = shared.iter().zip(&own).map(|(s, o)| wc * s + wi * o).collect();
             (0..cfg.views.max(1))
                 .map(|_| {
                     let off = rng.unit(d);

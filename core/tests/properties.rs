@@ -1,5 +1,7 @@
 //! Property tests of the core's invariants (proptest).
 
+#![allow(clippy::unwrap_used)] // a test: a failed unwrap is a failed test
+
 use proptest::prelude::*;
 use std::collections::BTreeSet;
 use swarm_reid_core::eval::{self, LabelledGallery};
@@ -8,6 +10,9 @@ use swarm_reid_core::{
     ClassKey, Engine, ExchangeConfig, GalleryConfig, Observation, ObservationId, OfferRequest, RobotId, SampleMeta,
     SimTime, SwarmReidGallery, kernels,
 };
+
+/// A class as an order-free value: key, swarm id, sorted member provenance.
+type ClassView = (ClassKey, ClassKey, Vec<(RobotId, ObservationId)>);
 
 fn feed(g: &mut SwarmReidGallery, s: &synth::SynthStream, robot: u32, id_base: u64) {
     for i in 0..s.len() {
@@ -141,7 +146,7 @@ proptest! {
         let mut b = receiver();
         b.merge(SimTime(5), &o3);
         b.merge(SimTime(5), &o2);
-        let classes = |g: &SwarmReidGallery| -> BTreeSet<(ClassKey, ClassKey, Vec<(RobotId, ObservationId)>)> {
+        let classes = |g: &SwarmReidGallery| -> BTreeSet<ClassView> {
             g.snapshot().classes.into_iter().map(|c| {
                 let mut m: Vec<_> = c.members.iter().map(|m| (m.origin, m.id)).collect();
                 m.sort();
@@ -152,4 +157,3 @@ proptest! {
         prop_assert_eq!(classes(&a), classes(&b));
     }
 }
-

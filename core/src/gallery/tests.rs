@@ -1,5 +1,7 @@
 //! Stage-by-stage tests of the Swarm-ReID gallery on small hand-built cases.
 
+#![allow(clippy::explicit_counter_loop)] // ids counted by hand read clearer here
+
 use super::*;
 use crate::sample::RejectReason;
 
@@ -379,7 +381,9 @@ fn brute_placement(g: &SwarmReidGallery, data: &[f32]) -> Placement {
     for x in data.chunks_exact(d) {
         let mut order: Vec<usize> = (0..n_classes).collect();
         order.sort_by(|&a, &b| {
-            kernels::dot(g.classes[b].centroid(), x).total_cmp(&kernels::dot(g.classes[a].centroid(), x)).then(a.cmp(&b))
+            kernels::dot(g.classes[b].centroid(), x)
+                .total_cmp(&kernels::dot(g.classes[a].centroid(), x))
+                .then(a.cmp(&b))
         });
         for &k in order.iter().take(3) {
             votes[k] += 1;
@@ -411,7 +415,7 @@ fn pruned_placement_equals_brute_force() {
     let mut rng = crate::synth::SplitMix64::new(99);
     let mut g = SwarmReidGallery::new(RobotId(1), dim, GalleryConfig::default(), ExchangeConfig::default());
     let centres: Vec<Vec<f32>> = (0..12).map(|_| rng.unit(dim)).collect();
-    let mut noisy = |rng: &mut crate::synth::SplitMix64, c: &[f32], s: f32| {
+    let noisy = |rng: &mut crate::synth::SplitMix64, c: &[f32], s: f32| {
         let mut v: Vec<f32> = c.iter().map(|x| x + s * rng.normal() as f32 / (dim as f32).sqrt()).collect();
         kernels::normalize(&mut v);
         v

@@ -1,0 +1,7 @@
+//! `swarm-reid-sim`: the Swarm-ReID harness. For now it replays recorded or synthetic feature
+//! streams through one gallery (`swarm-sim replay`); the simulated world, the in-process swarm
+//! and the experiment grid come next.
+
+pub mod cli;
+pub mod replay;
+pub mod stream;
