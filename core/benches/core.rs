@@ -11,7 +11,6 @@
 #![allow(clippy::unwrap_used)] // a test: a failed unwrap is a failed test
 
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
-use nalgebra::{DMatrixView, DVector};
 use std::hint::black_box;
 use swarm_reid_core::synth::{self, SplitMix64, SynthConfig};
 use swarm_reid_core::{
@@ -72,13 +71,10 @@ fn bench_kernels(c: &mut Criterion) {
     let mut out = vec![0.0f32; 50];
     let mut group = c.benchmark_group("kernels");
     group.bench_function("dots_50x512/slices", |b| {
-        b.iter(|| kernels::dots_rows(black_box(&rows), black_box(&x), &mut out))
+        b.iter(|| kernels::dots_rows_slices(black_box(&rows), black_box(&x), &mut out))
     });
     group.bench_function("dots_50x512/nalgebra", |b| {
-        let m = DMatrixView::from_slice(&rows, D, 50);
-        let xv = DVector::from_column_slice(&x);
-        let mut o = DVector::<f32>::zeros(50);
-        b.iter(|| o.gemv_tr(1.0, black_box(&m), black_box(&xv), 0.0))
+        b.iter(|| kernels::dots_rows(black_box(&rows), black_box(&x), &mut out))
     });
     let a: Vec<f32> = (0..1000).flat_map(|_| rng.unit(D)).collect();
     let mut gram = vec![0.0f32; 1000 * 1000];

@@ -2,8 +2,9 @@
 //!
 //! Every vector the core stores is unit norm, so a cosine similarity is a dot product and a
 //! cosine distance is `1 - dot`. Two shapes of work exist:
-//! - one vector against a few rows (classify, the diversity gate): [`dot`] / [`dots_rows`],
-//!   plain slices with 16 independent accumulators, which the compiler vectorises;
+//! - one vector against a few rows (classify, the diversity gate): [`dots_rows`], through
+//!   nalgebra's `gemv_tr`, a few per cent faster than a loop of [`dot`] (plain slices, 16
+//!   independent accumulators that the compiler vectorises);
 //! - many rows against many rows (DBSCAN's neighbourhoods, the eviction cache, evaluation):
 //!   [`gemm_nt`], through `nalgebra`'s `gemm`, which hands dynamically sized `f32` products to
 //!   `matrixmultiply` (cache-blocked, with run-time AVX/FMA dispatch).
@@ -13,7 +14,7 @@
 //! vector units the last bits of `gemm_nt` may differ (its summation order follows the kernel
 //! that `matrixmultiply` picks at run time).
 
-use nalgebra::{DMatrixView, DMatrixViewMut};
+use nalgebra::{DMatrixView, DMatrixViewMut, DVectorView, DVectorViewMut};
 
 const LANES: usize = 16;
 /// Products with a side this small skip `nalgebra` (see [`gemm_nt`]).
@@ -45,11 +46,26 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// `out[i] = dot(row_i, x)` for the `out.len()` rows of `rows` (row-major, `x.len()` columns).
+/// Through nalgebra's `gemv_tr` (measured a few per cent faster than a loop of [`dot`] at
+/// 50 x 512); tiny inputs take the plain loop (see [`gemm_nt`] on nalgebra's small path).
 #[inline]
 pub fn dots_rows(rows: &[f32], x: &[f32], out: &mut [f32]) {
     let dim = x.len();
     debug_assert_eq!(rows.len(), dim * out.len());
-    for (o, row) in out.iter_mut().zip(rows.chunks_exact(dim)) {
+    if out.len() <= SMALL || dim <= SMALL {
+        dots_rows_slices(rows, x, out);
+        return;
+    }
+    let m = DMatrixView::from_slice(rows, dim, out.len());
+    let xv = DVectorView::from_slice(x, dim);
+    let mut o = DVectorViewMut::from_slice(out, m.ncols());
+    o.gemv_tr(1.0, &m, &xv, 0.0);
+}
+
+/// [`dots_rows`] as a loop of [`dot`]; public for the benchmark's comparison.
+pub fn dots_rows_slices(rows: &[f32], x: &[f32], out: &mut [f32]) {
+    let dim = x.len();
+    for (o, row) in out.iter_mut().zip(rows.chunks_exact(dim.max(1))) {
         *o = dot(row, x);
     }
 }
@@ -85,7 +101,7 @@ pub fn gemm_nt_slices(a: &[f32], b: &[f32], dim: usize, out: &mut [f32]) {
         return;
     }
     for (row_out, ai) in out.chunks_exact_mut(nb.max(1)).zip(a.chunks_exact(dim)) {
-        dots_rows(b, ai, row_out);
+        dots_rows_slices(b, ai, row_out);
     }
 }
 
