@@ -4,7 +4,8 @@
 //! Section III-B), the baseline it is compared with ([`BaselineGallery`]), the exchange of gallery
 //! summaries and unknown samples between robots ([`Offer`], paper III-C) and the evaluation
 //! ([`eval`]). Both galleries implement [`Engine`], the interface the simulator, the replay tool
-//! and the daemon drive.
+//! and the daemon drive; [`Node`] wraps an engine with one robot's peer view and exchange
+//! schedule, the sans-IO robot that the in-process swarm and the daemon both drive.
 //!
 //! **Architecture Invariant:** this crate does no I/O: no file system, network, async runtime or
 //! clock. Time arrives as [`SimTime`] arguments; bad input becomes a value
@@ -19,6 +20,7 @@ pub mod eval;
 pub mod gallery;
 pub mod ids;
 pub mod kernels;
+pub mod node;
 pub mod offer;
 pub mod sample;
 pub mod synth;
@@ -28,5 +30,6 @@ pub use config::{BaselineConfig, ConfigErrors, EvictionRule, ExchangeConfig, Gal
 pub use engine::{Decision, Engine, GallerySnapshot, SnapshotClass, Stats};
 pub use gallery::SwarmReidGallery;
 pub use ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
+pub use node::{Node, NodeConfig, NodeStats, Outgoing, Pose, Strategy};
 pub use offer::{ClassSummary, Embedding, MergeReport, Offer, OfferRequest, SharedSample};
 pub use sample::{Observation, RejectReason, Sample, SampleError, SampleMeta};
