@@ -439,3 +439,33 @@ fn pruned_placement_equals_brute_force() {
     }
     assert!(placed[0] > 10 && placed[1] > 10, "both outcomes exercised: {placed:?}");
 }
+
+/// Two summaries of one person in one offer: the second must merge into the class the first
+/// created during the same merge (the batched similarities are patched for new classes).
+#[test]
+fn a_later_summary_sees_classes_added_earlier_in_the_same_offer() {
+    let summary = |counter: u32, ids: std::ops::Range<u64>, deg: f32| ClassSummary {
+        key: ClassKey { origin: RobotId(3), counter },
+        swarm_id: ClassKey { origin: RobotId(3), counter },
+        size: 3,
+        centroid: Embedding::F32(at(4, 0, 1, deg)),
+        members: ids
+            .map(|i| SharedSample {
+                meta: meta(i, 3, 17),
+                embedding: Embedding::F32(at(4, 0, 1, deg + i as f32 % 3.0)),
+            })
+            .collect(),
+    };
+    let offer = Offer {
+        from: RobotId(3),
+        created_at: SimTime(0),
+        classes: vec![summary(0, 0..3, 0.0), summary(1, 3..6, 1.0)],
+        unknowns: vec![],
+        unknowns_high_water: 0,
+    };
+    let mut g = gallery(small_cfg());
+    let r = g.merge(SimTime(1), &offer);
+    assert_eq!((r.classes_added, r.classes_merged), (1, 1), "{r:?}");
+    assert_eq!(g.class_count(), 1);
+    assert_eq!(g.snapshot().classes[0].members.len(), 6);
+}
