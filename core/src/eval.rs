@@ -125,23 +125,36 @@ pub fn evaluate(
             let row = &sims[(q - start) * ng..(q - start + 1) * ng];
             let ql = query_labels[q];
             let qc = query_cams.map(|c| c[q]);
-            order.clear();
-            order.extend((0..ng as u32).filter(|&g| match (qc, &gallery.cams) {
-                (Some(qc), Some(gc)) => !(gallery.labels[g as usize] == ql && gc[g as usize] == qc),
+            // Ranking order: higher similarity first, ties by gallery index. Rather than sort
+            // the whole gallery, sort the relevant samples and count, for each, the irrelevant
+            // ones ranked before it (binary search): O(M log R) instead of O(M log M).
+            let keep = |g: usize| match (qc, &gallery.cams) {
+                (Some(qc), Some(gc)) => !(gallery.labels[g] == ql && gc[g] == qc),
                 _ => true,
-            }));
-            // Ascending distance = descending similarity; ties by gallery index.
+            };
+            let before =
+                |a: u32, b: u32| row[a as usize] > row[b as usize] || (row[a as usize] == row[b as usize] && a < b);
+            order.clear();
+            order.extend((0..ng as u32).filter(|&g| keep(g as usize) && gallery.labels[g as usize] == ql));
             order.sort_unstable_by(|&a, &b| row[b as usize].total_cmp(&row[a as usize]).then(a.cmp(&b)));
-            let mut first_hit = None;
-            let mut hits = 0usize;
-            let mut precision_sum = 0.0;
-            for (rank, &g) in order.iter().enumerate() {
-                if gallery.labels[g as usize] == ql {
-                    hits += 1;
-                    precision_sum += hits as f64 / (rank + 1) as f64;
-                    first_hit.get_or_insert(rank);
+            let mut ahead = vec![0usize; order.len()];
+            for g in (0..ng as u32).filter(|&g| keep(g as usize) && gallery.labels[g as usize] != ql) {
+                // The first relevant sample this one ranks before; it is ahead of all after it.
+                let pos = order.partition_point(|&r| before(r, g));
+                if pos < ahead.len() {
+                    ahead[pos] += 1;
                 }
             }
+            let mut first_hit = None;
+            let mut precision_sum = 0.0;
+            let mut irrelevant_ahead = 0usize;
+            for (k, &n) in ahead.iter().enumerate() {
+                irrelevant_ahead += n;
+                let rank = k + irrelevant_ahead; // 0-based
+                precision_sum += (k + 1) as f64 / (rank + 1) as f64;
+                first_hit.get_or_insert(rank);
+            }
+            let hits = order.len();
             let Some(first) = first_hit else { continue };
             evaluated += 1;
             ap_sum += precision_sum / hits as f64;

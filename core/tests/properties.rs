@@ -87,6 +87,44 @@ proptest! {
     }
 
     #[test]
+    fn evaluation_equals_a_full_sort(seed in any::<u64>(), n in 1usize..80, nq in 1usize..20, labels in 1i64..5) {
+        let mut rng = SplitMix64::new(seed);
+        let dim = 4;
+        // Coarse vectors so that exact similarity ties happen.
+        let coarse = |rng: &mut SplitMix64| {
+            let mut v: Vec<f32> = (0..dim).map(|_| (rng.below(3) as f32) - 1.0).collect();
+            if !kernels::normalize(&mut v) { v = vec![1.0, 0.0, 0.0, 0.0]; }
+            v
+        };
+        let features: Vec<f32> = (0..n).flat_map(|_| coarse(&mut rng)).collect();
+        let glabels: Vec<i64> = (0..n).map(|_| rng.below(labels as usize) as i64).collect();
+        let g = LabelledGallery { dim, features: features.clone(), labels: glabels.clone(), truths: glabels.clone(), class_of: vec![0; n], n_classes: 1, cams: None };
+        let q: Vec<f32> = (0..nq).flat_map(|_| coarse(&mut rng)).collect();
+        let ql: Vec<i64> = (0..nq).map(|_| rng.below(labels as usize) as i64).collect();
+        let s = eval::evaluate(&g, &q, &ql, None, 10);
+        let (mut ap_sum, mut evaluated, mut top1) = (0.0, 0, 0);
+        for (qi, x) in q.chunks_exact(dim).enumerate() {
+            let sims: Vec<f32> = features.chunks_exact(dim).map(|f| kernels::dot(f, x)).collect();
+            let mut order: Vec<usize> = (0..n).collect();
+            order.sort_by(|&a, &b| sims[b].total_cmp(&sims[a]).then(a.cmp(&b)));
+            let (mut hits, mut prec) = (0, 0.0);
+            for (rank, &gi) in order.iter().enumerate() {
+                if glabels[gi] == ql[qi] { hits += 1; prec += hits as f64 / (rank + 1) as f64; }
+            }
+            if hits > 0 {
+                evaluated += 1;
+                ap_sum += prec / hits as f64;
+                if glabels[order[0]] == ql[qi] { top1 += 1; }
+            }
+        }
+        prop_assert_eq!(s.evaluated, evaluated);
+        if evaluated > 0 {
+            prop_assert!((s.map - ap_sum / evaluated as f64).abs() < 1e-9);
+            prop_assert!((s.cmc_at(1) - top1 as f64 / evaluated as f64).abs() < 1e-12);
+        }
+    }
+
+    #[test]
     fn a_perfect_gallery_scores_one(seed in any::<u64>(), ids in 1usize..8, per in 1usize..6) {
         let mut rng = SplitMix64::new(seed);
         let dim = 16;

@@ -5,3 +5,4 @@
 pub mod cli;
 pub mod replay;
 pub mod stream;
+pub mod world;
