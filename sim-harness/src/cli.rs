@@ -2,10 +2,12 @@
 
 use crate::replay::{self, Method, ReplayConfig};
 use crate::stream;
+use crate::swarm::{self, RunConfig};
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use std::io::Write;
 use std::path::PathBuf;
+use swarm_reid_core::Strategy;
 
 #[derive(Debug, Parser)]
 #[command(name = "swarm-sim", version, about = "Swarm-ReID simulator and experiment harness")]
@@ -18,6 +20,59 @@ pub struct Cli {
 pub enum Command {
     /// Run one gallery over a recorded feature stream (or a synthetic one) and score it.
     Replay(ReplayArgs),
+    /// Run one swarm experiment in the simulated world and score every robot's gallery.
+    Run(RunArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// Run the robots in this process (the only mode until the daemon lands).
+    #[arg(long)]
+    pub inprocess: bool,
+    /// TOML file with any RunConfig field ([world], [radio], [gallery], ...); flags override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long)]
+    pub people: Option<usize>,
+    #[arg(long)]
+    pub robots: Option<usize>,
+    /// Communication radius R_c in metres, or "none" for no limit.
+    #[arg(long, allow_hyphen_values = true)]
+    pub radius: Option<String>,
+    /// Place obstacles in the arena.
+    #[arg(long)]
+    pub obstacles: bool,
+    #[arg(long, value_enum)]
+    pub behaviour: Option<crate::world::Behaviour>,
+    #[arg(long, value_enum)]
+    pub comm: Option<CommArg>,
+    /// Gallery optimisation on or off.
+    #[arg(long)]
+    pub optimize: Option<bool>,
+    #[arg(long, value_enum)]
+    pub method: Option<Method>,
+    /// Simulated seconds.
+    #[arg(long, allow_negative_numbers = true)]
+    pub duration: Option<f64>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Packet loss probability of every message.
+    #[arg(long)]
+    pub loss: Option<f64>,
+    /// Quantise offers to f16.
+    #[arg(long)]
+    pub f16: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `--comm` values (paper Table IV's strategies).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum CommArg {
+    None,
+    Galleries,
+    Unknowns,
+    Both,
 }
 
 #[derive(Debug, Args)]
@@ -50,7 +105,132 @@ pub struct ReplayArgs {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Replay(args) => replay_cmd(args),
+        Command::Run(args) => run_cmd(args),
     }
+}
+
+/// Apply the flags to a config (file values first, flags override).
+pub fn run_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
+    let mut cfg = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
+            toml::from_str::<RunConfig>(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message()))?
+        }
+        None => RunConfig::default(),
+    };
+    let mut bad = Vec::new();
+    if let Some(v) = args.people {
+        cfg.world.people = v;
+    }
+    if let Some(v) = args.robots {
+        cfg.world.robots = v;
+    }
+    if let Some(r) = &args.radius {
+        cfg.radio.radius_m = match r.as_str() {
+            "none" => None,
+            v => match v.parse::<f64>() {
+                Ok(x) => Some(x),
+                Err(_) => {
+                    bad.push(format!("--radius: {v:?} is neither a number of metres nor \"none\""));
+                    None
+                }
+            },
+        };
+    }
+    if args.obstacles {
+        cfg.world.obstacles = true;
+    }
+    if let Some(b) = args.behaviour {
+        cfg.world.behaviour = b;
+    }
+    if let Some(c) = args.comm {
+        cfg.strategy = match c {
+            CommArg::None => Strategy::None,
+            CommArg::Galleries => Strategy::Galleries,
+            CommArg::Unknowns => Strategy::Unknowns,
+            CommArg::Both => Strategy::Both,
+        };
+    }
+    if let Some(o) = args.optimize {
+        cfg.gallery.optimize = o;
+    }
+    if let Some(m) = args.method {
+        cfg.method = m;
+    }
+    if let Some(d) = args.duration {
+        cfg.duration_secs = d;
+    }
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    if let Some(l) = args.loss {
+        cfg.radio.packet_loss = l;
+    }
+    if args.f16 {
+        cfg.exchange.quantize_f16 = true;
+    }
+    if let Err(e) = cfg.validate() {
+        bad.extend(e.0);
+    }
+    if !bad.is_empty() {
+        anyhow::bail!("invalid run config: {}", bad.join("; "));
+    }
+    Ok(cfg)
+}
+
+fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
+    if !args.inprocess {
+        anyhow::bail!("only --inprocess exists so far: the socket mode arrives with the daemon");
+    }
+    let cfg = run_config(&args)?;
+    let bar = indicatif::ProgressBar::new(1000);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} run [{bar:40}] {percent}% ({eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let r = swarm::run(&cfg, |f| bar.set_position((f * 1000.0) as u64));
+    bar.finish_and_clear();
+    let mut stdout = std::io::stdout().lock();
+    if args.json {
+        serde_json::to_writer(&mut stdout, &r)?;
+        writeln!(stdout)?;
+        return Ok(());
+    }
+    let radius = r.radius.map_or("none".to_owned(), |v| format!("{v} m"));
+    writeln!(
+        stdout,
+        "scenario          {} people, {} robots, obstacles {}, {}, R_c {radius}",
+        r.people, r.robots, r.obstacles, r.behaviour
+    )?;
+    writeln!(stdout, "method            {} (comm {:?}, optimize {})", r.method, r.comm, r.optimize)?;
+    writeln!(
+        stdout,
+        "simulated         {:.0} s in {:.1} s wall ({:.0}x real time)",
+        r.duration_secs,
+        r.wall_secs,
+        r.duration_secs / r.wall_secs.max(1e-9)
+    )?;
+    writeln!(stdout, "CMC@1 / @5 / @10  {:.3} / {:.3} / {:.3}", r.cmc1, r.cmc5, r.cmc10)?;
+    writeln!(stdout, "mAP               {:.3}", r.map)?;
+    writeln!(stdout, "strict CMC@1      {:.3} (skipped {:.1}%)", r.strict_cmc1, 100.0 * r.skipped_fraction)?;
+    writeln!(
+        stdout,
+        "gallery (mean)    {:.1} classes for {:.1} identities, purity {:.3}",
+        r.classes, r.identities, r.purity
+    )?;
+    writeln!(
+        stdout,
+        "meetings          {} ({:.3}/s, {:.1} s mean)",
+        r.meetings, r.meetings_per_sec, r.mean_meeting_secs
+    )?;
+    writeln!(
+        stdout,
+        "exchange          {} offers, {} bytes ({:.0} per meeting)",
+        r.offers, r.bytes_total, r.bytes_per_meeting
+    )?;
+    writeln!(stdout, "swarm-id agreement {:.3}", r.swarm_id_agreement)?;
+    writeln!(stdout, "queries           {} of {} observations", r.queries, r.observations + r.queries as u64)?;
+    Ok(())
 }
 
 fn replay_cmd(args: ReplayArgs) -> anyhow::Result<()> {

@@ -3,6 +3,8 @@
 //! and the experiment grid come next.
 
 pub mod cli;
+pub mod radio;
 pub mod replay;
 pub mod stream;
+pub mod swarm;
 pub mod world;

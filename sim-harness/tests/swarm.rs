@@ -1,0 +1,138 @@
+//! The in-process swarm: determinism, the no-communication invariant, config errors, and
+//! sanity of the world.
+
+#![allow(clippy::unwrap_used)] // a test: a failed unwrap is a failed test
+
+use std::process::Command;
+use swarm_reid_core::{Engine, Strategy, SwarmReidGallery};
+use swarm_reid_sim::swarm::{self, RunConfig};
+use swarm_reid_sim::world::World;
+
+fn short(strategy: Strategy) -> RunConfig {
+    let mut cfg = RunConfig { strategy, duration_secs: 240.0, seed: 11, ..RunConfig::default() };
+    cfg.world.dim = 64;
+    cfg.world.people = 15;
+    cfg.world.robots = 3;
+    cfg.gallery.min_classes = 5;
+    cfg.gallery.min_class_size = 10;
+    cfg
+}
+
+#[test]
+fn the_same_seed_gives_the_same_report() {
+    let cfg = short(Strategy::Both);
+    let mut a = swarm::run(&cfg, |_| {});
+    let mut b = swarm::run(&cfg, |_| {});
+    a.wall_secs = 0.0;
+    b.wall_secs = 0.0;
+    assert_eq!(a, b);
+    assert!(a.observations > 500, "{a:?}");
+    assert!(a.meetings > 0 && a.offers > 0, "{a:?}");
+    let other = swarm::run(&RunConfig { seed: 12, ..cfg }, |_| {});
+    assert_ne!(a.cmc, other.cmc);
+}
+
+/// With communication off, every robot's gallery is exactly what a lone robot builds from the
+/// same observations.
+#[test]
+fn without_communication_every_robot_is_a_lone_robot() {
+    let cfg = short(Strategy::None);
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let poses = world.robots.iter().map(|r| r.pose).collect();
+    let mut fleet = swarm::InProcessFleet::new(&cfg, poses);
+    let mut lone: Vec<SwarmReidGallery> = (0..cfg.world.robots)
+        .map(|r| {
+            SwarmReidGallery::new(
+                swarm_reid_core::RobotId(r as u32),
+                cfg.world.dim,
+                cfg.gallery.clone(),
+                cfg.exchange.clone(),
+            )
+        })
+        .collect();
+    use swarm_reid_sim::swarm::{Fleet, RobotStep};
+    for _ in 0..1000 {
+        let frames = world.step();
+        let now = world.now();
+        let steps: Vec<RobotStep> = frames
+            .into_iter()
+            .map(|f| {
+                let observations: Vec<_> = f.detections.into_iter().map(|d| d.observation).collect();
+                for o in &observations {
+                    lone[f.robot.0 as usize].observe(now, o.clone());
+                }
+                RobotStep { robot: f.robot, pose: f.pose, observations }
+            })
+            .collect();
+        fleet.step(now, steps);
+    }
+    let snaps = fleet.snapshots();
+    for (r, s) in snaps.iter().enumerate() {
+        assert_eq!(*s, lone[r].snapshot(), "robot {r}");
+        assert!(s.samples() > 0);
+    }
+    assert_eq!(fleet.traffic().offers_delivered, 0);
+}
+
+#[test]
+fn a_world_keeps_everyone_inside_and_sees_people() {
+    let cfg = short(Strategy::None);
+    let mut world = World::new(swarm_reid_sim::world::WorldConfig { obstacles: true, ..cfg.world.clone() }, 3);
+    assert!(!world.obstacles.is_empty());
+    let mut seen = 0;
+    for _ in 0..2000 {
+        for f in world.step() {
+            assert!(world.free(f.pose.x_m, f.pose.y_m, 0.0), "robot {} left the free space: {:?}", f.robot.0, f.pose);
+            seen += f.detections.len();
+            for d in &f.detections {
+                assert!(d.observation.meta.joints_visible <= 17);
+            }
+        }
+    }
+    assert!(seen > 100, "{seen}");
+}
+
+#[test]
+fn bad_run_values_are_all_named() {
+    let o = Command::new(env!("CARGO_BIN_EXE_swarm-sim"))
+        .args(["run", "--inprocess", "--radius", "-3", "--robots", "0", "--duration", "0", "--loss", "2"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    for f in ["radio.radius_m", "world.robots", "duration_secs", "radio.packet_loss"] {
+        assert!(e.contains(f), "{f} not named in {e}");
+    }
+    let o = Command::new(env!("CARGO_BIN_EXE_swarm-sim"))
+        .args(["run", "--inprocess", "--behaviour", "moonwalk"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("moonwalk"));
+}
+
+#[test]
+fn run_json_has_the_promised_fields() {
+    let o = Command::new(env!("CARGO_BIN_EXE_swarm-sim"))
+        .args(["run", "--inprocess", "--json", "--duration", "60", "--people", "10", "--robots", "2"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for k in [
+        "cmc1",
+        "cmc5",
+        "cmc10",
+        "map",
+        "strict_cmc1",
+        "skipped_fraction",
+        "meetings_per_sec",
+        "classes",
+        "identities",
+        "purity",
+        "queries",
+        "wall_secs",
+    ] {
+        assert!(v.get(k).is_some(), "missing {k}");
+    }
+}
