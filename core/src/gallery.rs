@@ -567,11 +567,25 @@ impl SwarmReidGallery {
     // ----- the swarm merge ---------------------------------------------------------------
 
     /// Validate remote samples; split them into (all valid rows, fresh rows + metas).
-    fn screen(&mut self, samples: &[SharedSample], report: &mut MergeReport) -> (Vec<f32>, Vec<f32>, Vec<SampleMeta>) {
+    /// Validate remote samples; split them into (all valid rows if `need_all`, fresh rows +
+    /// metas). A sample already seen (or our own) is a duplicate; it is only decoded when
+    /// `need_all` asks for every row (to place a class not known yet).
+    fn screen(
+        &mut self,
+        samples: &[SharedSample],
+        need_all: bool,
+        report: &mut MergeReport,
+    ) -> (Vec<f32>, Vec<f32>, Vec<SampleMeta>) {
         let mut all = Vec::new();
         let mut fresh = Vec::new();
         let mut metas = Vec::new();
         for s in samples {
+            let key = (s.meta.origin, s.meta.id);
+            let duplicate = s.meta.origin == self.robot || self.seen.contains(&key);
+            if duplicate && !need_all {
+                report.samples_duplicate += 1;
+                continue;
+            }
             let sample = match s.to_sample(self.dim, self.cfg.joints_total) {
                 Ok(x) if x.meta.joints_visible > 0 => x,
                 _ => {
@@ -579,9 +593,10 @@ impl SwarmReidGallery {
                     continue;
                 }
             };
-            all.extend_from_slice(sample.embedding());
-            let key = (sample.meta.origin, sample.meta.id);
-            if sample.meta.origin == self.robot || !self.seen.insert(key) {
+            if need_all {
+                all.extend_from_slice(sample.embedding());
+            }
+            if duplicate || !self.seen.insert(key) {
                 report.samples_duplicate += 1;
                 continue;
             }
@@ -598,7 +613,7 @@ impl SwarmReidGallery {
         }
         let members = &summary.members[..summary.members.len().min(cap)];
         let known = self.by_key.get(&summary.key).or_else(|| self.aliases.get(&summary.key)).copied();
-        let (all, fresh, metas) = self.screen(members, report);
+        let (all, fresh, metas) = self.screen(members, known.is_none(), report);
         report.samples_taken += metas.len() as u32;
         let target = match known {
             Some(i) => {
@@ -728,7 +743,7 @@ impl Engine for SwarmReidGallery {
         }
         let n = offer.unknowns.len().min(self.xcfg.max_unknowns_per_offer);
         report.truncated += (offer.unknowns.len() - n) as u32;
-        let (_, fresh, metas) = self.screen(&offer.unknowns[..n], &mut report);
+        let (_, fresh, metas) = self.screen(&offer.unknowns[..n], false, &mut report);
         for (row, meta) in fresh.chunks_exact(self.dim).zip(metas) {
             if self.cfg.good_joints(meta.joints_visible) {
                 report.samples_taken += 1;

@@ -156,6 +156,9 @@ impl<T: Eq + Hash + Clone> BoundedSet<T> {
     pub fn new(cap: usize) -> Self {
         BoundedSet { set: HashSet::new(), order: VecDeque::new(), cap: cap.max(1) }
     }
+    pub fn contains(&self, t: &T) -> bool {
+        self.set.contains(t)
+    }
     /// Returns false if it was already there.
     pub fn insert(&mut self, t: T) -> bool {
         if !self.set.insert(t.clone()) {
