@@ -22,6 +22,23 @@ pub enum Command {
     Replay(ReplayArgs),
     /// Run one swarm experiment in the simulated world and score every robot's gallery.
     Run(RunArgs),
+    /// Run a grid of experiments (Table I) and write runs.csv, tables.md and the figures.
+    Experiment(ExperimentArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ExperimentArgs {
+    #[arg(long, value_enum, default_value_t = crate::experiment::Grid::Quick)]
+    pub grid: crate::experiment::Grid,
+    /// Seeds per grid cell (1..=K).
+    #[arg(long, default_value_t = 1)]
+    pub seeds: u64,
+    /// Runs in parallel (default: the number of cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Debug, Args)]
@@ -106,7 +123,32 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Replay(args) => replay_cmd(args),
         Command::Run(args) => run_cmd(args),
+        Command::Experiment(args) => experiment_cmd(args),
     }
+}
+
+fn experiment_cmd(args: ExperimentArgs) -> anyhow::Result<()> {
+    if args.seeds == 0 {
+        anyhow::bail!("--seeds must be at least 1");
+    }
+    let cfgs = crate::experiment::grid(args.grid, args.seeds);
+    for c in &cfgs {
+        c.validate()?;
+    }
+    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let bar = indicatif::ProgressBar::new(cfgs.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} experiment [{bar:40}] {pos}/{len} runs ({elapsed}, eta {eta})",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let reports = crate::experiment::run_all(&cfgs, jobs, |done| bar.set_position(done as u64));
+    bar.finish_and_clear();
+    crate::experiment::write_outputs(&args.out, &cfgs, &reports)
+        .with_context(|| format!("{}: cannot write the results", args.out.display()))?;
+    println!("{} runs; results in {}", reports.len(), args.out.display());
+    Ok(())
 }
 
 /// Apply the flags to a config (file values first, flags override).
@@ -228,7 +270,10 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         "exchange          {} offers, {} bytes ({:.0} per meeting)",
         r.offers, r.bytes_total, r.bytes_per_meeting
     )?;
-    writeln!(stdout, "swarm-id agreement {:.3}", r.swarm_id_agreement)?;
+    match r.swarm_id_agreement {
+        Some(a) => writeln!(stdout, "swarm-id agreement {a:.3}")?,
+        None => writeln!(stdout, "swarm-id agreement - (no person held by two robots)")?,
+    }
     writeln!(stdout, "queries           {} of {} observations", r.queries, r.observations + r.queries as u64)?;
     Ok(())
 }

@@ -3,8 +3,10 @@
 //! and the experiment grid come next.
 
 pub mod cli;
+pub mod experiment;
 pub mod radio;
 pub mod replay;
 pub mod stream;
+pub mod svg;
 pub mod swarm;
 pub mod world;

@@ -297,8 +297,8 @@ pub struct RunReport {
     pub bytes_total: u64,
     pub bytes_per_meeting: f64,
     /// For each person whose classes two robots both hold: the share of such robot pairs whose
-    /// classes for that person share a swarm id.
-    pub swarm_id_agreement: f64,
+    /// classes for that person share a swarm id. `None` when no person is held by two robots.
+    pub swarm_id_agreement: Option<f64>,
     pub curve: Vec<CurvePoint>,
     #[serde(skip)]
     pub meeting_log: Vec<MeetingRecord>,
@@ -355,8 +355,8 @@ fn score(galleries: &[LabelledGallery], queries: &[&Query]) -> (eval::Scores, Ve
     (mean, quality)
 }
 
-/// Swarm-id agreement (see [`RunReport::swarm_id_agreement`]); 1.0 when no person is shared.
-fn swarm_id_agreement(snapshots: &[GallerySnapshot], galleries: &[LabelledGallery]) -> f64 {
+/// Swarm-id agreement (see [`RunReport::swarm_id_agreement`]).
+fn swarm_id_agreement(snapshots: &[GallerySnapshot], galleries: &[LabelledGallery]) -> Option<f64> {
     // person -> robot -> swarm ids of that robot's classes labelled with the person
     let mut by_person: BTreeMap<i64, BTreeMap<usize, BTreeSet<swarm_reid_core::ClassKey>>> = BTreeMap::new();
     for (r, (s, g)) in snapshots.iter().zip(galleries).enumerate() {
@@ -382,7 +382,7 @@ fn swarm_id_agreement(snapshots: &[GallerySnapshot], galleries: &[LabelledGaller
             }
         }
     }
-    if pairs == 0 { 1.0 } else { agree as f64 / pairs as f64 }
+    (pairs > 0).then(|| agree as f64 / pairs as f64)
 }
 
 /// Run one experiment. `progress` gets the fraction done.

@@ -136,3 +136,52 @@ fn run_json_has_the_promised_fields() {
         assert!(v.get(k).is_some(), "missing {k}");
     }
 }
+
+#[test]
+fn experiment_outputs_are_complete_and_rows_repeat() {
+    use swarm_reid_sim::experiment;
+    let mut a = short(Strategy::Both);
+    a.duration_secs = 120.0;
+    a.gallery.optimize = false;
+    let b = RunConfig { method: swarm_reid_sim::replay::Method::Baseline, ..a.clone() };
+    let cfgs = vec![a.clone(), b];
+    let reports = experiment::run_all(&cfgs, 2, |_| {});
+    assert_eq!(reports.len(), 2);
+    let again = experiment::run_all(&cfgs[..1], 1, |_| {});
+    let rows = experiment::csv(&reports, &[0.0, 0.0]);
+    let row_again = experiment::csv(&again, &[0.0]);
+    assert_eq!(rows.lines().nth(1), row_again.lines().nth(1), "same seed, same row");
+    let header = rows.lines().next().unwrap();
+    for col in [
+        "method",
+        "people",
+        "robots",
+        "obstacles",
+        "behaviour",
+        "comm",
+        "radius",
+        "optimize",
+        "seed",
+        "cmc1",
+        "map",
+        "meetings_per_sec",
+    ] {
+        assert!(header.split(',').any(|c| c == col), "missing column {col}");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    experiment::write_outputs(dir.path(), &cfgs, &reports).unwrap();
+    for f in [
+        "runs.csv",
+        "tables.md",
+        "fig5_cmc1_over_time.svg",
+        "fig6_map_over_time.svg",
+        "cmc_curve.svg",
+        "fig4_graph_10m.svg",
+        "fig4_timeline_10m.svg",
+    ] {
+        let text = std::fs::read_to_string(dir.path().join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert!(!text.is_empty());
+    }
+    let tables = std::fs::read_to_string(dir.path().join("tables.md")).unwrap();
+    assert!(tables.contains("Table II") && tables.contains("0.859 / 0.784"));
+}
