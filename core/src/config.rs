@@ -92,7 +92,10 @@ pub struct GalleryConfig {
     /// Initialisation ends when this many candidate classes are promotable...
     pub min_classes: usize,
     /// ...or (*chosen*) when this much time has passed since the first sample and at least one
-    /// candidate is promotable: a robot may never see `min_classes` people.
+    /// candidate is promotable: a robot may never see `min_classes` people. Ten minutes: in the
+    /// simulated world a one-minute time-out left a handful of classes, and the ratio test then
+    /// absorbs newcomers into them (CMC@1 / mAP without communication 0.78 / 0.79 at 600 s;
+    /// 3.5 classes for 17 people at 60 s).
     pub init_timeout_secs: f64,
     /// nu, the softmax temperature.
     pub nu: f32,
@@ -134,7 +137,7 @@ impl Default for GalleryConfig {
             eps_init: 0.1,
             min_class_size: 20,
             min_classes: 20,
-            init_timeout_secs: 60.0,
+            init_timeout_secs: 600.0,
             nu: 0.1,
             tau: 2.0,
             accept_max_distance: None,

@@ -24,6 +24,27 @@ pub enum Command {
     Run(RunArgs),
     /// Run a grid of experiments (Table I) and write runs.csv, tables.md and the figures.
     Experiment(ExperimentArgs),
+    /// Print (and plot) the similarity statistics of the world's appearance model.
+    Calibrate(CalibrateArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// TOML file of a run config; its [world] section is used.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long, default_value_t = 600.0)]
+    pub duration: f64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// At most this many detections are compared pairwise.
+    #[arg(long, default_value_t = 3000)]
+    pub samples: usize,
+    /// Write calibration.svg (the two distributions) here.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -124,7 +145,49 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Replay(args) => replay_cmd(args),
         Command::Run(args) => run_cmd(args),
         Command::Experiment(args) => experiment_cmd(args),
+        Command::Calibrate(args) => calibrate_cmd(args),
     }
+}
+
+fn calibrate_cmd(args: CalibrateArgs) -> anyhow::Result<()> {
+    let cfg = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
+            toml::from_str::<RunConfig>(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message()))?
+        }
+        None => RunConfig::default(),
+    };
+    cfg.validate()?;
+    let c = crate::calibrate::calibrate(&cfg.world, args.seed, args.duration, args.samples);
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir)?;
+        let series = vec![
+            ("same person".to_owned(), c.histogram.iter().map(|h| (h.0, h.1)).collect()),
+            ("different people".to_owned(), c.histogram.iter().map(|h| (h.0, h.2)).collect()),
+        ];
+        let svg =
+            crate::svg::lines("Cosine similarity of detections", "cosine similarity", "share of pairs", &series, None);
+        std::fs::write(dir.join("calibration.svg"), svg)?;
+    }
+    let mut stdout = std::io::stdout().lock();
+    if args.json {
+        serde_json::to_writer(&mut stdout, &c)?;
+        writeln!(stdout)?;
+        return Ok(());
+    }
+    let p = |v: &[f64; 5]| v.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join("  ");
+    writeln!(stdout, "samples             {} detections of {} people", c.samples, c.identities)?;
+    writeln!(stdout, "cosine percentiles  5%     25%    50%    75%    95%")?;
+    writeln!(stdout, "  same person       {}", p(&c.same_person))?;
+    writeln!(stdout, "  different people  {}", p(&c.different_people))?;
+    writeln!(stdout, "nearest neighbour is the same person: {:.3}", c.nn_same_identity)?;
+    writeln!(stdout, "a same-person neighbour within distance 0.1: {:.3}", c.neighbour_within_0_1)?;
+    writeln!(stdout, "histogram (cosine: same | different)")?;
+    for (start, s, d) in &c.histogram {
+        let bar = |v: f64| "#".repeat((v * 100.0).round() as usize);
+        writeln!(stdout, "  {start:>5.2}  {:<30} | {}", bar(*s), bar(*d))?;
+    }
+    Ok(())
 }
 
 fn experiment_cmd(args: ExperimentArgs) -> anyhow::Result<()> {

@@ -2,6 +2,7 @@
 //! streams through one gallery (`swarm-sim replay`); the simulated world, the in-process swarm
 //! and the experiment grid come next.
 
+pub mod calibrate;
 pub mod cli;
 pub mod experiment;
 pub mod radio;

@@ -89,6 +89,10 @@ pub struct WorldConfig {
     pub dim: usize,
     /// Cosine between any two people's identity vectors (a component all share).
     pub identity_common: f64,
+    /// People come in look-alike groups of `lookalike_group` (similar clothes) whose own
+    /// components share this cosine, on top of `identity_common`.
+    pub lookalike: f64,
+    pub lookalike_group: usize,
     /// Weight of the viewpoint component shared by all people (front/side/back), which can
     /// dominate identity for OSNet.
     pub shared_view_weight: f64,
@@ -107,6 +111,9 @@ pub struct WorldConfig {
     pub track_break_prob: f64,
     /// A person unseen this long gets a new track id when seen again.
     pub track_lost_secs: f64,
+    /// When two people overlap in the image, the chance per frame (times the overlap) that the
+    /// tracker swaps their tracks.
+    pub track_switch_prob: f64,
 }
 
 impl Default for WorldConfig {
@@ -148,7 +155,9 @@ impl Default for WorldConfig {
             false_positive_prob: 0.02,
             dim: 512,
             identity_common: 0.35,
-            shared_view_weight: 0.45,
+            lookalike: 0.6,
+            lookalike_group: 3,
+            shared_view_weight: 0.6,
             view_offset: 0.3,
             noise_base: 0.2,
             noise_per_m: 0.04,
@@ -157,6 +166,7 @@ impl Default for WorldConfig {
             clothing_change_fraction: 0.0,
             track_break_prob: 0.01,
             track_lost_secs: 1.0,
+            track_switch_prob: 0.5,
         }
     }
 }
@@ -180,8 +190,10 @@ impl WorldConfig {
             ("max_occlusion", self.max_occlusion),
             ("false_positive_prob", self.false_positive_prob),
             ("identity_common", self.identity_common),
+            ("lookalike", self.lookalike),
             ("clothing_change_fraction", self.clothing_change_fraction),
             ("track_break_prob", self.track_break_prob),
+            ("track_switch_prob", self.track_switch_prob),
         ] {
             c.range(f, v, 0.0, 1.0);
         }
@@ -205,6 +217,7 @@ impl WorldConfig {
         c.range_open_low("fov_deg", self.fov_deg, 0.0, 360.0);
         c.range_open_low("range_m", self.range_m, 0.0, 1e3);
         c.at_least("dim", self.dim, 2);
+        c.at_least("lookalike_group", self.lookalike_group, 1);
         for (f, v) in [
             ("shared_view_weight", self.shared_view_weight),
             ("view_offset", self.view_offset),

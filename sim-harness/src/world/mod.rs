@@ -142,8 +142,12 @@ impl World {
         let shared_views = [setup.unit(d), setup.unit(d), setup.unit(d)];
         let (wc, wi) = (cfg.identity_common.sqrt() as f32, (1.0 - cfg.identity_common).sqrt() as f32);
         let mut people = Vec::with_capacity(cfg.people);
+        let (wg, wo) = (cfg.lookalike.sqrt() as f32, (1.0 - cfg.lookalike).sqrt() as f32);
+        let groups: Vec<Vec<f32>> = (0..cfg.people.div_ceil(cfg.lookalike_group)).map(|_| setup.unit(d)).collect();
         for p in 0..cfg.people {
-            let own = setup.unit(d);
+            let mine = setup.unit(d);
+            let own: Vec<f32> =
+                groups[p / cfg.lookalike_group].iter().zip(&mine).map(|(g, m)| wg * g + wo * m).collect();
             let mut identity: Vec<f32> = common.iter().zip(&own).map(|(c, o)| wc * c + wi * o).collect();
             kernels::normalize(&mut identity);
             let views = [0, 1, 2].map(|_| setup.unit(d).into_iter().map(|v| v * cfg.view_offset as f32).collect());
@@ -393,7 +397,7 @@ impl World {
             for v in &mut x {
                 *v += scale * self.camera.normal() as f32;
             }
-            let track = self.track(r, p, t);
+            let track = self.track(r, p, t, overlapping);
             let observation = self.observation(r, x, joints, now, Some(track));
             detections.push(Detection { observation, person: p as i64 });
         }
@@ -408,8 +412,18 @@ impl World {
         Frame { robot: RobotId(r as u32), pose, detections }
     }
 
-    fn track(&mut self, r: usize, p: usize, t: f64) -> TrackId {
+    /// The tracker: keeps a person's track id from frame to frame, breaks it now and then
+    /// (fragmentation), and, when two people overlap, may swap their tracks (an identity switch,
+    /// BoT-SORT's typical failure in crowds).
+    fn track(&mut self, r: usize, p: usize, t: f64, overlapping: Option<(usize, f64)>) -> TrackId {
         let lost = self.cfg.track_lost_secs;
+        if let Some((q, overlap)) = overlapping
+            && self.camera.next_f64() < self.cfg.track_switch_prob * overlap
+            && let (Some(&a), Some(&b)) = (self.tracks[r].get(&p), self.tracks[r].get(&q))
+        {
+            self.tracks[r].insert(p, b);
+            self.tracks[r].insert(q, a);
+        }
         let broke = self.camera.next_f64() < self.cfg.track_break_prob;
         let entry = self.tracks[r].get(&p).copied();
         let id = match entry {
