@@ -208,7 +208,7 @@ fn experiment_cmd(args: ExperimentArgs) -> anyhow::Result<()> {
     );
     let reports = crate::experiment::run_all(&cfgs, jobs, |done| bar.set_position(done as u64));
     bar.finish_and_clear();
-    crate::experiment::write_outputs(&args.out, &cfgs, &reports)
+    crate::experiment::write_outputs(&args.out, &reports)
         .with_context(|| format!("{}: cannot write the results", args.out.display()))?;
     println!("{} runs; results in {}", reports.len(), args.out.display());
     Ok(())

@@ -18,7 +18,8 @@ use swarm_reid_core::Strategy;
 pub enum Grid {
     /// Table I: 25/50 people x 4/8 robots x obstacles or not, 20-minute runs.
     Paper,
-    /// One small scenario, 5-minute runs: the same tables in about a minute.
+    /// One scenario (25 people, 4 robots, no obstacles), one seed: the same tables in about a
+    /// minute on 2 cores.
     Quick,
     /// Packet loss 0 / 10 / 30 / 50% at R_c = 10 m.
     Loss,
@@ -65,7 +66,7 @@ pub fn grid(kind: Grid, seeds: u64) -> Vec<RunConfig> {
             }
             v
         }
-        Grid::Quick => vec![(25, 4, false, 300.0)],
+        Grid::Quick => vec![(25, 4, false, 1200.0)],
         Grid::Loss => vec![(25, 4, false, 1200.0)],
     };
     let mut runs = Vec::new();
@@ -99,6 +100,9 @@ pub fn grid(kind: Grid, seeds: u64) -> Vec<RunConfig> {
                 runs.push(variant(&b, Method::SwarmReid, Behaviour::RandomWalk, Strategy::Galleries, r, false));
                 runs.push(variant(&b, Method::SwarmReid, Behaviour::RandomWalk, Strategy::Unknowns, r, false));
                 runs.push(variant(&b, Method::SwarmReid, Behaviour::RandomWalk, Strategy::Both, r, true));
+                let mut f16 = variant(&b, Method::SwarmReid, Behaviour::RandomWalk, Strategy::Both, r, false);
+                f16.exchange.quantize_f16 = true;
+                runs.push(f16);
             }
         }
     }
@@ -138,18 +142,18 @@ fn comm_name(r: &RunReport) -> String {
 }
 
 /// One CSV row per run (timing is in `timing.csv`, so rows are deterministic).
-pub fn csv(reports: &[RunReport], loss: &[f64]) -> String {
+pub fn csv(reports: &[RunReport]) -> String {
     let mut s = String::from(
-        "method,people,robots,obstacles,behaviour,comm,radius,optimize,seed,loss,cmc1,cmc5,cmc10,map,strict_cmc1,\
+        "method,people,robots,obstacles,behaviour,comm,radius,optimize,f16,seed,loss,cmc1,cmc5,cmc10,map,strict_cmc1,\
          skipped_fraction,classes,identities,purity,fragmentation,queries,observations,meetings,meetings_per_sec,\
          mean_meeting_secs,offers,bytes_total,bytes_per_meeting,swarm_id_agreement\n",
     );
-    for (r, l) in reports.iter().zip(loss) {
+    for r in reports {
         let radius =
             if r.comm == Strategy::None { String::new() } else { r.radius.map_or("inf".into(), |v| v.to_string()) };
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3},{:.3},{:.6},{:.6},{},{},{},{:.6},{:.3},{},{},{:.1},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3},{:.3},{:.6},{:.6},{},{},{},{:.6},{:.3},{},{},{:.1},{}",
             r.method,
             r.people,
             r.robots,
@@ -158,8 +162,9 @@ pub fn csv(reports: &[RunReport], loss: &[f64]) -> String {
             comm_name(r),
             radius,
             r.optimize,
+            r.f16,
             r.seed,
-            l,
+            r.loss,
             r.cmc1,
             r.cmc5,
             r.cmc10,
@@ -242,7 +247,19 @@ pub fn tables(reports: &[RunReport]) -> String {
     let mut t3: BTreeMap<(&str, usize), Mean> = BTreeMap::new();
     let mut t4: BTreeMap<&str, Mean> = BTreeMap::new();
     let mut meet: BTreeMap<&str, Mean> = BTreeMap::new();
-    for r in reports {
+    let mut loss: BTreeMap<(&str, u64), Mean> = BTreeMap::new();
+    for r in reports.iter().filter(|r| r.loss > 0.0 || r.f16) {
+        if r.f16 {
+            t4.entry("Comm Both, f16 offers").or_default().add(r);
+        }
+        if r.loss > 0.0 {
+            loss.entry((r.method, (r.loss * 100.0).round() as u64)).or_default().add(r);
+        }
+    }
+    for r in reports.iter().filter(|r| r.loss == 0.0 && !r.f16) {
+        if r.comm == Strategy::Both && r.radius == Some(10.0) && r.behaviour == "random-walk" && !r.optimize {
+            loss.entry((r.method, 0)).or_default().add(r);
+        }
         let plain = !r.optimize;
         if let Some(col) = column(r)
             && plain
@@ -311,6 +328,7 @@ pub fn tables(reports: &[RunReport]) -> String {
         ("Comm Unknowns", "0.816 / 0.714"),
         ("Comm Both", "0.850 / 0.766"),
         ("Comm Both + Opt", "0.833 / 0.730"),
+        ("Comm Both, f16 offers", "-"),
     ] {
         let m = t4.get(row);
         let cell = |f: &dyn Fn(&Mean) -> String| m.map_or("-".into(), f);
@@ -323,14 +341,21 @@ pub fn tables(reports: &[RunReport]) -> String {
             cell(&|m| if m.agreement_n > 0.0 { format!("{:.3}", m.agreement / m.agreement_n) } else { "-".into() }),
         );
     }
+    if loss.keys().any(|k| k.1 > 0) {
+        let _ = write!(s, "\n## Packet loss (random walk, comm both, R_c = 10 m)\n\n| loss | Swarm-ReID | baseline |\n|---|---|---|\n");
+        let levels: std::collections::BTreeSet<u64> = loss.keys().map(|k| k.1).collect();
+        for l in levels {
+            let cell = |m: &str| loss.get(&(m, l)).map_or("- / -".into(), Mean::pair);
+            let _ = writeln!(s, "| {l}% | {} | {} |", cell("swarm-reid"), cell("baseline"));
+        }
+    }
     s
 }
 
 /// Write runs.csv, timing.csv, tables.md and the figures.
-pub fn write_outputs(dir: &Path, cfgs: &[RunConfig], reports: &[RunReport]) -> std::io::Result<()> {
+pub fn write_outputs(dir: &Path, reports: &[RunReport]) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
-    let loss: Vec<f64> = cfgs.iter().map(|c| c.radio.packet_loss).collect();
-    std::fs::write(dir.join("runs.csv"), csv(reports, &loss))?;
+    std::fs::write(dir.join("runs.csv"), csv(reports))?;
     let mut timing = String::from("run,wall_secs\n");
     for (i, r) in reports.iter().enumerate() {
         let _ = writeln!(timing, "{i},{:.3}", r.wall_secs);

@@ -273,6 +273,10 @@ pub struct RunReport {
     pub behaviour: &'static str,
     pub radius: Option<f64>,
     pub optimize: bool,
+    /// Offers quantised to f16.
+    pub f16: bool,
+    /// Packet loss of the radio.
+    pub loss: f64,
     pub seed: u64,
     pub duration_secs: f64,
     /// Means over robots.
@@ -461,6 +465,8 @@ pub fn drive(cfg: &RunConfig, world: &mut World, fleet: &mut dyn Fleet, progress
         behaviour: cfg.world.behaviour.as_str(),
         radius: cfg.radio.radius_m,
         optimize: cfg.gallery.optimize,
+        f16: cfg.exchange.quantize_f16,
+        loss: cfg.radio.packet_loss,
         seed: cfg.seed,
         duration_secs: duration,
         cmc1: s.cmc_at(1),

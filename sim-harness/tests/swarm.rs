@@ -148,8 +148,8 @@ fn experiment_outputs_are_complete_and_rows_repeat() {
     let reports = experiment::run_all(&cfgs, 2, |_| {});
     assert_eq!(reports.len(), 2);
     let again = experiment::run_all(&cfgs[..1], 1, |_| {});
-    let rows = experiment::csv(&reports, &[0.0, 0.0]);
-    let row_again = experiment::csv(&again, &[0.0]);
+    let rows = experiment::csv(&reports);
+    let row_again = experiment::csv(&again);
     assert_eq!(rows.lines().nth(1), row_again.lines().nth(1), "same seed, same row");
     let header = rows.lines().next().unwrap();
     for col in [
@@ -169,7 +169,7 @@ fn experiment_outputs_are_complete_and_rows_repeat() {
         assert!(header.split(',').any(|c| c == col), "missing column {col}");
     }
     let dir = tempfile::tempdir().unwrap();
-    experiment::write_outputs(dir.path(), &cfgs, &reports).unwrap();
+    experiment::write_outputs(dir.path(), &reports).unwrap();
     for f in [
         "runs.csv",
         "tables.md",
