@@ -6,7 +6,9 @@ use crate::config::{BaselineConfig, ExchangeConfig};
 use crate::engine::{Decision, Engine, GallerySnapshot, SnapshotClass, Stats};
 use crate::ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
 use crate::kernels;
-use crate::offer::{BoundedMap, BoundedSet, ClassSummary, Embedding, MergeReport, Offer, OfferRequest, SharedSample};
+use crate::offer::{
+    BoundedMap, BoundedSet, ClassSummary, Embedding, Freshness, MergeReport, Offer, OfferRequest, SharedSample,
+};
 use crate::sample::{Observation, Sample, SampleMeta};
 use std::collections::{HashMap, VecDeque};
 
@@ -19,7 +21,7 @@ struct Cluster {
     absorbed: u64,
     centroid: Vec<f32>,
     members: VecDeque<(Vec<f32>, SampleMeta)>,
-    updated_at: SimTime,
+    fresh: Freshness,
 }
 
 impl Cluster {
@@ -83,7 +85,7 @@ impl BaselineGallery {
         (1.0 - sims[best] < self.cfg.theta).then_some(best)
     }
 
-    fn new_cluster(&mut self, key: ClassKey, swarm_id: ClassKey, now: SimTime) -> usize {
+    fn new_cluster(&mut self, key: ClassKey, swarm_id: ClassKey) -> usize {
         let i = self.clusters.len();
         self.clusters.push(Cluster {
             key,
@@ -92,22 +94,30 @@ impl BaselineGallery {
             absorbed: 0,
             centroid: vec![0.0; self.dim],
             members: VecDeque::new(),
-            updated_at: now,
+            fresh: Freshness::default(),
         });
         self.centroids.resize(self.centroids.len() + self.dim, 0.0);
         self.by_key.insert(key, i);
         i
     }
 
-    fn own_cluster(&mut self, now: SimTime) -> usize {
+    fn own_cluster(&mut self) -> usize {
         let key = ClassKey { origin: self.robot, counter: self.next_counter };
         self.next_counter += 1;
         self.stats.classes_created += 1;
-        self.new_cluster(key, key, now)
+        self.new_cluster(key, key)
     }
 
     /// Store a member (bounded, oldest out) and optionally fold it into the centroid.
-    fn add_member(&mut self, i: usize, x: Vec<f32>, meta: SampleMeta, absorb: bool, now: SimTime) {
+    fn add_member(
+        &mut self,
+        i: usize,
+        x: Vec<f32>,
+        meta: SampleMeta,
+        absorb: bool,
+        source: Option<RobotId>,
+        now: SimTime,
+    ) {
         let c = &mut self.clusters[i];
         if absorb {
             c.absorb(&x, 1.0);
@@ -118,7 +128,7 @@ impl BaselineGallery {
             c.members.pop_front();
             self.stats.evictions += 1;
         }
-        c.updated_at = now;
+        c.fresh.touch(source, now);
         let d = self.dim;
         self.centroids[i * d..(i + 1) * d].copy_from_slice(&self.clusters[i].centroid);
     }
@@ -128,7 +138,7 @@ impl BaselineGallery {
         self.centroids[i * d..(i + 1) * d].copy_from_slice(&self.clusters[i].centroid);
     }
 
-    fn merge_cluster(&mut self, summary: &ClassSummary, now: SimTime, report: &mut MergeReport) {
+    fn merge_cluster(&mut self, from: RobotId, summary: &ClassSummary, now: SimTime, report: &mut MergeReport) {
         let mut centroid = summary.centroid.to_f32();
         if centroid.len() != self.dim || centroid.iter().any(|v| !v.is_finite()) || !kernels::normalize(&mut centroid) {
             report.samples_rejected += 1;
@@ -150,7 +160,7 @@ impl BaselineGallery {
                 }
                 None => {
                     report.classes_added += 1;
-                    (self.new_cluster(summary.key, summary.swarm_id, now), 0)
+                    (self.new_cluster(summary.key, summary.swarm_id), 0)
                 }
             },
         };
@@ -161,13 +171,14 @@ impl BaselineGallery {
             if new > 0 {
                 self.clusters[i].absorb(&centroid, f64::from(new));
                 self.clusters[i].absorbed += u64::from(new);
-                self.clusters[i].updated_at = now;
+                self.clusters[i].fresh.touch(Some(from), now);
                 self.refresh_centroid_row(i);
             }
             self.aliases.insert(summary.key, (i, absorbed_before.max(summary.size)));
         }
         if summary.swarm_id < self.clusters[i].swarm_id {
             self.clusters[i].swarm_id = summary.swarm_id;
+            self.clusters[i].fresh.touch(Some(from), now);
         }
         let cap = self.xcfg.k_share.max(self.cfg.memory_per_cluster);
         report.truncated += summary.members.len().saturating_sub(cap) as u32;
@@ -182,7 +193,7 @@ impl BaselineGallery {
                     report.samples_taken += 1;
                     let (v, meta) = x.into_parts();
                     // Already counted in the fused centroid.
-                    self.add_member(i, v, meta, false, now);
+                    self.add_member(i, v, meta, false, Some(from), now);
                 }
                 _ => report.samples_rejected += 1,
             }
@@ -208,14 +219,14 @@ impl Engine for BaselineGallery {
                 let bound = track.and_then(|t| self.tracks.get(&t).copied());
                 let i = match bound.or_else(|| self.nearest(s.embedding())) {
                     Some(i) => i,
-                    None => self.own_cluster(now),
+                    None => self.own_cluster(),
                 };
                 if let Some(t) = track {
                     self.tracks.insert(t, i);
                 }
                 let key = self.clusters[i].key;
                 let (v, meta) = s.into_parts();
-                self.add_member(i, v, meta, true, now);
+                self.add_member(i, v, meta, true, None, now);
                 Decision::Accepted { class: key, stored: true }
             }
         };
@@ -228,8 +239,8 @@ impl Engine for BaselineGallery {
         let q = self.xcfg.quantize_f16;
         let mut classes = Vec::new();
         if let Some(since) = req.classes_since {
-            let mut picked: Vec<&Cluster> = self.clusters.iter().filter(|c| c.updated_at >= since).collect();
-            picked.sort_by(|a, b| b.updated_at.cmp(&a.updated_at).then(a.key.cmp(&b.key)));
+            let mut picked: Vec<&Cluster> = self.clusters.iter().filter(|c| c.fresh.news_for(req.to, since)).collect();
+            picked.sort_by(|a, b| b.fresh.latest().cmp(&a.fresh.latest()).then(a.key.cmp(&b.key)));
             picked.truncate(self.xcfg.max_classes_per_offer);
             picked.sort_by_key(|c| c.key);
             classes = picked
@@ -267,7 +278,7 @@ impl Engine for BaselineGallery {
         let n = offer.classes.len().min(self.xcfg.max_classes_per_offer);
         report.truncated += (offer.classes.len() - n + offer.unknowns.len()) as u32;
         for summary in &offer.classes[..n] {
-            self.merge_cluster(summary, now, &mut report);
+            self.merge_cluster(offer.from, summary, now, &mut report);
         }
         self.stats.offers_merged += 1;
         self.stats.merge.add(&report);
@@ -340,7 +351,8 @@ mod tests {
         let mut o = obs(&[0.0, 1.0], 1, None);
         o.meta.origin = RobotId(2);
         b.observe(SimTime(0), o);
-        let offer = a.offer(SimTime(1), &OfferRequest { classes_since: Some(SimTime::ZERO), unknowns_after: None });
+        let offer =
+            a.offer(SimTime(1), &OfferRequest { to: None, classes_since: Some(SimTime::ZERO), unknowns_after: None });
         b.merge(SimTime(1), &offer);
         let once = b.snapshot();
         let r = b.merge(SimTime(2), &offer);

@@ -4,8 +4,9 @@
 //!
 //! Members are removed with `swap_remove` everywhere, so all parallel arrays stay aligned.
 
-use crate::ids::{ClassKey, SimTime};
+use crate::ids::ClassKey;
 use crate::kernels;
+use crate::offer::Freshness;
 use crate::sample::SampleMeta;
 
 #[derive(Clone, Debug)]
@@ -15,7 +16,8 @@ pub(crate) struct Class {
     pub swarm_id: ClassKey,
     /// Gallery-unique stamp of the current centroid; changes whenever the centroid does.
     pub version: u64,
-    pub updated_at: SimTime,
+    /// When it last changed, and from where (the gallery records it).
+    pub(crate) fresh: Freshness,
     dim: usize,
     data: Vec<f32>,
     weights: Vec<f32>,
@@ -34,12 +36,12 @@ pub(crate) struct Class {
 }
 
 impl Class {
-    pub fn new(key: ClassKey, swarm_id: ClassKey, dim: usize, track_gram: bool, now: SimTime) -> Class {
+    pub fn new(key: ClassKey, swarm_id: ClassKey, dim: usize, track_gram: bool) -> Class {
         Class {
             key,
             swarm_id,
             version: 0,
-            updated_at: now,
+            fresh: Freshness::default(),
             dim,
             data: Vec::new(),
             weights: Vec::new(),
@@ -90,7 +92,7 @@ impl Class {
 
     /// Add a member. `dots` are its dot products with the current members (computed if `None`
     /// and a Gram matrix is kept). The centroid is recomputed; the caller stamps the version.
-    pub fn push(&mut self, x: &[f32], meta: SampleMeta, weight: f32, dots: Option<&[f32]>, now: SimTime) {
+    pub fn push(&mut self, x: &[f32], meta: SampleMeta, weight: f32, dots: Option<&[f32]>) {
         debug_assert_eq!(x.len(), self.dim);
         if self.gram.is_some() {
             let owned;
@@ -121,12 +123,11 @@ impl Class {
         for (s, &v) in self.wsum.iter_mut().zip(x) {
             *s += f64::from(weight) * f64::from(v);
         }
-        self.updated_at = now;
         self.refresh_centroid();
     }
 
     /// Remove member `m` (swap-remove); returns its provenance.
-    pub fn remove(&mut self, m: usize, now: SimTime) -> SampleMeta {
+    pub fn remove(&mut self, m: usize) -> SampleMeta {
         let w = f64::from(self.weights[m]);
         let last = self.len() - 1;
         for (s, &v) in self.wsum.iter_mut().zip(&self.data[m * self.dim..(m + 1) * self.dim]) {
@@ -154,7 +155,6 @@ impl Class {
             }
         }
         let meta = self.metas.swap_remove(m);
-        self.updated_at = now;
         if self.is_empty_sum() {
             // All members gone (or cancelled out): recompute from what is left.
             self.wsum.iter_mut().for_each(|s| *s = 0.0);

@@ -250,8 +250,9 @@ impl SwarmReidGallery {
         let w = self.weight(&sample.meta);
         let (x, meta) = sample.into_parts();
         if !self.cfg.optimize {
-            self.classes[i].push(&x, meta, w, None, now);
-            self.bound_class(i, now);
+            self.classes[i].push(&x, meta, w, None);
+            self.classes[i].fresh.touch(None, now);
+            self.bound_class(i);
             self.refresh_row(i);
             return true;
         }
@@ -265,7 +266,8 @@ impl SwarmReidGallery {
             }
         }
         let class = &mut self.classes[i];
-        class.push(&x, meta, w, Some(&dots), now);
+        class.push(&x, meta, w, Some(&dots));
+        class.fresh.touch(None, now);
         // The classification already computed x's similarity to every centroid: seed the
         // eviction cache with it (valid for the centroid versions of this instant).
         let row: Vec<(f32, u64)> = sims.iter().zip(&self.classes).map(|(&s, c)| (s, c.version)).collect();
@@ -273,7 +275,7 @@ impl SwarmReidGallery {
             *last = row;
         }
         self.refresh_row(i);
-        self.bound_class(i, now);
+        self.bound_class(i);
         true
     }
 
@@ -287,11 +289,11 @@ impl SwarmReidGallery {
 
     /// Enforce the class's memory bound: the eviction rule with the optimisation, the oldest
     /// member first without it.
-    fn bound_class(&mut self, i: usize, now: SimTime) {
+    fn bound_class(&mut self, i: usize) {
         if self.cfg.optimize {
             while self.classes[i].len() > self.cfg.memory_per_class {
                 let victim = self.eviction_victim(i);
-                self.classes[i].remove(victim, now);
+                self.classes[i].remove(victim);
                 self.stats.evictions += 1;
                 self.refresh_row(i);
             }
@@ -299,7 +301,7 @@ impl SwarmReidGallery {
             while self.classes[i].len() > self.cfg.max_members_unoptimized {
                 let metas = self.classes[i].metas();
                 let oldest = (0..metas.len()).min_by_key(|&m| (metas[m].observed_at, metas[m].id)).unwrap_or(0);
-                self.classes[i].remove(oldest, now);
+                self.classes[i].remove(oldest);
                 self.stats.evictions += 1;
                 self.refresh_row(i);
             }
@@ -537,31 +539,34 @@ impl SwarmReidGallery {
                 let key = ClassKey { origin: self.robot, counter: self.next_counter };
                 self.next_counter += 1;
                 self.stats.classes_created += 1;
-                self.new_class(key, key, now)
+                self.new_class(key, key)
             }
         };
-        self.extend_class(i, data, metas, now);
+        self.extend_class(i, data, metas, None, now);
         i
     }
 
-    fn new_class(&mut self, key: ClassKey, swarm_id: ClassKey, now: SimTime) -> usize {
+    fn new_class(&mut self, key: ClassKey, swarm_id: ClassKey) -> usize {
         let i = self.classes.len();
-        self.classes.push(Class::new(key, swarm_id, self.dim, self.cfg.optimize, now));
+        self.classes.push(Class::new(key, swarm_id, self.dim, self.cfg.optimize));
         self.centroids.resize(self.centroids.len() + self.dim, 0.0);
         self.by_key.insert(key, i);
         i
     }
 
-    fn extend_class(&mut self, i: usize, data: &[f32], metas: &[SampleMeta], now: SimTime) {
+    /// Add samples to class i (no diversity gate: a cluster or a peer's members), bound it, and
+    /// record the change as ours (`source = None`) or as news from a peer.
+    fn extend_class(&mut self, i: usize, data: &[f32], metas: &[SampleMeta], source: Option<RobotId>, now: SimTime) {
         if metas.is_empty() {
             return;
         }
         for (row, meta) in data.chunks_exact(self.dim).zip(metas) {
             let w = self.weight(meta);
-            self.classes[i].push(row, *meta, w, None, now);
+            self.classes[i].push(row, *meta, w, None);
         }
+        self.classes[i].fresh.touch(source, now);
         self.refresh_row(i);
-        self.bound_class(i, now);
+        self.bound_class(i);
     }
 
     // ----- the swarm merge ---------------------------------------------------------------
@@ -606,7 +611,7 @@ impl SwarmReidGallery {
         (all, fresh, metas)
     }
 
-    fn merge_class(&mut self, summary: &ClassSummary, now: SimTime, report: &mut MergeReport) {
+    fn merge_class(&mut self, from: RobotId, summary: &ClassSummary, now: SimTime, report: &mut MergeReport) {
         let cap = self.xcfg.k_share.max(self.cfg.memory_per_class);
         if summary.members.len() > cap {
             report.truncated += (summary.members.len() - cap) as u32;
@@ -640,7 +645,7 @@ impl SwarmReidGallery {
                     }
                     Placement::New if !metas.is_empty() => {
                         report.classes_added += 1;
-                        Some(self.new_class(summary.key, summary.swarm_id, now))
+                        Some(self.new_class(summary.key, summary.swarm_id))
                     }
                     Placement::New => None,
                 }
@@ -650,8 +655,9 @@ impl SwarmReidGallery {
             let class = &mut self.classes[i];
             if summary.swarm_id < class.swarm_id {
                 class.swarm_id = summary.swarm_id;
+                class.fresh.touch(Some(from), now);
             }
-            self.extend_class(i, &fresh, &metas, now);
+            self.extend_class(i, &fresh, &metas, Some(from), now);
         }
     }
 
@@ -708,8 +714,8 @@ impl Engine for SwarmReidGallery {
         self.stats.offers_built += 1;
         let mut classes = Vec::new();
         if let Some(since) = req.classes_since {
-            let mut picked: Vec<&Class> = self.classes.iter().filter(|c| c.updated_at >= since).collect();
-            picked.sort_by(|a, b| b.updated_at.cmp(&a.updated_at).then(a.key.cmp(&b.key)));
+            let mut picked: Vec<&Class> = self.classes.iter().filter(|c| c.fresh.news_for(req.to, since)).collect();
+            picked.sort_by(|a, b| b.fresh.latest().cmp(&a.fresh.latest()).then(a.key.cmp(&b.key)));
             picked.truncate(self.xcfg.max_classes_per_offer);
             picked.sort_by_key(|c| c.key);
             classes = picked.into_iter().map(|c| self.summary(c)).collect();
@@ -739,7 +745,7 @@ impl Engine for SwarmReidGallery {
         let n = offer.classes.len().min(self.xcfg.max_classes_per_offer);
         report.truncated += (offer.classes.len() - n) as u32;
         for summary in &offer.classes[..n] {
-            self.merge_class(summary, now, &mut report);
+            self.merge_class(offer.from, summary, now, &mut report);
         }
         let n = offer.unknowns.len().min(self.xcfg.max_unknowns_per_offer);
         report.truncated += (offer.unknowns.len() - n) as u32;

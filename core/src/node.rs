@@ -214,6 +214,7 @@ impl Node {
             }
             view.next_exchange = SimTime(now.0 + period.0);
             let req = OfferRequest {
+                to: Some(peer),
                 classes_since: self.cfg.strategy.galleries().then_some(view.classes_since),
                 unknowns_after: self.cfg.strategy.unknowns().then_some(view.unknowns_after),
             };
@@ -367,8 +368,9 @@ mod tests {
         for k in 0..6 {
             step(&mut a, &mut b, k as f64, 0.0, 50.0, (seen(&mut rng, 1, 0, 3, &mut id), vec![]));
         }
-        let offer =
-            a.engine.offer(SimTime(9), &OfferRequest { classes_since: Some(SimTime::ZERO), unknowns_after: None });
+        let offer = a
+            .engine
+            .offer(SimTime(9), &OfferRequest { to: None, classes_since: Some(SimTime::ZERO), unknowns_after: None });
         assert!(b.on_offer(SimTime(10), &offer).is_none());
         assert_eq!(b.stats().offers_out_of_range, 1);
         assert_eq!(b.engine().class_count(), 0);

@@ -113,6 +113,9 @@ impl Offer {
 /// What to put in an offer.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct OfferRequest {
+    /// The peer the offer is for: classes whose only news since `classes_since` came from
+    /// this peer are left out (it has them already: no echo).
+    pub to: Option<RobotId>,
     /// Include the classes updated at or after this time (`Some(SimTime::ZERO)`: all).
     pub classes_since: Option<SimTime>,
     /// Include own unknowns with a sequence number above this (`Some(0)`: all).
@@ -141,6 +144,36 @@ pub struct MergeReport {
 impl MergeReport {
     pub fn changed(&self) -> bool {
         self.classes_added + self.classes_merged + self.samples_taken > 0
+    }
+}
+
+/// When a class (or cluster) last changed, by source: our own observations, or a merge of a
+/// peer's offer. Lets an offer to peer p skip classes whose news all came from p.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub(crate) struct Freshness {
+    local_at: Option<SimTime>,
+    remote_at: Vec<(RobotId, SimTime)>,
+}
+
+impl Freshness {
+    pub fn touch(&mut self, source: Option<RobotId>, now: SimTime) {
+        match source {
+            None => self.local_at = Some(now),
+            Some(p) => match self.remote_at.iter_mut().find(|(q, _)| *q == p) {
+                Some(e) => e.1 = now,
+                None => self.remote_at.push((p, now)),
+            },
+        }
+    }
+
+    /// Has anything but `to` changed it at or after `since`?
+    pub fn news_for(&self, to: Option<RobotId>, since: SimTime) -> bool {
+        self.local_at.is_some_and(|t| t >= since) || self.remote_at.iter().any(|&(q, t)| Some(q) != to && t >= since)
+    }
+
+    /// The last change from any source.
+    pub fn latest(&self) -> SimTime {
+        self.remote_at.iter().map(|e| e.1).chain(self.local_at).max().unwrap_or(SimTime::ZERO)
     }
 }
 

@@ -172,7 +172,7 @@ proptest! {
         };
         let mut r2 = people(0..3, 2, seed);
         let mut r3 = people(8..11, 3, seed.wrapping_add(1));
-        let all = OfferRequest { classes_since: Some(SimTime::ZERO), unknowns_after: None };
+        let all = OfferRequest { to: None, classes_since: Some(SimTime::ZERO), unknowns_after: None };
         let o2 = r2.offer(SimTime(1), &all);
         let o3 = r3.offer(SimTime(1), &all);
         prop_assert_eq!(o2.classes.len(), 3);

@@ -342,7 +342,10 @@ pub fn tables(reports: &[RunReport]) -> String {
         );
     }
     if loss.keys().any(|k| k.1 > 0) {
-        let _ = write!(s, "\n## Packet loss (random walk, comm both, R_c = 10 m)\n\n| loss | Swarm-ReID | baseline |\n|---|---|---|\n");
+        let _ = write!(
+            s,
+            "\n## Packet loss (random walk, comm both, R_c = 10 m)\n\n| loss | Swarm-ReID | baseline |\n|---|---|---|\n"
+        );
         let levels: std::collections::BTreeSet<u64> = loss.keys().map(|k| k.1).collect();
         for l in levels {
             let cell = |m: &str| loss.get(&(m, l)).map_or("- / -".into(), Mean::pair);

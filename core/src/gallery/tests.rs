@@ -177,18 +177,14 @@ fn invalid_samples_are_rejected_and_counted() {
 #[test]
 fn eviction_with_one_class_drops_the_most_redundant_member() {
     let mut g = gallery(GalleryConfig { memory_per_class: 3, ..small_cfg() });
-    let i = g.new_class(
-        ClassKey { origin: RobotId(1), counter: 0 },
-        ClassKey { origin: RobotId(1), counter: 0 },
-        SimTime(0),
-    );
+    let i = g.new_class(ClassKey { origin: RobotId(1), counter: 0 }, ClassKey { origin: RobotId(1), counter: 0 });
     let mut data = Vec::new();
     let mut metas = Vec::new();
     for (k, deg) in [0.0, 30.0, 33.0, 90.0].into_iter().enumerate() {
         data.extend(at(4, 0, 1, deg));
         metas.push(meta(k as u64, 1, 17));
     }
-    g.extend_class(i, &data, &metas, SimTime(1));
+    g.extend_class(i, &data, &metas, None, SimTime(1));
     let kept: Vec<u64> = g.snapshot().classes[0].members.iter().map(|m| m.id.0).collect();
     let mut kept_sorted = kept.clone();
     kept_sorted.sort();
@@ -251,7 +247,7 @@ fn eviction_matches_the_literal_rule() {
     };
     for c in 0..3 {
         let key = ClassKey { origin: RobotId(1), counter: c };
-        let i = g.new_class(key, key, SimTime(0));
+        let i = g.new_class(key, key);
         let mut data = Vec::new();
         let mut metas = Vec::new();
         for m in 0..7u64 {
@@ -260,7 +256,7 @@ fn eviction_matches_the_literal_rule() {
             data.extend(v);
             metas.push(meta(u64::from(c) * 100 + m, 1, 9 + (m as u8)));
         }
-        g.extend_class(i, &data, &metas, SimTime(0));
+        g.extend_class(i, &data, &metas, None, SimTime(0));
     }
     for i in 0..3 {
         assert_eq!(g.eviction_victim(i), oracle_victim(&g, i), "class {i}");
@@ -268,7 +264,7 @@ fn eviction_matches_the_literal_rule() {
 }
 
 fn offer_all(g: &mut SwarmReidGallery) -> Offer {
-    g.offer(SimTime(1000), &OfferRequest { classes_since: Some(SimTime::ZERO), unknowns_after: Some(0) })
+    g.offer(SimTime(1000), &OfferRequest { to: None, classes_since: Some(SimTime::ZERO), unknowns_after: Some(0) })
 }
 
 #[test]
@@ -366,9 +362,12 @@ fn unknowns_are_offered_once_per_high_water_mark() {
     let mut half = vec![1.0, 1.0, 0.0, 0.0];
     kernels::normalize(&mut half);
     a.observe(SimTime(60), obs(half.clone(), 60));
-    let o1 = a.offer(SimTime(61), &OfferRequest { classes_since: None, unknowns_after: Some(0) });
+    let o1 = a.offer(SimTime(61), &OfferRequest { to: None, classes_since: None, unknowns_after: Some(0) });
     assert_eq!(o1.unknowns.len(), 1);
-    let o2 = a.offer(SimTime(62), &OfferRequest { classes_since: None, unknowns_after: Some(o1.unknowns_high_water) });
+    let o2 = a.offer(
+        SimTime(62),
+        &OfferRequest { to: None, classes_since: None, unknowns_after: Some(o1.unknowns_high_water) },
+    );
     assert!(o2.unknowns.is_empty());
     assert_eq!(o2.unknowns_high_water, o1.unknowns_high_water);
 }
@@ -422,10 +421,10 @@ fn pruned_placement_equals_brute_force() {
     };
     for (c, centre) in centres.iter().enumerate() {
         let key = ClassKey { origin: RobotId(1), counter: c as u32 };
-        let i = g.new_class(key, key, SimTime(0));
+        let i = g.new_class(key, key);
         let data: Vec<f32> = (0..10).flat_map(|_| noisy(&mut rng, centre, 0.35)).collect();
         let metas: Vec<SampleMeta> = (0..10).map(|m| meta(c as u64 * 100 + m, 1, 17)).collect();
-        g.extend_class(i, &data, &metas, SimTime(0));
+        g.extend_class(i, &data, &metas, None, SimTime(0));
     }
     let mut placed = [0, 0];
     for trial in 0..200 {
@@ -468,4 +467,18 @@ fn a_later_summary_sees_classes_added_earlier_in_the_same_offer() {
     assert_eq!((r.classes_added, r.classes_merged), (1, 1), "{r:?}");
     assert_eq!(g.class_count(), 1);
     assert_eq!(g.snapshot().classes[0].members.len(), 6);
+}
+
+#[test]
+fn an_offer_to_a_peer_leaves_out_what_came_only_from_it() {
+    let mut a = gallery(small_cfg());
+    two_people(&mut a);
+    let offer = offer_all(&mut a);
+    let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
+    b.merge(SimTime(2000), &offer);
+    let all = |to| OfferRequest { to, classes_since: Some(SimTime(1500)), unknowns_after: None };
+    // Everything b holds came from robot 1: nothing is news to robot 1, all of it to robot 3.
+    assert!(b.offer(SimTime(2100), &all(Some(RobotId(1)))).classes.is_empty());
+    assert_eq!(b.offer(SimTime(2100), &all(Some(RobotId(3)))).classes.len(), 2);
+    assert_eq!(b.offer(SimTime(2100), &all(None)).classes.len(), 2);
 }
