@@ -54,8 +54,11 @@ impl Checker {
             self.push(field, msg.to_owned());
         }
     }
-    pub fn merge(&mut self, other: Checker) {
-        self.errors.extend(other.errors);
+    /// Check a nested section, its fields named `prefix` + field.
+    pub fn section(&mut self, prefix: &str, check: impl FnOnce(&mut Checker)) {
+        let mut inner = Checker::new(&format!("{}{prefix}", self.prefix));
+        check(&mut inner);
+        self.errors.extend(inner.errors);
     }
     pub fn finish(self) -> Result<(), ConfigErrors> {
         if self.errors.is_empty() { Ok(()) } else { Err(ConfigErrors(self.errors)) }

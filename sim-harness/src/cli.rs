@@ -151,10 +151,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 
 fn calibrate_cmd(args: CalibrateArgs) -> anyhow::Result<()> {
     let cfg = match &args.config {
-        Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
-            toml::from_str::<RunConfig>(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message()))?
-        }
+        Some(path) => RunConfig::load(path)?,
         None => RunConfig::default(),
     };
     cfg.validate()?;
@@ -217,10 +214,7 @@ fn experiment_cmd(args: ExperimentArgs) -> anyhow::Result<()> {
 /// Apply the flags to a config (file values first, flags override).
 pub fn run_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
     let mut cfg = match &args.config {
-        Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
-            toml::from_str::<RunConfig>(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message()))?
-        }
+        Some(path) => RunConfig::load(path)?,
         None => RunConfig::default(),
     };
     let mut bad = Vec::new();

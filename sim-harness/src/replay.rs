@@ -61,8 +61,8 @@ impl ReplayConfig {
         let mut c = Checker::new("");
         c.range_open_low("rate_hz", self.rate_hz, 0.0, 1e9);
         c.at_least("max_rank", self.max_rank, 10);
-        self.gallery.check(&mut c);
-        self.baseline.check(&mut c);
+        c.section("gallery.", |c| self.gallery.check(c));
+        c.section("baseline.", |c| self.baseline.check(c));
         c.finish()
     }
 

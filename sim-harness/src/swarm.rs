@@ -68,6 +68,13 @@ impl Default for RunConfig {
 }
 
 impl RunConfig {
+    /// Read a TOML run config (not yet validated).
+    pub fn load(path: &std::path::Path) -> anyhow::Result<RunConfig> {
+        let text =
+            std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
+        toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message()))
+    }
+
     /// Every bad value, at once.
     pub fn validate(&self) -> Result<(), ConfigErrors> {
         let mut c = Checker::new("");
@@ -78,21 +85,11 @@ impl RunConfig {
         c.at_least("curve_queries", self.curve_queries, 1);
         c.range_open_low("exchange_period_secs", self.exchange_period_secs, 0.0, 1e6);
         c.range_open_low("peer_timeout_secs", self.peer_timeout_secs, 0.0, 1e6);
-        let mut w = Checker::new("world.");
-        self.world.check(&mut w);
-        c.merge(w);
-        let mut r = Checker::new("radio.");
-        self.radio.check(&mut r);
-        c.merge(r);
-        let mut g = Checker::new("gallery.");
-        self.gallery.check(&mut g);
-        c.merge(g);
-        let mut b = Checker::new("baseline.");
-        self.baseline.check(&mut b);
-        c.merge(b);
-        let mut x = Checker::new("exchange.");
-        self.exchange.check(&mut x);
-        c.merge(x);
+        c.section("world.", |c| self.world.check(c));
+        c.section("radio.", |c| self.radio.check(c));
+        c.section("gallery.", |c| self.gallery.check(c));
+        c.section("baseline.", |c| self.baseline.check(c));
+        c.section("exchange.", |c| self.exchange.check(c));
         c.finish()
     }
 
