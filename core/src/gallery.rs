@@ -29,6 +29,34 @@ struct Candidate {
     data: Vec<f32>,
     metas: Vec<SampleMeta>,
     seqs: Vec<u64>,
+    /// Sum of the members (f64), their mean direction, and the angle from it to the farthest
+    /// member: a ball that bounds every member, for exact pruning of the nearest-member search.
+    sum: Vec<f64>,
+    centroid: Vec<f32>,
+    radius_rad: f64,
+}
+
+impl Candidate {
+    fn refresh(&mut self, dim: usize) {
+        let norm = self.sum.iter().map(|v| v * v).sum::<f64>().sqrt();
+        self.centroid.resize(dim, 0.0);
+        if norm > 1e-12 {
+            for (c, v) in self.centroid.iter_mut().zip(&self.sum) {
+                *c = (v / norm) as f32;
+            }
+        }
+        let mut dots = vec![0.0f32; self.metas.len()];
+        kernels::dots_rows(&self.data, &self.centroid, &mut dots);
+        let lowest = dots.iter().copied().fold(1.0f32, f32::min);
+        self.radius_rad = f64::from(lowest).clamp(-1.0, 1.0).acos();
+    }
+
+    fn add_to_sum(&mut self, x: &[f32], sign: f64) {
+        self.sum.resize(x.len(), 0.0);
+        for (s, &v) in self.sum.iter_mut().zip(x) {
+            *s += sign * f64::from(v);
+        }
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -131,7 +159,14 @@ impl SwarmReidGallery {
     fn add_candidate(&mut self, sample: Sample) {
         let x = sample.embedding();
         let mut best: Option<(usize, f32)> = None;
+        // Angular distance is a metric: a candidate whose bounding ball lies farther than
+        // acos(1 - eps_init) from x has no member within eps_init, so it cannot be chosen.
+        let reach = f64::from(1.0 - self.cfg.eps_init).clamp(-1.0, 1.0).acos() + 1e-3;
         for (c, cand) in self.candidates.iter().enumerate() {
+            let to_centre = f64::from(kernels::dot(&cand.centroid, x)).clamp(-1.0, 1.0).acos();
+            if to_centre - cand.radius_rad > reach {
+                continue;
+            }
             self.scratch.clear();
             self.scratch.resize(cand.metas.len(), 0.0);
             kernels::dots_rows(&cand.data, x, &mut self.scratch);
@@ -139,6 +174,18 @@ impl SwarmReidGallery {
             if best.is_none_or(|(_, b)| near > b) {
                 best = Some((c, near));
             }
+        }
+        if cfg!(debug_assertions) {
+            // The pruning is exact: the brute-force search picks the same candidate.
+            let mut brute: Option<(usize, f32)> = None;
+            for (c, cand) in self.candidates.iter().enumerate() {
+                let near = cand.data.chunks_exact(self.dim).map(|m| kernels::dot(m, x)).fold(f32::NEG_INFINITY, f32::max);
+                if brute.is_none_or(|(_, b)| near > b) {
+                    brute = Some((c, near));
+                }
+            }
+            let within = |b: Option<(usize, f32)>| b.filter(|&(_, sim)| 1.0 - sim <= self.cfg.eps_init).map(|(c, _)| c);
+            debug_assert_eq!(within(best), within(brute));
         }
         let seq = self.next_seq;
         self.next_seq += 1;
@@ -153,6 +200,8 @@ impl SwarmReidGallery {
         cand.data.extend_from_slice(x);
         cand.metas.push(sample.meta);
         cand.seqs.push(seq);
+        cand.add_to_sum(x, 1.0);
+        cand.refresh(self.dim);
         self.candidate_samples += 1;
         // Bounded like the unknown buffer: drop the oldest candidate sample.
         while self.candidate_samples > self.cfg.unknown_capacity {
@@ -160,9 +209,13 @@ impl SwarmReidGallery {
                 break;
             };
             let cand = &mut self.candidates[oldest];
-            cand.data.drain(..self.dim);
+            let first: Vec<f32> = cand.data.drain(..self.dim).collect();
+            cand.add_to_sum(&first, -1.0);
             cand.metas.remove(0);
             cand.seqs.remove(0);
+            if !cand.metas.is_empty() {
+                cand.refresh(self.dim);
+            }
             self.candidate_samples -= 1;
             self.stats.unknown_overflow += 1;
             if cand.metas.is_empty() {
