@@ -43,9 +43,20 @@ pub fn dbscan(points: &[f32], dim: usize, eps: f32, min_samples: usize) -> Label
     kernels::gemm_nt(points, points, dim, &mut gram);
     // distance <= eps  <=>  dot >= 1 - eps
     let min_sim = 1.0 - eps;
-    let is_core: Vec<bool> =
-        gram.chunks_exact(n).map(|row| row.iter().filter(|&&s| s >= min_sim).count() >= min_samples).collect();
+    let neighbours: Vec<Vec<usize>> = gram
+        .chunks_exact(n)
+        .enumerate()
+        .map(|(i, row)| (0..n).filter(|&j| j != i && row[j] >= min_sim).collect())
+        .collect();
+    dbscan_graph(&neighbours, min_samples)
+}
 
+/// DBSCAN on a precomputed neighbourhood graph: `neighbours[i]` lists, in ascending order, the
+/// points within eps of point i (itself excluded). A point is core when it has at least
+/// `min_samples - 1` neighbours.
+pub fn dbscan_graph(neighbours: &[Vec<usize>], min_samples: usize) -> Labels {
+    let n = neighbours.len();
+    let is_core: Vec<bool> = neighbours.iter().map(|nb| nb.len() + 1 >= min_samples).collect();
     let mut labels: Vec<Option<usize>> = vec![None; n];
     let mut n_clusters = 0;
     let mut stack = Vec::new();
@@ -59,8 +70,8 @@ pub fn dbscan(points: &[f32], dim: usize, eps: f32, min_samples: usize) -> Label
         stack.push(start);
         while let Some(p) = stack.pop() {
             // Only core points extend a cluster; border points join it and stop.
-            for (q, &s) in gram[p * n..(p + 1) * n].iter().enumerate() {
-                if s >= min_sim && labels[q].is_none() {
+            for &q in &neighbours[p] {
+                if labels[q].is_none() {
                     labels[q] = Some(cluster);
                     if is_core[q] {
                         stack.push(q);

@@ -138,11 +138,21 @@ pub fn evaluate(
             order.extend((0..ng as u32).filter(|&g| keep(g as usize) && gallery.labels[g as usize] == ql));
             order.sort_unstable_by(|&a, &b| row[b as usize].total_cmp(&row[a as usize]).then(a.cmp(&b)));
             let mut ahead = vec![0usize; order.len()];
-            for g in (0..ng as u32).filter(|&g| keep(g as usize) && gallery.labels[g as usize] != ql) {
-                // The first relevant sample this one ranks before; it is ahead of all after it.
-                let pos = order.partition_point(|&r| before(r, g));
-                if pos < ahead.len() {
-                    ahead[pos] += 1;
+            if let Some(&last) = order.last() {
+                let floor = row[last as usize];
+                // (The camera filter only removes samples of the query's label, so every
+                // irrelevant sample counts.)
+                for (g, &sim) in row.iter().enumerate() {
+                    // Ranked after every relevant sample: it changes no precision. Most of the
+                    // gallery is here, so one comparison settles it.
+                    if sim < floor || gallery.labels[g] == ql {
+                        continue;
+                    }
+                    // The first relevant sample this one ranks before; it is ahead of all after.
+                    let pos = order.partition_point(|&r| before(r, g as u32));
+                    if pos < ahead.len() {
+                        ahead[pos] += 1;
+                    }
                 }
             }
             let mut first_hit = None;

@@ -9,13 +9,13 @@
 
 use crate::class::Class;
 use crate::config::{EvictionRule, ExchangeConfig, GalleryConfig};
-use crate::dbscan;
 use crate::engine::{Decision, Engine, GallerySnapshot, SnapshotClass, Stats};
 use crate::ids::{ClassKey, ObservationId, RobotId, SimTime};
 use crate::kernels;
 use crate::offer::{BoundedMap, BoundedSet, ClassSummary, Embedding, MergeReport, Offer, OfferRequest, SharedSample};
 use crate::sample::{Observation, Sample, SampleMeta};
-use std::collections::{HashMap, VecDeque};
+use crate::unknown::UnknownBuffer;
+use std::collections::HashMap;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Phase {
@@ -59,13 +59,6 @@ impl Candidate {
     }
 }
 
-#[derive(Clone, Debug)]
-struct Unknown {
-    embedding: Vec<f32>,
-    meta: SampleMeta,
-    seq: u64,
-}
-
 /// Where a new cluster (local or remote) went.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Placement {
@@ -93,7 +86,7 @@ pub struct SwarmReidGallery {
     aliases: BoundedMap<ClassKey, usize>,
     /// Remote observations already taken or refused as duplicates.
     seen: BoundedSet<(RobotId, ObservationId)>,
-    unknowns: VecDeque<Unknown>,
+    unknowns: UnknownBuffer,
     since_cluster: usize,
     next_seq: u64,
     next_counter: u32,
@@ -105,6 +98,7 @@ pub struct SwarmReidGallery {
 impl SwarmReidGallery {
     /// A new, empty gallery. Both configs must have passed `validate()`.
     pub fn new(robot: RobotId, dim: usize, cfg: GalleryConfig, xcfg: ExchangeConfig) -> SwarmReidGallery {
+        let unknowns = UnknownBuffer::new(dim, cfg.dbscan_eps, cfg.unknown_capacity);
         SwarmReidGallery {
             aliases: BoundedMap::new(xcfg.max_aliases),
             seen: BoundedSet::new(xcfg.max_seen),
@@ -119,7 +113,7 @@ impl SwarmReidGallery {
             classes: Vec::new(),
             centroids: Vec::new(),
             by_key: HashMap::new(),
-            unknowns: VecDeque::new(),
+            unknowns,
             since_cluster: 0,
             next_seq: 0,
             next_counter: 0,
@@ -179,7 +173,8 @@ impl SwarmReidGallery {
             // The pruning is exact: the brute-force search picks the same candidate.
             let mut brute: Option<(usize, f32)> = None;
             for (c, cand) in self.candidates.iter().enumerate() {
-                let near = cand.data.chunks_exact(self.dim).map(|m| kernels::dot(m, x)).fold(f32::NEG_INFINITY, f32::max);
+                let near =
+                    cand.data.chunks_exact(self.dim).map(|m| kernels::dot(m, x)).fold(f32::NEG_INFINITY, f32::max);
                 if brute.is_none_or(|(_, b)| near > b) {
                     brute = Some((c, near));
                 }
@@ -479,12 +474,9 @@ impl SwarmReidGallery {
 
     fn buffer_unknown(&mut self, embedding: Vec<f32>, meta: SampleMeta) {
         self.next_seq += 1;
-        self.unknowns.push_back(Unknown { embedding, meta, seq: self.next_seq });
+        let dropped = self.unknowns.push(&embedding, meta, self.next_seq);
+        self.stats.unknown_overflow += dropped as u64;
         self.since_cluster += 1;
-        while self.unknowns.len() > self.cfg.unknown_capacity {
-            self.unknowns.pop_front();
-            self.stats.unknown_overflow += 1;
-        }
     }
 
     fn maybe_cluster(&mut self, now: SimTime) {
@@ -499,13 +491,11 @@ impl SwarmReidGallery {
         self.since_cluster = 0;
         self.stats.clustering_runs += 1;
         let d = self.dim;
-        let mut data = Vec::with_capacity(self.unknowns.len() * d);
-        for u in &self.unknowns {
-            data.extend_from_slice(&u.embedding);
-        }
-        let labels = dbscan::dbscan(&data, d, self.cfg.dbscan_eps, self.cfg.dbscan_min_samples);
+        let labels = self.unknowns.dbscan(self.cfg.dbscan_min_samples);
+        let entries: Vec<(&[f32], &SampleMeta, u64)> = self.unknowns.iter().collect();
         let mut keep: Vec<bool> = labels.labels.iter().map(Option::is_some).collect();
         self.stats.noise_deleted += keep.iter().filter(|k| !**k).count() as u64;
+        let mut clusters = Vec::new();
         for members in labels.clusters() {
             if members.len() < self.cfg.min_class_size {
                 continue;
@@ -513,15 +503,17 @@ impl SwarmReidGallery {
             let mut rows = Vec::with_capacity(members.len() * d);
             let mut metas = Vec::with_capacity(members.len());
             for &m in &members {
-                rows.extend_from_slice(&self.unknowns[m].embedding);
-                metas.push(self.unknowns[m].meta);
+                rows.extend_from_slice(entries[m].0);
+                metas.push(*entries[m].1);
                 keep[m] = false;
             }
+            clusters.push((rows, metas));
+        }
+        self.unknowns.retain(&keep);
+        for (rows, metas) in clusters {
             let place = self.place_cluster(&rows);
             self.absorb_cluster(place, &rows, &metas, now);
         }
-        let mut k = keep.into_iter();
-        self.unknowns.retain(|_| k.next().unwrap_or(false));
     }
 
     /// Eq. 5, restricted to the candidate classes: where a new cluster `C_w` (rows of `data`)
@@ -776,15 +768,12 @@ impl Engine for SwarmReidGallery {
         let mut unknowns = Vec::new();
         let mut high_water = req.unknowns_after.unwrap_or(0);
         if let Some(after) = req.unknowns_after {
-            for u in self.unknowns.iter().filter(|u| u.seq > after && u.meta.origin == self.robot) {
+            for (x, meta, seq) in self.unknowns.iter().filter(|u| u.2 > after && u.1.origin == self.robot) {
                 if unknowns.len() >= self.xcfg.max_unknowns_per_offer {
                     break;
                 }
-                unknowns.push(SharedSample {
-                    meta: u.meta,
-                    embedding: Embedding::encode(&u.embedding, self.xcfg.quantize_f16),
-                });
-                high_water = u.seq;
+                unknowns.push(SharedSample { meta: *meta, embedding: Embedding::encode(x, self.xcfg.quantize_f16) });
+                high_water = seq;
             }
         }
         Offer { from: self.robot, created_at: now, classes, unknowns, unknowns_high_water: high_water }

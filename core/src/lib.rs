@@ -24,6 +24,7 @@ pub mod node;
 pub mod offer;
 pub mod sample;
 pub mod synth;
+mod unknown;
 
 pub use baseline::BaselineGallery;
 pub use config::{BaselineConfig, ConfigErrors, EvictionRule, ExchangeConfig, GalleryConfig};
