@@ -63,25 +63,29 @@ fn header(title: &str) -> String {
     )
 }
 
+/// A tick label with as many decimals as the axis' span needs.
+fn tick(v: f64, span: f64) -> String {
+    let decimals = if span >= 20.0 {
+        0
+    } else if span >= 2.0 {
+        1
+    } else {
+        2
+    };
+    format!("{v:.decimals$}")
+}
+
 fn axes(s: &mut String, x_label: &str, y_label: &str, (x0, x1): (f64, f64), (y0, y1): (f64, f64)) {
     let _ = writeln!(s, r#"<line x1="{M}" y1="{}" x2="{}" y2="{}" stroke="black"/>"#, H - M, W - M, H - M);
     let _ = writeln!(s, r#"<line x1="{M}" y1="{M}" x2="{M}" y2="{}" stroke="black"/>"#, H - M);
     for k in 0..=4 {
         let f = k as f64 / 4.0;
         let (x, y) = (M + f * (W - 2.0 * M), H - M - f * (H - 2.0 * M));
-        let _ = writeln!(
-            s,
-            r#"<text x="{x:.0}" y="{:.0}" font-size="11" text-anchor="middle">{:.3}</text>"#,
-            H - M + 15.0,
-            x0 + f * (x1 - x0)
-        );
-        let _ = writeln!(
-            s,
-            r#"<text x="{:.0}" y="{:.0}" font-size="11" text-anchor="end">{:.3}</text>"#,
-            M - 4.0,
-            y + 4.0,
-            y0 + f * (y1 - y0)
-        );
+        let (xv, yv) = (tick(x0 + f * (x1 - x0), x1 - x0), tick(y0 + f * (y1 - y0), y1 - y0));
+        let _ =
+            writeln!(s, r#"<text x="{x:.0}" y="{:.0}" font-size="11" text-anchor="middle">{xv}</text>"#, H - M + 15.0);
+        let _ =
+            writeln!(s, r#"<text x="{:.0}" y="{:.0}" font-size="11" text-anchor="end">{yv}</text>"#, M - 4.0, y + 4.0);
     }
     let _ = writeln!(
         s,
