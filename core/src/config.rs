@@ -96,9 +96,8 @@ pub struct GalleryConfig {
     pub min_classes: usize,
     /// ...or (*chosen*) when this much time has passed since the first sample and at least one
     /// candidate is promotable: a robot may never see `min_classes` people. Ten minutes: in the
-    /// simulated world a one-minute time-out left a handful of classes, and the ratio test then
-    /// absorbs newcomers into them (CMC@1 / mAP without communication 0.78 / 0.79 at 600 s;
-    /// 3.5 classes for 17 people at 60 s).
+    /// simulated world a one-minute time-out left a few classes, and the ratio test then absorbs
+    /// newcomers into them (README, "Choices and deviations").
     pub init_timeout_secs: f64,
     /// nu, the softmax temperature.
     pub nu: f32,
