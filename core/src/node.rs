@@ -349,6 +349,8 @@ mod tests {
             v
         };
         assert_eq!(ids(&a), ids(&b));
+        // The next exchange falls due one period after the meeting's first.
+        assert_eq!(a.poll_timeout(), Some(SimTime::from_secs_f64(8.0)));
         // Within the exchange period nothing is offered again; after it, only news (none).
         let out = step(&mut a, &mut b, 7.0, 0.0, 3.0, (vec![], vec![]));
         assert!(out.iter().all(|o| !matches!(o, Outgoing::Offer { .. })));

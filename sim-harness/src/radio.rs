@@ -44,23 +44,15 @@ impl RadioConfig {
 pub struct Radio {
     cfg: RadioConfig,
     rng: SplitMix64,
-    pub sent: u64,
-    pub dropped_range: u64,
-    pub dropped_loss: u64,
 }
 
 impl Radio {
     pub fn new(cfg: RadioConfig, seed: u64) -> Radio {
-        Radio { cfg, rng: SplitMix64::new(seed ^ 0x0AD1_0000), sent: 0, dropped_range: 0, dropped_loss: 0 }
-    }
-
-    pub fn config(&self) -> &RadioConfig {
-        &self.cfg
+        Radio { cfg, rng: SplitMix64::new(seed ^ 0x0AD1_0000) }
     }
 
     /// Does a message sent at `from` reach `to`?
     pub fn delivers(&mut self, from: &Pose, to: &Pose) -> bool {
-        self.sent += 1;
         let d = from.distance_m(to);
         let in_range = match self.cfg.radius_m {
             None => true,
@@ -72,14 +64,6 @@ impl Radio {
                 margin_db + self.cfg.shadowing_db * self.rng.normal() >= 0.0
             }
         };
-        if !in_range {
-            self.dropped_range += 1;
-            return false;
-        }
-        if self.cfg.packet_loss > 0.0 && self.rng.next_f64() < self.cfg.packet_loss {
-            self.dropped_loss += 1;
-            return false;
-        }
-        true
+        in_range && !(self.cfg.packet_loss > 0.0 && self.rng.next_f64() < self.cfg.packet_loss)
     }
 }

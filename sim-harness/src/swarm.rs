@@ -169,10 +169,6 @@ impl InProcessFleet {
             traffic: Traffic::default(),
         }
     }
-
-    pub fn nodes(&self) -> &[Node] {
-        &self.nodes
-    }
 }
 
 impl Fleet for InProcessFleet {

@@ -211,11 +211,6 @@ impl World {
         self.step as f64 * self.cfg.dt_secs
     }
 
-    /// People present now.
-    pub fn present(&self) -> usize {
-        self.people.iter().filter(|p| p.present).count()
-    }
-
     /// Is (x, y) inside the arena and clear of obstacles by `margin`?
     pub fn free(&self, x: f64, y: f64, margin: f64) -> bool {
         is_free(&self.cfg, &self.obstacles, x, y, margin)
