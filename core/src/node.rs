@@ -222,8 +222,10 @@ impl Node {
             let offer = self.engine.offer(now, &req);
             let view = self.peers.get_mut(&peer).expect("peer present: looked up above");
             if classes_since.is_some() {
-                // Next time, only what changed after this offer was built.
-                view.classes_since = SimTime(now.0 + 1);
+                // Next time, what changed from now on: changes stamped `now` that come after
+                // this offer (a merge later in the same instant) must not be skipped; those
+                // stamped `now` that it already holds are sent again, which merges ignore.
+                view.classes_since = now;
             }
             if unknowns_after.is_some() {
                 view.unknowns_after = offer.unknowns_high_water;
@@ -359,6 +361,52 @@ mod tests {
         // Apart again: the meeting ends on both sides.
         let out = step(&mut a, &mut b, 9.0, 0.0, 30.0, (vec![], vec![]));
         assert_eq!(out.iter().filter(|o| matches!(o, Outgoing::MeetingEnded { .. })).count(), 2);
+    }
+
+    /// A class that B adopts from A in the same instant as B's offer to C reaches C at B's next
+    /// exchange (A and C are out of each other's range).
+    #[test]
+    fn gossip_forwards_what_arrived_in_the_same_instant() {
+        let mut rng = SplitMix64::new(8);
+        let mut nodes =
+            [node(1, Strategy::Galleries, 0.0), node(2, Strategy::Galleries, 4.0), node(3, Strategy::Galleries, 8.0)];
+        let xs = [0.0, 4.0, 8.0];
+        let mut id = 0;
+        // Each robot knows its own two people: axes 0-1 (A), 2-3 (B), 4-5 (C).
+        for t in 0..6 {
+            for (r, n) in nodes.iter_mut().enumerate() {
+                let obs = [
+                    seen(&mut rng, r as u32 + 1, 2 * r, 2, &mut id),
+                    seen(&mut rng, r as u32 + 1, 2 * r + 1, 2, &mut id),
+                ]
+                .concat();
+                n.on_step(SimTime::from_secs_f64(t as f64), pose(xs[r]), obs);
+            }
+        }
+        for t in [6.0, 8.0, 10.0] {
+            let now = SimTime::from_secs_f64(t);
+            for a in 0..3 {
+                for b in 0..3 {
+                    if a != b && (xs[a] - xs[b]).abs() <= 5.0 {
+                        let from = nodes[a].robot();
+                        nodes[b].on_peer(now, from, Some(pose(xs[a])));
+                    }
+                }
+            }
+            let mut offers = Vec::new();
+            for (r, n) in nodes.iter_mut().enumerate() {
+                let (_, out) = n.on_step(now, pose(xs[r]), vec![]);
+                offers.extend(out.into_iter().filter_map(|o| match o {
+                    Outgoing::Offer { to, offer } => Some((to, offer)),
+                    _ => None,
+                }));
+            }
+            for (to, offer) in offers {
+                nodes[to.0 as usize - 1].on_offer(now, &offer);
+            }
+        }
+        assert_eq!(nodes[1].engine().class_count(), 6, "B knows everyone");
+        assert_eq!(nodes[2].engine().class_count(), 6, "C learnt A's people through B");
     }
 
     #[test]
