@@ -108,6 +108,8 @@ pub struct NodeStats {
     pub offers_received: u64,
     /// Offers from a peer outside the gate (or of unknown pose): dropped.
     pub offers_out_of_range: u64,
+    /// Offers received while the strategy is `none`: dropped.
+    pub offers_ignored: u64,
     pub meetings: u64,
 }
 
@@ -241,8 +243,11 @@ impl Node {
     /// A peer's offer: dropped (and counted) when the peer is outside the gate, else merged.
     pub fn on_offer(&mut self, now: SimTime, offer: &Offer) -> Option<MergeReport> {
         self.stats.offers_received += 1;
-        let in_range = self.peers.get(&offer.from).is_some_and(|v| self.in_range(v));
-        if !in_range || self.cfg.strategy == Strategy::None {
+        if self.cfg.strategy == Strategy::None {
+            self.stats.offers_ignored += 1;
+            return None;
+        }
+        if !self.peers.get(&offer.from).is_some_and(|v| self.in_range(v)) {
             self.stats.offers_out_of_range += 1;
             return None;
         }
