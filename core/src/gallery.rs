@@ -123,10 +123,6 @@ impl SwarmReidGallery {
         }
     }
 
-    pub fn config(&self) -> &GalleryConfig {
-        &self.cfg
-    }
-
     /// True once initialisation has promoted its candidate classes.
     pub fn initialised(&self) -> bool {
         self.phase == Phase::General

@@ -31,6 +31,21 @@ impl Method {
             Method::Baseline => "baseline",
         }
     }
+
+    /// One robot's engine of this method (the other method's config is unused).
+    pub fn engine(
+        self,
+        robot: RobotId,
+        dim: usize,
+        gallery: &GalleryConfig,
+        baseline: &BaselineConfig,
+        exchange: &ExchangeConfig,
+    ) -> Box<dyn Engine> {
+        match self {
+            Method::SwarmReid => Box::new(SwarmReidGallery::new(robot, dim, gallery.clone(), exchange.clone())),
+            Method::Baseline => Box::new(BaselineGallery::new(robot, dim, baseline.clone(), exchange.clone())),
+        }
+    }
 }
 
 /// The `--config` file of `replay`: TOML, every field optional.
@@ -121,22 +136,12 @@ pub struct ReplayOutcome {
     pub snapshot: GallerySnapshot,
 }
 
-/// Build the engine a method names.
-pub fn engine(method: Method, robot: RobotId, dim: usize, cfg: &ReplayConfig) -> Box<dyn Engine> {
-    match method {
-        Method::SwarmReid => {
-            Box::new(SwarmReidGallery::new(robot, dim, cfg.gallery.clone(), ExchangeConfig::default()))
-        }
-        Method::Baseline => Box::new(BaselineGallery::new(robot, dim, cfg.baseline.clone(), ExchangeConfig::default())),
-    }
-}
-
 /// Run one gallery over `stream`. `progress` is called with the number of rows done.
 #[allow(clippy::disallowed_methods)] // wall-clock timing of the run is reported, never used
 pub fn replay(stream: &Stream, method: Method, cfg: &ReplayConfig, mut progress: impl FnMut(usize)) -> ReplayOutcome {
     let started = std::time::Instant::now();
     let robot = RobotId(0);
-    let mut g = engine(method, robot, stream.dim, cfg);
+    let mut g = method.engine(robot, stream.dim, &cfg.gallery, &cfg.baseline, &ExchangeConfig::default());
     let mut decisions: BTreeMap<&'static str, u64> = BTreeMap::new();
     for i in 0..stream.len() {
         let meta = SampleMeta {

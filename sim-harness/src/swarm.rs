@@ -14,8 +14,8 @@ use swarm_reid_core::config::Checker;
 use swarm_reid_core::eval::{self, LabelledGallery};
 use swarm_reid_core::synth::SplitMix64;
 use swarm_reid_core::{
-    BaselineConfig, BaselineGallery, ConfigErrors, Engine, ExchangeConfig, GalleryConfig, GallerySnapshot, Node,
-    NodeConfig, Observation, ObservationId, Outgoing, Pose, RobotId, SimTime, Strategy, SwarmReidGallery,
+    BaselineConfig, ConfigErrors, ExchangeConfig, GalleryConfig, GallerySnapshot, Node, NodeConfig, Observation,
+    ObservationId, Outgoing, Pose, RobotId, SimTime, Strategy,
 };
 
 /// Everything a swarm run needs.
@@ -92,14 +92,6 @@ impl RunConfig {
         c.section("exchange.", |c| self.exchange.check(c));
         c.finish()
     }
-
-    fn engine(&self, robot: RobotId) -> Box<dyn Engine> {
-        let d = self.world.dim;
-        match self.method {
-            Method::SwarmReid => Box::new(SwarmReidGallery::new(robot, d, self.gallery.clone(), self.exchange.clone())),
-            Method::Baseline => Box::new(BaselineGallery::new(robot, d, self.baseline.clone(), self.exchange.clone())),
-        }
-    }
 }
 
 /// One robot's input for one step.
@@ -159,8 +151,15 @@ impl InProcessFleet {
             exchange_period_secs: cfg.exchange_period_secs,
             peer_timeout_secs: cfg.peer_timeout_secs,
         };
-        let nodes =
-            (0..poses.len()).map(|r| Node::new(node_cfg.clone(), cfg.engine(RobotId(r as u32)), poses[r])).collect();
+        let nodes = (0..poses.len())
+            .map(|r| {
+                Node::new(
+                    node_cfg.clone(),
+                    cfg.method.engine(RobotId(r as u32), cfg.world.dim, &cfg.gallery, &cfg.baseline, &cfg.exchange),
+                    poses[r],
+                )
+            })
+            .collect();
         InProcessFleet {
             nodes,
             radio: Radio::new(cfg.radio.clone(), cfg.seed),
