@@ -3,7 +3,7 @@
 //! cluster database on a meeting. No unknown manager, no optimisation.
 
 use crate::config::{BaselineConfig, ExchangeConfig};
-use crate::engine::{Decision, Engine, GallerySnapshot, SnapshotClass, Stats};
+use crate::engine::{Decision, Engine, GallerySnapshot, GalleryState, RestoreError, SnapshotClass, Stats};
 use crate::ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
 use crate::kernels;
 use crate::offer::{
@@ -307,6 +307,16 @@ impl Engine for BaselineGallery {
 
     fn class_count(&self) -> usize {
         self.clusters.len()
+    }
+
+    fn export(&self) -> GalleryState {
+        GalleryState { snapshot: self.snapshot(), pending: Vec::new(), next_counter: self.next_counter }
+    }
+
+    /// The baseline is the comparison method of the experiments, which never restart a robot;
+    /// resuming it (its track table and absorbed-size aliases) is not implemented.
+    fn restore(&mut self, _now: SimTime, _state: &GalleryState) -> Result<(), RestoreError> {
+        Err(RestoreError::Unsupported("baseline"))
     }
 }
 

@@ -138,6 +138,30 @@ impl GallerySnapshot {
     }
 }
 
+/// What a daemon persists to resume a gallery: the snapshot, the samples still waiting (with
+/// their vectors) and the next own class counter (so that no class id is ever reused).
+#[derive(Clone, Debug, PartialEq)]
+pub struct GalleryState {
+    pub snapshot: GallerySnapshot,
+    pub pending: Vec<Observation>,
+    pub next_counter: u32,
+}
+
+/// Why a state cannot be restored. The engine is left as it was (empty) on error.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum RestoreError {
+    #[error("the state belongs to robot {found}, this is robot {want}")]
+    WrongRobot { found: u32, want: u32 },
+    #[error("the state has {found}-d vectors, the gallery {want}-d")]
+    WrongDim { found: usize, want: usize },
+    #[error("class {class}: {reason}")]
+    BadClass { class: String, reason: String },
+    #[error("restore needs an empty gallery")]
+    NotEmpty,
+    #[error("the {0} method cannot resume from a state")]
+    Unsupported(&'static str),
+}
+
 /// A re-id method as the drivers see it: observations and peer offers in, decisions and offers
 /// out, time as an argument.
 pub trait Engine: Send {
@@ -151,4 +175,8 @@ pub trait Engine: Send {
     fn stats(&self) -> &Stats;
     /// Number of gallery classes now.
     fn class_count(&self) -> usize;
+    /// Everything needed to resume this gallery after a restart.
+    fn export(&self) -> GalleryState;
+    /// Resume an empty gallery from `state`, checked whole before anything is taken.
+    fn restore(&mut self, now: SimTime, state: &GalleryState) -> Result<(), RestoreError>;
 }

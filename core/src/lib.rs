@@ -22,13 +22,14 @@ pub mod ids;
 pub mod kernels;
 pub mod node;
 pub mod offer;
+pub mod radio;
 pub mod sample;
 pub mod synth;
 mod unknown;
 
 pub use baseline::BaselineGallery;
 pub use config::{BaselineConfig, ConfigErrors, EvictionRule, ExchangeConfig, GalleryConfig};
-pub use engine::{Decision, Engine, GallerySnapshot, SnapshotClass, Stats};
+pub use engine::{Decision, Engine, GallerySnapshot, GalleryState, RestoreError, SnapshotClass, Stats};
 pub use gallery::SwarmReidGallery;
 pub use ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
 pub use node::{Node, NodeConfig, NodeStats, Outgoing, Pose, Strategy};

@@ -5,7 +5,6 @@
 pub mod calibrate;
 pub mod cli;
 pub mod experiment;
-pub mod radio;
 pub mod replay;
 pub mod stream;
 pub mod svg;

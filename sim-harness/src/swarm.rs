@@ -5,13 +5,13 @@
 //! [`Node`]s over in-memory queues through the [`Radio`]; the socket mode (next issue) puts real
 //! daemons behind the same trait, so [`run`] is the one loop both modes use.
 
-use crate::radio::{Radio, RadioConfig};
 use crate::replay::Method;
 use crate::world::{World, WorldConfig};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use swarm_reid_core::config::Checker;
 use swarm_reid_core::eval::{self, LabelledGallery};
+use swarm_reid_core::radio::{Kind, Link, Radio, RadioConfig};
 use swarm_reid_core::synth::SplitMix64;
 use swarm_reid_core::{
     BaselineConfig, ConfigErrors, ExchangeConfig, GalleryConfig, GallerySnapshot, Node, NodeConfig, Observation,
@@ -180,7 +180,8 @@ impl Fleet for InProcessFleet {
         for a in 0..n {
             for b in 0..n {
                 if a != b {
-                    if self.radio.delivers(&self.poses[a], &self.poses[b]) {
+                    let link = Link { kind: Kind::Beacon, from: RobotId(a as u32), to: RobotId(b as u32), at: now };
+                    if self.radio.delivers(link, &self.poses[a], &self.poses[b]) {
                         self.traffic.beacons_delivered += 1;
                         self.nodes[b].on_peer(now, RobotId(a as u32), Some(self.poses[a]));
                     } else {
@@ -211,7 +212,8 @@ impl Fleet for InProcessFleet {
         }
         for (from, to, offer) in offers {
             let t = to.0 as usize;
-            if self.radio.delivers(&self.poses[from], &self.poses[t]) {
+            let link = Link { kind: Kind::Offer, from: RobotId(from as u32), to, at: now };
+            if self.radio.delivers(link, &self.poses[from], &self.poses[t]) {
                 self.traffic.offers_delivered += 1;
                 self.traffic.offer_bytes += offer.payload_bytes() as u64;
                 self.nodes[t].on_offer(now, &offer);

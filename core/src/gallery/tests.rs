@@ -482,3 +482,42 @@ fn an_offer_to_a_peer_leaves_out_what_came_only_from_it() {
     assert_eq!(b.offer(SimTime(2100), &all(Some(RobotId(3)))).classes.len(), 2);
     assert_eq!(b.offer(SimTime(2100), &all(None)).classes.len(), 2);
 }
+
+#[test]
+fn a_restored_gallery_has_the_same_classes_and_waiting_samples() {
+    let mut g = gallery(small_cfg());
+    let id = two_people(&mut g);
+    let mut half = vec![1.0, 1.0, 0.0, 0.0];
+    kernels::normalize(&mut half);
+    g.observe(SimTime(id), obs(half, id));
+    let state = g.export();
+    assert_eq!(state.pending.len(), 1);
+    let mut back = gallery(small_cfg());
+    back.restore(SimTime(id + 1), &state).unwrap();
+    assert_eq!(back.snapshot(), g.snapshot());
+    assert!(back.initialised());
+    assert_eq!(back.export().pending, state.pending);
+    // New classes never reuse an id of the restored ones.
+    assert_eq!(back.export().next_counter, state.next_counter);
+    // A restore into a non-empty gallery, or of another robot's state, is refused whole.
+    assert_eq!(back.restore(SimTime(0), &state), Err(RestoreError::NotEmpty));
+    let mut other = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
+    assert_eq!(other.restore(SimTime(0), &state), Err(RestoreError::WrongRobot { found: 1, want: 2 }));
+    let mut bad = state.clone();
+    bad.snapshot.classes[1].embeddings.pop();
+    let mut fresh = gallery(small_cfg());
+    assert!(matches!(fresh.restore(SimTime(0), &bad), Err(RestoreError::BadClass { .. })));
+    assert_eq!(fresh.class_count(), 0);
+}
+
+#[test]
+fn a_gallery_restored_during_initialisation_keeps_its_candidates() {
+    let mut g = gallery(small_cfg());
+    g.observe(SimTime(0), obs(at(4, 0, 2, 0.0), 0));
+    g.observe(SimTime(1), obs(at(4, 1, 2, 0.0), 1));
+    let state = g.export();
+    let mut back = gallery(small_cfg());
+    back.restore(SimTime(2), &state).unwrap();
+    assert!(!back.initialised());
+    assert_eq!(back.export().pending, state.pending);
+}

@@ -1,0 +1,134 @@
+//! The radio gate between robots: a hard disc of radius R_c, or a log-distance path-loss model
+//! with seeded log-normal shadowing whose median range is R_c; then independent packet loss.
+//! `radius_m = None` is a radio without range limit.
+//!
+//! Every decision is a pure function of (seed, message kind, sender, receiver, time, poses): the
+//! random draws come from a hash of those, not from a stream. So the in-process swarm and N
+//! daemons, which see the messages in different orders, drop exactly the same messages, and the
+//! sender and the receiver of a message, who both apply the gate, always agree.
+
+use crate::config::Checker;
+use crate::ids::{RobotId, SimTime};
+use crate::node::Pose;
+use crate::synth::SplitMix64;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RadioConfig {
+    /// R_c (m); `None`: no range limit.
+    pub radius_m: Option<f64>,
+    /// Use the log-distance RSSI model instead of the hard disc.
+    pub rssi: bool,
+    /// Path-loss exponent n (2 free space, 2.5-4 indoors).
+    pub path_loss_exponent: f64,
+    /// Standard deviation of the log-normal shadowing (dB).
+    pub shadowing_db: f64,
+    /// Independent loss probability of every message (beacons and offers).
+    pub packet_loss: f64,
+}
+
+impl Default for RadioConfig {
+    fn default() -> Self {
+        RadioConfig { radius_m: Some(10.0), rssi: false, path_loss_exponent: 3.0, shadowing_db: 4.0, packet_loss: 0.0 }
+    }
+}
+
+impl RadioConfig {
+    pub fn check(&self, c: &mut Checker) {
+        if let Some(r) = self.radius_m {
+            c.range("radius_m", r, 0.0, 1e6);
+        }
+        c.range("path_loss_exponent", self.path_loss_exponent, 1.0, 10.0);
+        c.range("shadowing_db", self.shadowing_db, 0.0, 40.0);
+        c.range("packet_loss", self.packet_loss, 0.0, 1.0);
+    }
+}
+
+/// What kind of message crosses the radio (each kind draws its own fate).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    Beacon = 1,
+    Offer = 2,
+}
+
+/// One message: who sends to whom, when, and what.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Link {
+    pub kind: Kind,
+    pub from: RobotId,
+    pub to: RobotId,
+    pub at: SimTime,
+}
+
+/// The radio of a run.
+#[derive(Clone, Debug)]
+pub struct Radio {
+    cfg: RadioConfig,
+    seed: u64,
+}
+
+impl Radio {
+    pub fn new(cfg: RadioConfig, seed: u64) -> Radio {
+        Radio { cfg, seed: seed ^ 0x0AD1_0000 }
+    }
+
+    pub fn config(&self) -> &RadioConfig {
+        &self.cfg
+    }
+
+    /// Does the message `link`, sent at `from`, reach `to`?
+    pub fn delivers(&self, link: Link, from: &Pose, to: &Pose) -> bool {
+        let mut rng = SplitMix64::new(
+            self.seed
+                ^ (link.kind as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+                ^ u64::from(link.from.0).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
+                ^ u64::from(link.to.0).wrapping_mul(0x1656_67B1_9E37_79F9)
+                ^ link.at.0.wrapping_mul(0x27D4_EB2F_1656_67C5),
+        );
+        let d = from.distance_m(to);
+        let in_range = match self.cfg.radius_m {
+            None => true,
+            Some(r) if !self.cfg.rssi => d <= r,
+            Some(r) => {
+                // Received power relative to the power at the median range R_c:
+                // -10 n log10(d / R_c) + N(0, sigma); delivered when it is non-negative.
+                let margin_db = -10.0 * self.cfg.path_loss_exponent * (d.max(0.1) / r.max(0.1)).log10();
+                margin_db + self.cfg.shadowing_db * rng.normal() >= 0.0
+            }
+        };
+        in_range && !(self.cfg.packet_loss > 0.0 && rng.next_f64() < self.cfg.packet_loss)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at(x: f64) -> Pose {
+        Pose { x_m: x, y_m: 0.0, heading_rad: 0.0 }
+    }
+
+    #[test]
+    fn a_decision_depends_on_the_message_not_on_the_order_of_calls() {
+        let cfg = RadioConfig { rssi: true, packet_loss: 0.3, ..RadioConfig::default() };
+        let radio = Radio::new(cfg, 7);
+        let links: Vec<Link> = (0..200)
+            .map(|t| Link { kind: Kind::Offer, from: RobotId(t % 3), to: RobotId(3), at: SimTime(t as u64 * 200_000) })
+            .collect();
+        let forward: Vec<bool> = links.iter().map(|&l| radio.delivers(l, &at(0.0), &at(9.0))).collect();
+        let backward: Vec<bool> = links.iter().rev().map(|&l| radio.delivers(l, &at(0.0), &at(9.0))).collect();
+        assert_eq!(forward, backward.into_iter().rev().collect::<Vec<_>>());
+        // Near the median range with 30 % loss, some but not all get through.
+        let through = forward.iter().filter(|&&d| d).count();
+        assert!((30..170).contains(&through), "{through}");
+    }
+
+    #[test]
+    fn the_disc_is_a_hard_edge() {
+        let radio = Radio::new(RadioConfig::default(), 1);
+        let l = Link { kind: Kind::Beacon, from: RobotId(0), to: RobotId(1), at: SimTime(0) };
+        assert!(radio.delivers(l, &at(0.0), &at(10.0)));
+        assert!(!radio.delivers(l, &at(0.0), &at(10.01)));
+    }
+}

@@ -1,0 +1,393 @@
+//! `swarm-reid-proto`: the wire contract between the world and the robots and among robots.
+//!
+//! - [`encode`] / [`decode`] are the only entry points: call sites never name the codec
+//!   (`postcard` over serde; swapping it is a change to this file alone).
+//! - Every message travels in an envelope that starts with [`WIRE_VERSION`]; a message of another
+//!   version is refused as [`DecodeError::WrongVersion`] before its body is read.
+//! - [`decode`] checks the size limit before decoding and refuses trailing bytes.
+//! - Field and variant order *are* the protocol: `tests::golden_bytes` pins them. Appending a
+//!   variant is compatible; reordering or changing a field is a new `WIRE_VERSION`.
+//! - The key expressions live in [`keys`], built in one place.
+//!
+//! These types mirror the core's but are not the core's (this crate depends on nothing of
+//! ours): the daemon and the harness convert at the boundary, so the gallery's internals never
+//! become a wire format by accident.
+
+use serde::{Deserialize, Serialize};
+
+/// Bumped on any change that an older peer would decode wrongly.
+pub const WIRE_VERSION: u16 = 1;
+
+/// Largest encoded message accepted by [`decode`]: a full gallery snapshot of 50 classes of 50
+/// 512-d members is ~5 MB; offers are bounded far below this by the exchange config.
+pub const MAX_MESSAGE_BYTES: usize = 32 * 1024 * 1024;
+
+/// A robot's pose in the world frame.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    pub x_m: f64,
+    pub y_m: f64,
+    pub heading_rad: f64,
+}
+
+/// Where a sample comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SampleMeta {
+    pub id: u64,
+    pub origin: u32,
+    pub joints_visible: u8,
+    pub observed_at_us: u64,
+    pub track: Option<u64>,
+}
+
+/// A raw observation (the receiver validates and normalises it).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Observation {
+    pub meta: SampleMeta,
+    pub embedding: Vec<f32>,
+}
+
+/// An offered vector: full precision, or IEEE half precision as raw bits.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Embedding {
+    F32(Vec<f32>),
+    F16(Vec<u16>),
+}
+
+/// A class id: the robot that created it and its counter there.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub struct ClassKey {
+    pub origin: u32,
+    pub counter: u32,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SharedSample {
+    pub meta: SampleMeta,
+    pub embedding: Embedding,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ClassSummary {
+    pub key: ClassKey,
+    pub swarm_id: ClassKey,
+    pub size: u32,
+    pub centroid: Embedding,
+    pub members: Vec<SharedSample>,
+}
+
+/// A gallery summary and unknown samples from one robot to one peer (ALGORITHM.md section 5).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Offer {
+    pub from: u32,
+    pub created_at_us: u64,
+    pub classes: Vec<ClassSummary>,
+    pub unknowns: Vec<SharedSample>,
+    pub unknowns_high_water: u64,
+}
+
+/// World -> robot: one lockstep step.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Step {
+    pub step: u64,
+    pub now_us: u64,
+    pub pose: Pose,
+    pub observations: Vec<Observation>,
+    /// The robots the world believes alive, ascending: whose beacons and exchange messages this
+    /// robot waits for in this step.
+    pub live: Vec<u32>,
+}
+
+/// A meeting as the robot's node saw it.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub enum MeetingEvent {
+    Started { peer: u32, at_us: u64 },
+    Ended { peer: u32, started_us: u64, at_us: u64 },
+}
+
+/// Cumulative radio counters of one robot (what it received).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Traffic {
+    pub offers_delivered: u64,
+    pub offers_lost: u64,
+    pub offer_bytes: u64,
+    pub beacons_delivered: u64,
+    pub beacons_lost: u64,
+}
+
+/// Robot -> world: the step is done (observations ingested, exchanges of the step merged).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Ack {
+    pub robot: u32,
+    pub step: u64,
+    pub meetings: Vec<MeetingEvent>,
+    pub traffic: Traffic,
+    /// Peers that did not answer within the step's wait and were skipped.
+    pub peers_missed: Vec<u32>,
+}
+
+/// Robot -> robots: presence and pose, once per step (or per period outside the lockstep).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Beacon {
+    pub from: u32,
+    pub step: u64,
+    pub now_us: u64,
+    pub pose: Pose,
+}
+
+/// Robot -> one peer: this step's exchange, an offer or nothing (the empty message tells the
+/// peer that nothing more comes from us in this step).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Exchange {
+    pub from: u32,
+    pub to: u32,
+    pub step: u64,
+    pub offer: Option<Offer>,
+}
+
+/// One class of a gallery snapshot.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SnapshotClass {
+    pub key: ClassKey,
+    pub swarm_id: ClassKey,
+    pub members: Vec<SampleMeta>,
+    /// `members.len() x dim`, row-major.
+    pub embeddings: Vec<f32>,
+}
+
+/// A robot's gallery: the reply to a snapshot query and the file a daemon persists.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Snapshot {
+    pub robot: u32,
+    pub dim: u32,
+    /// The last step processed (0 outside a lockstep run).
+    pub step: u64,
+    pub now_us: u64,
+    pub classes: Vec<SnapshotClass>,
+    /// Samples waiting in the unknown buffer (or initialisation candidates), with vectors.
+    pub pending: Vec<Observation>,
+    /// The next own class counter, so that a resumed gallery never reuses a class id.
+    pub next_counter: u32,
+}
+
+/// Everything that crosses a socket.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Message {
+    Step(Step),
+    Ack(Ack),
+    Beacon(Beacon),
+    Exchange(Exchange),
+    Snapshot(Snapshot),
+}
+
+impl Message {
+    /// The kind, as a metrics label.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Message::Step(_) => "step",
+            Message::Ack(_) => "ack",
+            Message::Beacon(_) => "beacon",
+            Message::Exchange(_) => "exchange",
+            Message::Snapshot(_) => "snapshot",
+        }
+    }
+}
+
+/// Why bytes were not a message.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum DecodeError {
+    #[error("message of {len} bytes exceeds the limit of {limit}")]
+    Oversized { len: usize, limit: usize },
+    #[error("wire version {got}, this build speaks {want}")]
+    WrongVersion { got: u16, want: u16 },
+    #[error("malformed message: {0}")]
+    Malformed(String),
+    #[error("{0} trailing bytes after the message")]
+    Trailing(usize),
+}
+
+impl DecodeError {
+    /// A metrics label.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            DecodeError::Oversized { .. } => "oversized",
+            DecodeError::WrongVersion { .. } => "wrong_version",
+            DecodeError::Malformed(_) => "malformed",
+            DecodeError::Trailing(_) => "trailing",
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct EnvelopeRef<'a> {
+    version: u16,
+    body: &'a Message,
+}
+
+/// The envelope: the version first, then the body.
+pub fn encode(msg: &Message) -> Vec<u8> {
+    // Serialising these plain structs into a Vec cannot fail (no maps with non-string keys, no
+    // custom serialisers); an error here would be a bug in this crate.
+    postcard::to_stdvec(&EnvelopeRef { version: WIRE_VERSION, body: msg }).expect("wire types always serialise")
+}
+
+/// [`decode_with_limit`] with [`MAX_MESSAGE_BYTES`].
+pub fn decode(bytes: &[u8]) -> Result<Message, DecodeError> {
+    decode_with_limit(bytes, MAX_MESSAGE_BYTES)
+}
+
+/// Size first, then the version, then the body; no byte may be left over.
+pub fn decode_with_limit(bytes: &[u8], limit: usize) -> Result<Message, DecodeError> {
+    if bytes.len() > limit {
+        return Err(DecodeError::Oversized { len: bytes.len(), limit });
+    }
+    let (version, rest) =
+        postcard::take_from_bytes::<u16>(bytes).map_err(|e| DecodeError::Malformed(format!("envelope: {e}")))?;
+    if version != WIRE_VERSION {
+        return Err(DecodeError::WrongVersion { got: version, want: WIRE_VERSION });
+    }
+    let (msg, rest) = postcard::take_from_bytes::<Message>(rest).map_err(|e| DecodeError::Malformed(e.to_string()))?;
+    if !rest.is_empty() {
+        return Err(DecodeError::Trailing(rest.len()));
+    }
+    Ok(msg)
+}
+
+/// The key expressions of the protocol, all under `swarm/`.
+pub mod keys {
+    /// The root every key lives under (access-control rules allow `swarm/**` only).
+    pub const ROOT: &str = "swarm";
+
+    /// World -> robot steps.
+    pub fn step(robot: u32) -> String {
+        format!("{ROOT}/{robot}/step")
+    }
+    /// Robot -> world acks.
+    pub fn ack(robot: u32) -> String {
+        format!("{ROOT}/{robot}/ack")
+    }
+    pub const ACK_ALL: &str = "swarm/*/ack";
+    /// A robot's beacons.
+    pub fn beacon(robot: u32) -> String {
+        format!("{ROOT}/{robot}/beacon")
+    }
+    pub const BEACON_ALL: &str = "swarm/*/beacon";
+    /// `from`'s exchange message to `to`.
+    pub fn exchange(to: u32, from: u32) -> String {
+        format!("{ROOT}/{to}/exchange/{from}")
+    }
+    /// Everything addressed to `to`.
+    pub fn exchange_to(to: u32) -> String {
+        format!("{ROOT}/{to}/exchange/*")
+    }
+    /// The gallery snapshot queryable.
+    pub fn snapshot(robot: u32) -> String {
+        format!("{ROOT}/{robot}/snapshot")
+    }
+    /// The liveliness token of a robot.
+    pub fn alive(robot: u32) -> String {
+        format!("{ROOT}/{robot}/alive")
+    }
+    pub const ALIVE_ALL: &str = "swarm/*/alive";
+
+    /// The robot id in `swarm/<robot>/...`.
+    pub fn robot_of(key: &str) -> Option<u32> {
+        let mut parts = key.split('/');
+        (parts.next()? == ROOT).then_some(())?;
+        parts.next()?.parse().ok()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample_offer() -> Message {
+        let meta = SampleMeta { id: 7, origin: 2, joints_visible: 17, observed_at_us: 1_000_000, track: Some(3) };
+        Message::Exchange(Exchange {
+            from: 2,
+            to: 1,
+            step: 5,
+            offer: Some(Offer {
+                from: 2,
+                created_at_us: 1_000_000,
+                classes: vec![ClassSummary {
+                    key: ClassKey { origin: 2, counter: 1 },
+                    swarm_id: ClassKey { origin: 0, counter: 4 },
+                    size: 1,
+                    centroid: Embedding::F16(vec![0x3c00, 0]),
+                    members: vec![SharedSample { meta, embedding: Embedding::F32(vec![1.0, 0.0]) }],
+                }],
+                unknowns: vec![],
+                unknowns_high_water: 9,
+            }),
+        })
+    }
+
+    #[test]
+    fn round_trip() {
+        let msgs = vec![
+            sample_offer(),
+            Message::Beacon(Beacon {
+                from: 1,
+                step: 2,
+                now_us: 400_000,
+                pose: Pose { x_m: 1.5, y_m: -2.0, heading_rad: 0.1 },
+            }),
+            Message::Ack(Ack {
+                robot: 1,
+                step: 2,
+                meetings: vec![MeetingEvent::Ended { peer: 3, started_us: 1, at_us: 2 }],
+                traffic: Traffic { offers_delivered: 1, ..Traffic::default() },
+                peers_missed: vec![4],
+            }),
+        ];
+        for m in msgs {
+            assert_eq!(decode(&encode(&m)), Ok(m));
+        }
+    }
+
+    /// Field and variant order are the protocol: these bytes change only with WIRE_VERSION.
+    #[test]
+    fn golden_bytes() {
+        let beacon = Message::Beacon(Beacon { from: 3, step: 2, now_us: 400, pose: Pose::default() });
+        let bytes = encode(&beacon);
+        let mut want = vec![WIRE_VERSION as u8, 2, 3, 2, 0x90, 0x03];
+        want.extend([0u8; 24]);
+        assert_eq!(bytes, want);
+        let offer = encode(&sample_offer());
+        assert_eq!(
+            offer,
+            [
+                1, 3, 2, 1, 5, 1, 2, 0xc0, 0x84, 0x3d, 1, 2, 1, 0, 4, 1, 1, 2, 0x80, 0x78, 0, 1, 7, 2, 17, 0xc0, 0x84,
+                0x3d, 1, 3, 0, 2, 0, 0, 0x80, 0x3f, 0, 0, 0, 0, 0, 9
+            ]
+        );
+    }
+
+    #[test]
+    fn refusals() {
+        let good = encode(&sample_offer());
+        let mut trailing = good.clone();
+        trailing.push(0);
+        assert_eq!(decode(&trailing), Err(DecodeError::Trailing(1)));
+        assert!(matches!(decode(&good[..good.len() - 3]), Err(DecodeError::Malformed(_))));
+        assert!(matches!(decode(&[]), Err(DecodeError::Malformed(_))));
+        let mut other = good.clone();
+        other[0] = 9;
+        assert_eq!(decode(&other), Err(DecodeError::WrongVersion { got: 9, want: WIRE_VERSION }));
+        assert_eq!(decode_with_limit(&good, 10), Err(DecodeError::Oversized { len: good.len(), limit: 10 }));
+        // A variant index past the end and a huge length prefix are malformed, not a panic or
+        // an allocation of the claimed size.
+        assert!(matches!(decode(&[1, 200]), Err(DecodeError::Malformed(_))));
+        assert!(matches!(decode(&[1, 0, 0, 0, 0xff, 0xff, 0xff, 0xff, 0x0f]), Err(DecodeError::Malformed(_))));
+    }
+
+    #[test]
+    fn keys_are_built_in_one_place() {
+        assert_eq!(keys::exchange(1, 2), "swarm/1/exchange/2");
+        assert_eq!(keys::robot_of(&keys::beacon(12)), Some(12));
+        assert_eq!(keys::robot_of("other/1/beacon"), None);
+        assert_eq!(keys::robot_of("swarm/x/beacon"), None);
+    }
+}
