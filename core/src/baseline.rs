@@ -309,6 +309,14 @@ impl Engine for BaselineGallery {
         self.clusters.len()
     }
 
+    fn sample_count(&self) -> usize {
+        self.clusters.iter().map(|c| c.members.len()).sum()
+    }
+
+    fn pending_count(&self) -> usize {
+        0
+    }
+
     fn export(&self) -> GalleryState {
         GalleryState { snapshot: self.snapshot(), pending: Vec::new(), next_counter: self.next_counter }
     }

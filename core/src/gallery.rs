@@ -914,6 +914,14 @@ impl Engine for SwarmReidGallery {
     fn class_count(&self) -> usize {
         self.classes.len()
     }
+
+    fn sample_count(&self) -> usize {
+        self.classes.iter().map(Class::len).sum()
+    }
+
+    fn pending_count(&self) -> usize {
+        self.unknowns.len() + self.candidate_samples
+    }
 }
 
 #[cfg(test)]

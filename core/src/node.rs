@@ -146,6 +146,16 @@ impl Node {
         self.stats
     }
 
+    /// Resume the engine from a persisted state (see [`Engine::restore`]).
+    pub fn restore(&mut self, now: SimTime, state: &crate::engine::GalleryState) -> Result<(), crate::RestoreError> {
+        self.engine.restore(now, state)
+    }
+
+    /// Peers known (heard within the time-out) and peers in a meeting now.
+    pub fn peer_counts(&self) -> (usize, usize) {
+        (self.peers.len(), self.peers.values().filter(|v| v.meeting_since.is_some()).count())
+    }
+
     fn in_range(&self, peer: &PeerView) -> bool {
         match (self.cfg.radius_m, peer.pose) {
             (None, _) => true,

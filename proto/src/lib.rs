@@ -9,11 +9,14 @@
 //!   variant is compatible; reordering or changing a field is a new `WIRE_VERSION`.
 //! - The key expressions live in [`keys`], built in one place.
 //!
-//! These types mirror the core's but are not the core's (this crate depends on nothing of
-//! ours): the daemon and the harness convert at the boundary, so the gallery's internals never
-//! become a wire format by accident.
+//! These types mirror the core's but are not the core's: by default this crate depends on
+//! nothing of ours, and the conversions (module `convert`, feature `core`) sit at the boundary,
+//! so the gallery's internals never become a wire format by accident.
 
 use serde::{Deserialize, Serialize};
+
+#[cfg(feature = "core")]
+pub mod convert;
 
 /// Bumped on any change that an older peer would decode wrongly.
 pub const WIRE_VERSION: u16 = 1;

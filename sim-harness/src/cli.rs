@@ -127,7 +127,7 @@ pub struct ReplayArgs {
     /// Rows of the --demo stream (queries included).
     #[arg(long, default_value_t = 20_000, requires = "demo")]
     pub samples: usize,
-    #[arg(long, value_enum, default_value_t = Method::SwarmReid)]
+    #[arg(long, default_value_t = Method::SwarmReid)]
     pub method: Method,
     /// TOML file: rate_hz, max_rank, [gallery], [baseline].
     #[arg(long)]

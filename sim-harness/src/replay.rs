@@ -12,41 +12,11 @@ use std::path::Path;
 use swarm_reid_core::config::Checker;
 use swarm_reid_core::eval;
 use swarm_reid_core::{
-    BaselineConfig, BaselineGallery, ConfigErrors, Engine, ExchangeConfig, GalleryConfig, GallerySnapshot, Observation,
-    ObservationId, RejectReason, RobotId, SampleMeta, SimTime, SwarmReidGallery, TrackId, kernels,
+    BaselineConfig, ConfigErrors, ExchangeConfig, GalleryConfig, GallerySnapshot, Observation, ObservationId,
+    RejectReason, RobotId, SampleMeta, SimTime, TrackId, kernels,
 };
 
-/// Which re-id method to run.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum Method {
-    SwarmReid,
-    Baseline,
-}
-
-impl Method {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Method::SwarmReid => "swarm-reid",
-            Method::Baseline => "baseline",
-        }
-    }
-
-    /// One robot's engine of this method (the other method's config is unused).
-    pub fn engine(
-        self,
-        robot: RobotId,
-        dim: usize,
-        gallery: &GalleryConfig,
-        baseline: &BaselineConfig,
-        exchange: &ExchangeConfig,
-    ) -> Box<dyn Engine> {
-        match self {
-            Method::SwarmReid => Box::new(SwarmReidGallery::new(robot, dim, gallery.clone(), exchange.clone())),
-            Method::Baseline => Box::new(BaselineGallery::new(robot, dim, baseline.clone(), exchange.clone())),
-        }
-    }
-}
+pub use swarm_reid_core::Method;
 
 /// The `--config` file of `replay`: TOML, every field optional.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

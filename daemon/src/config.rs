@@ -1,0 +1,350 @@
+//! The daemon's configuration: a TOML file, then `SWARM_REID_*` environment variables, then
+//! command-line flags, each layer overriding the one before; then one validation that reports
+//! every bad value at once (ripgrep's low/high args, linkerd's config).
+//!
+//! Layering works on a TOML table: the file is parsed into a table, environment variables and
+//! `--set` flags are written into it by dotted key (`SWARM_REID_GALLERY__DBSCAN_EPS=0.2` is
+//! `gallery.dbscan_eps = 0.2`), and only then is the table turned into [`DaemonConfig`], field
+//! by field, so a type error in one section does not hide the errors of the others. zenoh's own
+//! settings stay in zenoh's JSON5 format (`zenoh.config_file`), not re-modelled here.
+
+use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use swarm_reid_core::config::Checker;
+use swarm_reid_core::radio::RadioConfig;
+use swarm_reid_core::{BaselineConfig, ExchangeConfig, GalleryConfig, Method, NodeConfig};
+
+/// Environment variables with this prefix are config keys.
+pub const ENV_PREFIX: &str = "SWARM_REID_";
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LogFormat {
+    #[default]
+    Plain,
+    Json,
+}
+
+/// zenoh settings the daemon sets itself. Without `config_file`, unset fields take the safe
+/// defaults of [`ZenohSettings::effective`]; with it, only the fields set here override the file.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ZenohSettings {
+    /// zenoh's own JSON5 config (TLS, access control, ...), read first.
+    pub config_file: Option<PathBuf>,
+    /// Endpoints to listen on (default: `tcp/127.0.0.1:0`; a robot sets its radio interface).
+    pub listen: Option<Vec<String>>,
+    /// Seed peers or a router (default: none).
+    pub connect: Option<Vec<String>>,
+    /// Multicast scouting (default: off), and its interface (default `lo`: never zenoh's
+    /// "auto", which sends scouting packets out of every network card).
+    pub multicast: Option<bool>,
+    pub multicast_interface: Option<String>,
+    /// Peers tell each other about peers (default: on): with multicast off this builds the full
+    /// mesh from one seed (zenoh peers do not forward for each other).
+    pub gossip: Option<bool>,
+}
+
+impl ZenohSettings {
+    /// `(key, JSON5 value)` pairs to write into zenoh's config.
+    pub fn effective(&self) -> Vec<(&'static str, String)> {
+        // Strings and lists of strings always serialise.
+        fn js<T: Serialize>(v: &T) -> String {
+            serde_json::to_string(v).unwrap_or_default()
+        }
+        let file = self.config_file.is_some();
+        let mut out = vec![("mode", js(&"peer"))];
+        let mut put = |key: &'static str, v: Option<String>, default: String| match (v, file) {
+            (Some(v), _) => out.push((key, v)),
+            (None, false) => out.push((key, default)),
+            (None, true) => {}
+        };
+        put("listen/endpoints", self.listen.as_ref().map(js), js(&["tcp/127.0.0.1:0"]));
+        put("connect/endpoints", self.connect.as_ref().map(js), "[]".into());
+        put("scouting/multicast/enabled", self.multicast.map(|v| js(&v)), "false".into());
+        put("scouting/multicast/interface", self.multicast_interface.as_ref().map(js), js(&"lo"));
+        put("scouting/gossip/enabled", self.gossip.map(|v| js(&v)), "true".into());
+        out
+    }
+}
+
+/// The radio gate and its seed (the seed of the run, so that every daemon and the in-process
+/// swarm drop the same messages).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+#[derive(Default)]
+pub struct GateSettings {
+    /// Off on a real robot, where the real radio is the gate.
+    pub enabled: bool,
+    pub seed: u64,
+    /// `[gate.radio]`: the disc or RSSI model of the run.
+    pub radio: RadioConfig,
+}
+
+/// Everything the daemon needs, validated by [`DaemonConfig::validate`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DaemonConfig {
+    pub robot_id: u32,
+    pub method: Method,
+    /// Embedding dimension.
+    pub dim: usize,
+    pub log_format: LogFormat,
+    /// `tracing` filter (`RUST_LOG` syntax), e.g. `info` or `swarm_reid_daemon=debug`.
+    pub log: String,
+    /// Prometheus endpoint (`/metrics`); port 0 picks a free port (printed at start).
+    pub metrics_listen: SocketAddr,
+    /// Where the gallery snapshot is kept; none: no persistence.
+    pub snapshot_dir: Option<PathBuf>,
+    /// Wall-clock period of the snapshot writes (one more is written at shutdown).
+    pub snapshot_every_secs: f64,
+    /// How long a lockstep step waits for a peer's beacon or exchange before going on without it.
+    pub step_wait_secs: f64,
+    pub node: NodeConfig,
+    pub gate: GateSettings,
+    pub zenoh: ZenohSettings,
+    pub gallery: GalleryConfig,
+    pub baseline: BaselineConfig,
+    pub exchange: ExchangeConfig,
+}
+
+impl Default for DaemonConfig {
+    fn default() -> Self {
+        DaemonConfig {
+            robot_id: 0,
+            method: Method::SwarmReid,
+            dim: 512,
+            log_format: LogFormat::Plain,
+            log: "info".into(),
+            metrics_listen: SocketAddr::from(([127, 0, 0, 1], 9464)),
+            snapshot_dir: None,
+            snapshot_every_secs: 5.0,
+            step_wait_secs: 5.0,
+            // The radio gate (when on) decides who is in range; the node trusts it.
+            node: NodeConfig { radius_m: None, ..NodeConfig::default() },
+            gate: GateSettings::default(),
+            zenoh: ZenohSettings::default(),
+            gallery: GalleryConfig::default(),
+            baseline: BaselineConfig::default(),
+            exchange: ExchangeConfig::default(),
+        }
+    }
+}
+
+/// Every problem with a configuration, one per line.
+#[derive(Debug, thiserror::Error)]
+#[error("invalid configuration:\n  {}", .0.join("\n  "))]
+pub struct ConfigError(pub Vec<String>);
+
+/// The layers, lowest first.
+#[derive(Clone, Debug, Default)]
+pub struct Layers {
+    /// `--config FILE`.
+    pub file: Option<PathBuf>,
+    /// `(name, value)` of the environment, unfiltered (the prefix is applied here).
+    pub env: Vec<(String, String)>,
+    /// `--set key=value` and the dedicated flags, in order.
+    pub overrides: Vec<(String, String)>,
+}
+
+impl DaemonConfig {
+    /// Build from the layers and validate; every problem at once.
+    pub fn load(layers: &Layers) -> Result<DaemonConfig, ConfigError> {
+        let mut errors = Vec::new();
+        let mut table = match &layers.file {
+            None => toml::Table::new(),
+            Some(path) => match std::fs::read_to_string(path) {
+                Err(e) => return Err(ConfigError(vec![format!("{}: cannot read: {e}", path.display())])),
+                Ok(text) => match text.parse::<toml::Table>() {
+                    Ok(t) => t,
+                    Err(e) => return Err(ConfigError(vec![format!("{}: {}", path.display(), e.message())])),
+                },
+            },
+        };
+        let mut env: Vec<&(String, String)> = layers.env.iter().filter(|(k, _)| k.starts_with(ENV_PREFIX)).collect();
+        env.sort();
+        for (name, value) in env {
+            let key = name[ENV_PREFIX.len()..].to_ascii_lowercase().replace("__", ".");
+            set_dotted(&mut table, &key, value, &format!("${name}"), &mut errors);
+        }
+        for (key, value) in &layers.overrides {
+            set_dotted(&mut table, key, value, &format!("--set {key}"), &mut errors);
+        }
+        let cfg = from_table(table, &mut errors);
+        if let Err(e) = cfg.validate() {
+            errors.extend(e.0);
+        }
+        if errors.is_empty() { Ok(cfg) } else { Err(ConfigError(errors)) }
+    }
+
+    /// Range and consistency checks, every one.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let mut c = Checker::new("");
+        c.range("dim", self.dim as f64, 1.0, 65_536.0);
+        c.range_open_low("snapshot_every_secs", self.snapshot_every_secs, 0.0, 86_400.0);
+        c.range_open_low("step_wait_secs", self.step_wait_secs, 0.0, 3_600.0);
+        c.section("node.", |c| self.node.check(c));
+        c.section("gate.", |c| self.gate.radio.check(c));
+        c.section("gallery.", |c| self.gallery.check(c));
+        c.section("baseline.", |c| self.baseline.check(c));
+        c.section("exchange.", |c| self.exchange.check(c));
+        let mut errors: Vec<String> = match c.finish() {
+            Ok(()) => Vec::new(),
+            Err(e) => e.0.iter().map(ToString::to_string).collect(),
+        };
+        if let Err(e) = tracing_subscriber::EnvFilter::try_new(&self.log) {
+            errors.push(format!("log: {e}"));
+        }
+        if self.zenoh.config_file.is_none()
+            && self.zenoh.listen.as_ref().is_some_and(Vec::is_empty)
+            && self.zenoh.connect.as_ref().is_none_or(Vec::is_empty)
+            && self.zenoh.multicast != Some(true)
+        {
+            errors.push("zenoh: no listen, no connect and no multicast: this daemon could never meet a peer".into());
+        }
+        if errors.is_empty() { Ok(()) } else { Err(ConfigError(errors)) }
+    }
+}
+
+/// `a.b.c = value`, the value read as TOML when it parses as such (numbers, booleans, arrays),
+/// else as a string.
+fn set_dotted(table: &mut toml::Table, key: &str, value: &str, origin: &str, errors: &mut Vec<String>) {
+    let parsed = format!("v = {value}")
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_string()));
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let Some(last) = parts.pop().filter(|l| !l.is_empty()) else {
+        errors.push(format!("{origin}: empty key"));
+        return;
+    };
+    let mut t = table;
+    for p in parts {
+        let entry = t.entry(p.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        match entry {
+            toml::Value::Table(inner) => t = inner,
+            _ => {
+                errors.push(format!("{origin}: {p} is not a section"));
+                return;
+            }
+        }
+    }
+    t.insert(last.to_string(), parsed);
+}
+
+/// Field by field, so that one bad section does not hide the others.
+fn from_table(mut table: toml::Table, errors: &mut Vec<String>) -> DaemonConfig {
+    fn take<T: serde::de::DeserializeOwned>(
+        table: &mut toml::Table,
+        key: &str,
+        into: &mut T,
+        errors: &mut Vec<String>,
+    ) {
+        if let Some(v) = table.remove(key) {
+            match v.try_into::<T>() {
+                Ok(x) => *into = x,
+                Err(e) => errors.push(format!("{key}: {}", e.message())),
+            }
+        }
+    }
+    let mut c = DaemonConfig::default();
+    take(&mut table, "robot_id", &mut c.robot_id, errors);
+    take(&mut table, "method", &mut c.method, errors);
+    take(&mut table, "dim", &mut c.dim, errors);
+    take(&mut table, "log_format", &mut c.log_format, errors);
+    take(&mut table, "log", &mut c.log, errors);
+    take(&mut table, "metrics_listen", &mut c.metrics_listen, errors);
+    take(&mut table, "snapshot_dir", &mut c.snapshot_dir, errors);
+    take(&mut table, "snapshot_every_secs", &mut c.snapshot_every_secs, errors);
+    take(&mut table, "step_wait_secs", &mut c.step_wait_secs, errors);
+    take(&mut table, "node", &mut c.node, errors);
+    take(&mut table, "gate", &mut c.gate, errors);
+    take(&mut table, "zenoh", &mut c.zenoh, errors);
+    take(&mut table, "gallery", &mut c.gallery, errors);
+    take(&mut table, "baseline", &mut c.baseline, errors);
+    take(&mut table, "exchange", &mut c.exchange, errors);
+    let mut unknown: Vec<&String> = table.keys().collect();
+    unknown.sort();
+    errors.extend(unknown.into_iter().map(|k| format!("{k}: unknown setting")));
+    c
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn layers(overrides: &[(&str, &str)]) -> Layers {
+        Layers {
+            overrides: overrides.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect(),
+            ..Layers::default()
+        }
+    }
+
+    #[test]
+    fn the_example_config_in_deploy_parses() {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/robot.toml");
+        let cfg = DaemonConfig::load(&Layers { file: Some(path), ..Layers::default() }).unwrap();
+        assert_eq!(cfg.robot_id, 1);
+        assert!(cfg.snapshot_dir.is_some());
+    }
+
+    #[test]
+    fn environment_overrides_file_and_flags_override_environment() {
+        let dir = std::env::temp_dir().join(format!("swarm-reid-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("c.toml");
+        std::fs::write(&file, "robot_id = 1\ndim = 64\n[gallery]\ndbscan_eps = 0.2\n").unwrap();
+        let l = Layers {
+            file: Some(file),
+            env: vec![
+                ("SWARM_REID_ROBOT_ID".into(), "2".into()),
+                ("SWARM_REID_GALLERY__DBSCAN_EPS".into(), "0.25".into()),
+                ("HOME".into(), "/root".into()),
+            ],
+            overrides: vec![("robot_id".into(), "3".into())],
+        };
+        let cfg = DaemonConfig::load(&l).unwrap();
+        assert_eq!((cfg.robot_id, cfg.dim, cfg.gallery.dbscan_eps), (3, 64, 0.25));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn every_bad_value_is_reported_at_once() {
+        let err = DaemonConfig::load(&layers(&[
+            ("robot_id", "minus one"),
+            ("gallery.dbscan_eps", "7"),
+            ("snapshot_every_secs", "0"),
+            ("no_such_thing", "1"),
+            ("log", "[[["),
+        ]))
+        .unwrap_err();
+        let text = err.to_string();
+        for needle in ["robot_id", "gallery.dbscan_eps", "snapshot_every_secs", "no_such_thing", "log:"] {
+            assert!(text.contains(needle), "{needle} missing from:\n{text}");
+        }
+        assert_eq!(err.0.len(), 5, "{text}");
+    }
+
+    #[test]
+    fn defaults_stay_on_loopback() {
+        let cfg = DaemonConfig::default();
+        let z: std::collections::BTreeMap<_, _> = cfg.zenoh.effective().into_iter().collect();
+        assert_eq!(z["listen/endpoints"], r#"["tcp/127.0.0.1:0"]"#);
+        assert_eq!(z["scouting/multicast/enabled"], "false");
+        assert_eq!(z["scouting/multicast/interface"], r#""lo""#);
+        assert_eq!(z["scouting/gossip/enabled"], "true");
+        assert!(cfg.metrics_listen.ip().is_loopback());
+        // With zenoh's own file, only what is set here overrides it.
+        let with_file = ZenohSettings {
+            config_file: Some("z.json5".into()),
+            connect: Some(vec!["tls/127.0.0.1:7447".into()]),
+            ..ZenohSettings::default()
+        };
+        assert_eq!(
+            with_file.effective(),
+            vec![("mode", r#""peer""#.to_string()), ("connect/endpoints", r#"["tls/127.0.0.1:7447"]"#.to_string())]
+        );
+    }
+}

@@ -1,0 +1,230 @@
+//! The daemon's Prometheus metrics (`prometheus-client`, OpenMetrics text) and the HTTP endpoint
+//! that serves them.
+//!
+//! Names: one prefix `swarmreid_`, base units, counters end in `_total`. Labels are small closed
+//! sets (reason, outcome, direction, kind, result): never a person, class or sample id.
+//! The owner loop updates the gallery gauges after every step; producers (decoders) count their
+//! refusals themselves, so a flood of bad messages never reaches the loop.
+
+use http_body_util::Full;
+use hyper::body::Bytes;
+use hyper::{Request, Response};
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use prometheus_client::metrics::info::Info;
+use prometheus_client::registry::{Registry, Unit};
+use std::convert::Infallible;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct ReasonLabel {
+    pub reason: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct OutcomeLabel {
+    pub outcome: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct ResultLabel {
+    pub result: &'static str,
+}
+
+/// One side of the exchange: `direction` in|out, `kind` of message, `result` ok or why not.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct MessageLabels {
+    pub direction: &'static str,
+    pub kind: &'static str,
+    pub result: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct BuildLabels {
+    version: &'static str,
+    wire_version: String,
+    method: &'static str,
+}
+
+/// Every metric the daemon exports.
+#[derive(Debug)]
+pub struct Metrics {
+    registry: Registry,
+    pub frames: Counter,
+    pub observations: Counter,
+    pub rejected: Family<ReasonLabel, Counter>,
+    pub decisions: Family<OutcomeLabel, Counter>,
+    pub classes: Gauge,
+    pub samples: Gauge,
+    pub unknowns: Gauge,
+    pub peers_known: Gauge,
+    pub peers_in_range: Gauge,
+    pub meetings: Counter,
+    pub meeting_duration: Histogram,
+    pub messages: Family<MessageLabels, Counter>,
+    pub bytes: Family<MessageLabels, Counter>,
+    pub merged_samples: Family<ResultLabel, Counter>,
+    pub step_latency: Histogram,
+    pub peers_missed: Counter,
+    pub snapshot_writes: Family<ResultLabel, Counter>,
+}
+
+impl Metrics {
+    pub fn new(method: &'static str) -> Metrics {
+        let mut r = Registry::with_prefix("swarmreid");
+        let m = Metrics {
+            registry: Registry::default(),
+            frames: Counter::default(),
+            observations: Counter::default(),
+            rejected: Family::default(),
+            decisions: Family::default(),
+            classes: Gauge::default(),
+            samples: Gauge::default(),
+            unknowns: Gauge::default(),
+            peers_known: Gauge::default(),
+            peers_in_range: Gauge::default(),
+            meetings: Counter::default(),
+            // 0.2 s .. ~14 min
+            meeting_duration: Histogram::new(exponential_buckets(0.2, 2.0, 13)),
+            messages: Family::default(),
+            bytes: Family::default(),
+            merged_samples: Family::default(),
+            // 50 us .. ~1.6 s
+            step_latency: Histogram::new(exponential_buckets(50e-6, 2.0, 16)),
+            peers_missed: Counter::default(),
+            snapshot_writes: Family::default(),
+        };
+        r.register("frames_ingested", "Frames (world steps or camera frames) ingested", m.frames.clone());
+        r.register("observations_ingested", "Person observations ingested", m.observations.clone());
+        r.register("samples_rejected", "Samples refused as invalid, by reason", m.rejected.clone());
+        r.register("match_decisions", "Gallery decisions on observations, by outcome", m.decisions.clone());
+        r.register("gallery_classes", "Identity classes in the gallery", m.classes.clone());
+        r.register("gallery_samples", "Samples stored in the gallery classes", m.samples.clone());
+        r.register("gallery_unknowns", "Samples waiting in the unknown buffer", m.unknowns.clone());
+        r.register("peers_known", "Peers heard from within the time-out", m.peers_known.clone());
+        r.register("peers_in_range", "Peers in a meeting (within the radio range) now", m.peers_in_range.clone());
+        r.register("meetings", "Meetings started with a peer", m.meetings.clone());
+        r.register_with_unit(
+            "meeting_duration",
+            "Duration of ended meetings (simulated or wall time)",
+            Unit::Seconds,
+            m.meeting_duration.clone(),
+        );
+        r.register(
+            "exchange_messages",
+            "Messages between world and robots, by direction, kind and result",
+            m.messages.clone(),
+        );
+        r.register_with_unit("exchange", "Bytes of those messages", Unit::Bytes, m.bytes.clone());
+        r.register("merged_samples", "Remote samples offered, by result", m.merged_samples.clone());
+        r.register_with_unit(
+            "step_latency",
+            "Wall time from a step's arrival to its acknowledgement",
+            Unit::Seconds,
+            m.step_latency.clone(),
+        );
+        r.register("peers_missed", "Peers a step went on without after the wait", m.peers_missed.clone());
+        r.register("snapshot_writes", "Gallery snapshot writes, by result", m.snapshot_writes.clone());
+        r.register(
+            "build",
+            "Build information",
+            Info::new(BuildLabels {
+                version: env!("CARGO_PKG_VERSION"),
+                wire_version: swarm_reid_proto::WIRE_VERSION.to_string(),
+                method,
+            }),
+        );
+        Metrics { registry: r, ..m }
+    }
+
+    pub fn message(&self, direction: &'static str, kind: &'static str, result: &'static str, bytes: usize) {
+        let l = MessageLabels { direction, kind, result };
+        self.messages.get_or_create(&l).inc();
+        self.bytes.get_or_create(&l).inc_by(bytes as u64);
+    }
+
+    /// The exposition (OpenMetrics text).
+    pub fn render(&self) -> String {
+        let mut s = String::new();
+        // Writing into a String cannot fail.
+        let _ = prometheus_client::encoding::text::encode(&mut s, &self.registry);
+        s
+    }
+}
+
+/// Serve `/metrics` (and `/healthz`) on `listener` until `shutdown`.
+pub async fn serve(listener: TcpListener, metrics: Arc<Metrics>, shutdown: CancellationToken) {
+    loop {
+        let (stream, _) = tokio::select! {
+            _ = shutdown.cancelled() => return,
+            accepted = listener.accept() => match accepted {
+                Ok(a) => a,
+                Err(e) => {
+                    tracing::warn!(error = %e, "metrics: accept failed");
+                    continue;
+                }
+            },
+        };
+        let metrics = metrics.clone();
+        tokio::spawn(async move {
+            let service = hyper::service::service_fn(move |req: Request<hyper::body::Incoming>| {
+                let metrics = metrics.clone();
+                async move { Ok::<_, Infallible>(respond(&req, &metrics)) }
+            });
+            let io = hyper_util::rt::TokioIo::new(stream);
+            // A client that hangs up mid-request is its own problem, not the daemon's.
+            let _ = hyper::server::conn::http1::Builder::new().serve_connection(io, service).await;
+        });
+    }
+}
+
+fn respond(req: &Request<hyper::body::Incoming>, metrics: &Metrics) -> Response<Full<Bytes>> {
+    let (status, ctype, body) = match req.uri().path() {
+        "/metrics" => (200, "application/openmetrics-text; version=1.0.0; charset=utf-8", metrics.render()),
+        "/healthz" => (200, "text/plain", "ok\n".to_string()),
+        _ => (404, "text/plain", "not found\n".to_string()),
+    };
+    let mut resp = Response::new(Full::new(Bytes::from(body)));
+    *resp.status_mut() = hyper::StatusCode::from_u16(status).unwrap_or(hyper::StatusCode::OK);
+    if let Ok(v) = hyper::header::HeaderValue::from_str(ctype) {
+        resp.headers_mut().insert(hyper::header::CONTENT_TYPE, v);
+    }
+    resp
+}
+
+/// Bind the endpoint (port 0 picks one) and report where it is.
+pub async fn bind(addr: SocketAddr) -> std::io::Result<(TcpListener, SocketAddr)> {
+    let l = TcpListener::bind(addr).await?;
+    let a = l.local_addr()?;
+    Ok((l, a))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_carry_the_prefix_and_base_units() {
+        let m = Metrics::new("swarm-reid");
+        m.message("in", "beacon", "ok", 40);
+        m.rejected.get_or_create(&ReasonLabel { reason: "non_finite" }).inc();
+        let text = m.render();
+        for name in [
+            "swarmreid_frames_ingested_total",
+            "swarmreid_samples_rejected_total{reason=\"non_finite\"} 1",
+            "swarmreid_exchange_bytes_total{direction=\"in\",kind=\"beacon\",result=\"ok\"} 40",
+            "swarmreid_step_latency_seconds_bucket",
+            "swarmreid_meeting_duration_seconds_count",
+            "swarmreid_build_info{",
+            "swarmreid_gallery_classes 0",
+        ] {
+            assert!(text.contains(name), "{name} missing:\n{text}");
+        }
+    }
+}

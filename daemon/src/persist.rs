@@ -1,0 +1,105 @@
+//! Gallery snapshots on disk: written atomically (temp file, fsync, rename, fsync of the
+//! directory), read back whole or refused.
+//!
+//! The file is one `proto` message (`Message::Snapshot`) so it carries the wire version: a file
+//! of another version, a truncated or corrupt one, or another robot's, is refused with a clear
+//! error and the daemon does not start (starting empty would overwrite the file at the next
+//! write, losing what was stored).
+
+use std::fs::File;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use swarm_reid_proto::{self as wire, Message};
+
+#[derive(Debug, thiserror::Error)]
+pub enum PersistError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a gallery snapshot of this build: {source}")]
+    Decode { path: PathBuf, source: wire::DecodeError },
+    #[error("{path}: holds a {kind} message, not a snapshot")]
+    NotASnapshot { path: PathBuf, kind: &'static str },
+    #[error("{path}: the snapshot of robot {found}, this daemon is robot {want}")]
+    WrongRobot { path: PathBuf, found: u32, want: u32 },
+}
+
+/// The snapshot file of `robot` in `dir`.
+pub fn path_of(dir: &Path, robot: u32) -> PathBuf {
+    dir.join(format!("robot-{robot}.snapshot"))
+}
+
+/// Write `bytes` to `path` so that a crash at any point leaves either the old file or the new
+/// one, never a mix.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), PersistError> {
+    let io = |source| PersistError::Io { path: path.to_path_buf(), source };
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(io)?;
+    let tmp = path.with_extension("snapshot.tmp");
+    let mut f = File::create(&tmp).map_err(io)?;
+    f.write_all(bytes).map_err(io)?;
+    f.sync_all().map_err(io)?;
+    drop(f);
+    std::fs::rename(&tmp, path).map_err(io)?;
+    // The rename itself is durable only once the directory is synced.
+    File::open(dir).and_then(|d| d.sync_all()).map_err(io)?;
+    Ok(())
+}
+
+/// Read the snapshot of `robot`; `Ok(None)` when there is none yet.
+pub fn load(dir: &Path, robot: u32) -> Result<Option<wire::Snapshot>, PersistError> {
+    let path = path_of(dir, robot);
+    let bytes = match std::fs::read(&path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(source) => return Err(PersistError::Io { path, source }),
+    };
+    match wire::decode(&bytes) {
+        Err(source) => Err(PersistError::Decode { path, source }),
+        Ok(Message::Snapshot(s)) if s.robot != robot => {
+            Err(PersistError::WrongRobot { path, found: s.robot, want: robot })
+        }
+        Ok(Message::Snapshot(s)) => Ok(Some(s)),
+        Ok(other) => Err(PersistError::NotASnapshot { path, kind: other.kind() }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn snapshot(robot: u32) -> wire::Snapshot {
+        wire::Snapshot { robot, dim: 4, step: 3, now_us: 600_000, classes: vec![], pending: vec![], next_counter: 2 }
+    }
+
+    fn tmpdir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("swarm-reid-persist-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    #[test]
+    fn round_trip_and_refusals() {
+        let dir = tmpdir("rt");
+        assert!(load(&dir, 1).unwrap().is_none());
+        let path = path_of(&dir, 1);
+        write_atomic(&path, &wire::encode(&Message::Snapshot(snapshot(1)))).unwrap();
+        assert_eq!(load(&dir, 1).unwrap(), Some(snapshot(1)));
+        assert!(!path.with_extension("snapshot.tmp").exists());
+        // Another robot's file under this robot's name.
+        write_atomic(&path, &wire::encode(&Message::Snapshot(snapshot(2)))).unwrap();
+        assert!(matches!(load(&dir, 1), Err(PersistError::WrongRobot { found: 2, .. })));
+        // A truncated file, and one of another wire version.
+        let good = wire::encode(&Message::Snapshot(snapshot(1)));
+        std::fs::write(&path, &good[..good.len() - 2]).unwrap();
+        let err = load(&dir, 1).unwrap_err();
+        assert!(err.to_string().contains("not a gallery snapshot"), "{err}");
+        let mut other = good.clone();
+        other[0] = other[0].wrapping_add(1);
+        std::fs::write(&path, &other).unwrap();
+        assert!(matches!(
+            load(&dir, 1),
+            Err(PersistError::Decode { source: wire::DecodeError::WrongVersion { .. }, .. })
+        ));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

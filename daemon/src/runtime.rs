@@ -1,0 +1,704 @@
+//! The daemon: one owner loop over a closed [`Event`] enum that drives the core's [`Node`].
+//!
+//! Producers (one task per zenoh subscriber, the queryable, the liveliness watcher) decode what
+//! arrives, count and drop what is bad, and send the rest on one bounded channel; the loop owns
+//! the node and everything it decides (dora's daemon, STYLE.md section 3). The loop never waits
+//! on anything only it can serve: a lockstep step that waits for its peers is a state
+//! ([`StepState`]) the loop returns to on every event, with a deadline.
+//!
+//! ## The lockstep step (the world is the time master)
+//! 1. `Step(t)` from the world: pose and observations. Publish `Beacon(t)`.
+//! 2. Wait for `Beacon(t)` from every robot the world lists as live (and zenoh's liveliness
+//!    still shows); apply each through the radio gate (`Node::on_peer`).
+//! 3. `Node::on_step`: observations into the gallery, meetings, offers. Each offer passes the
+//!    gate on send; every live peer gets one `Exchange(t)` message, with the offer or empty, so
+//!    that it knows when it has everything.
+//! 4. Wait for `Exchange(t)` from every live peer; merge the offers in sender order through the
+//!    gate on receive (`Node::on_offer`).
+//! 5. `Ack(t)` to the world.
+//!
+//! This is the order the in-process swarm computes in (all beacons, all steps, all merges), so
+//! both give the same galleries; every message carries its step, so arrival order across keys
+//! and peers does not matter. Step 0 is a probe: beacons only, no node, repeated by the world
+//! until every robot hears every other.
+
+use crate::config::DaemonConfig;
+use crate::metrics::{Metrics, OutcomeLabel, ReasonLabel, ResultLabel};
+use crate::persist;
+use anyhow::Context;
+use std::collections::{BTreeMap, BTreeSet, HashSet};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use swarm_reid_core::radio::{Kind, Link, Radio};
+use swarm_reid_core::{Decision, Node, Outgoing, Pose, RejectReason, RobotId, SimTime};
+use swarm_reid_proto::convert;
+use swarm_reid_proto::{self as wire, Message, keys};
+use tokio::sync::mpsc;
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+
+/// Capacity of the loop's channel; producers wait (and zenoh applies back-pressure) when full.
+const EVENT_CAPACITY: usize = 1024;
+
+/// Steps ahead of the current one whose early messages are kept.
+const EARLY_STEPS: u64 = 4;
+
+/// Everything the owner loop reacts to.
+#[derive(Debug)]
+enum Event {
+    Step(wire::Step),
+    Beacon(wire::Beacon),
+    Exchange(wire::Exchange),
+    PeerAlive(u32),
+    PeerGone(u32),
+    SnapshotQuery(zenoh::query::Query),
+}
+
+/// Where the daemon can be reached, once it is up.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Ready {
+    pub robot: u32,
+    pub metrics_url: String,
+    pub zenoh_id: String,
+    pub resumed_classes: usize,
+}
+
+/// Refusals are counted every time and logged once per (kind, reason), so that a flood of bad
+/// messages cannot flood the log.
+#[derive(Debug, Default)]
+struct LogOnce(Mutex<HashSet<(&'static str, &'static str)>>);
+
+impl LogOnce {
+    fn first(&self, kind: &'static str, reason: &'static str) -> bool {
+        self.0.lock().map(|mut s| s.insert((kind, reason))).unwrap_or(false)
+    }
+}
+
+/// Decode a sample that arrived on a key that carries `kind`; count and drop what is bad.
+fn decode_on(kind: &'static str, key: &str, bytes: &[u8], metrics: &Metrics, once: &LogOnce) -> Option<Message> {
+    let refuse = |reason: &'static str, detail: String| {
+        metrics.message("in", kind, reason, bytes.len());
+        if once.first(kind, reason) {
+            tracing::warn!(key, reason, %detail, "refused a message (counted; further ones of this kind only counted)");
+        }
+        None
+    };
+    let msg = match wire::decode(bytes) {
+        Ok(m) => m,
+        Err(e) => return refuse(e.reason(), e.to_string()),
+    };
+    if msg.kind() != kind {
+        return refuse("unexpected_kind", format!("a {} message", msg.kind()));
+    }
+    let sender_ok = match &msg {
+        Message::Beacon(b) => keys::robot_of(key) == Some(b.from),
+        Message::Exchange(x) => key.rsplit('/').next().and_then(|s| s.parse().ok()) == Some(x.from),
+        _ => true,
+    };
+    if !sender_ok {
+        return refuse("sender_mismatch", "the sender in the message is not the one in the key".into());
+    }
+    Some(msg)
+}
+
+/// The step in progress.
+#[derive(Debug)]
+struct Current {
+    step: u64,
+    now: SimTime,
+    pose: Pose,
+    observations: Vec<swarm_reid_core::Observation>,
+    live: Vec<u32>,
+    started: Instant,
+    deadline: Instant,
+    phase: Phase,
+    waiting: BTreeSet<u32>,
+    meetings: Vec<wire::MeetingEvent>,
+    missed: BTreeSet<u32>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Phase {
+    Beacons,
+    Exchanges,
+}
+
+/// Messages of a step, by sender.
+#[derive(Debug, Default)]
+struct Inbox {
+    beacons: BTreeMap<u64, BTreeMap<u32, wire::Beacon>>,
+    exchanges: BTreeMap<u64, BTreeMap<u32, wire::Exchange>>,
+}
+
+/// The owner of the node.
+struct Daemon {
+    cfg: DaemonConfig,
+    me: u32,
+    node: Node,
+    radio: Option<Radio>,
+    metrics: Arc<Metrics>,
+    session: zenoh::Session,
+    beacon_pub: zenoh::pubsub::Publisher<'static>,
+    ack_pub: zenoh::pubsub::Publisher<'static>,
+    /// Last pose heard from every peer (all beacons arrive on loopback; the gate decides).
+    poses: BTreeMap<u32, Pose>,
+    alive: BTreeSet<u32>,
+    current: Option<Current>,
+    last_done: u64,
+    inbox: Inbox,
+    traffic: wire::Traffic,
+    last_now: SimTime,
+    dirty: bool,
+    tasks: TaskTracker,
+}
+
+impl std::fmt::Debug for Daemon {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Daemon").field("robot", &self.me).field("last_done", &self.last_done).finish_non_exhaustive()
+    }
+}
+
+/// Open zenoh with the daemon's settings.
+pub async fn open_zenoh(cfg: &crate::config::ZenohSettings) -> anyhow::Result<zenoh::Session> {
+    let mut zc = match &cfg.config_file {
+        Some(p) => zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+        None => zenoh::Config::default(),
+    };
+    for (key, value) in cfg.effective() {
+        zc.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))?;
+    }
+    zenoh::open(zc).await.map_err(|e| anyhow::anyhow!("cannot open the zenoh session: {e}"))
+}
+
+/// Run the daemon until `shutdown`; `ready` is called once everything is declared.
+pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnOnce(&Ready)) -> anyhow::Result<()> {
+    let me = cfg.robot_id;
+    let metrics = Arc::new(Metrics::new(cfg.method.as_str()));
+    let engine = cfg.method.engine(RobotId(me), cfg.dim, &cfg.gallery, &cfg.baseline, &cfg.exchange);
+    let mut node = Node::new(cfg.node.clone(), engine, Pose::default());
+    // Resume before anything else: a refused snapshot stops the daemon here.
+    let mut resumed_step = 0;
+    if let Some(dir) = &cfg.snapshot_dir
+        && let Some(snap) = persist::load(dir, me)?
+    {
+        resumed_step = snap.step;
+        let now = SimTime(snap.now_us);
+        let state = convert::state_from_wire(snap);
+        node.restore(now, &state).with_context(|| format!("{}", persist::path_of(dir, me).display()))?;
+        tracing::info!(classes = node.engine().class_count(), step = resumed_step, "resumed from the snapshot");
+    }
+    let resumed_classes = node.engine().class_count();
+    let (listener, metrics_addr) =
+        crate::metrics::bind(cfg.metrics_listen).await.with_context(|| format!("metrics on {}", cfg.metrics_listen))?;
+    let session = open_zenoh(&cfg.zenoh).await?;
+    let tasks = TaskTracker::new();
+    let stop_producers = shutdown.child_token();
+    tasks.spawn(crate::metrics::serve(listener, metrics.clone(), stop_producers.clone()));
+
+    let (tx, mut rx) = mpsc::channel::<Event>(EVENT_CAPACITY);
+    let once = Arc::new(LogOnce::default());
+    let zerr = |what: &str, e: zenoh::Error| anyhow::anyhow!("zenoh: {what}: {e}");
+
+    // Producers: subscribers decode off the loop and forward on the bounded channel.
+    for (key, kind) in
+        [(keys::step(me), "step"), (keys::BEACON_ALL.to_string(), "beacon"), (keys::exchange_to(me), "exchange")]
+    {
+        let sub = session.declare_subscriber(key.clone()).await.map_err(|e| zerr(&key, e))?;
+        let (tx, metrics, once, stop) = (tx.clone(), metrics.clone(), once.clone(), stop_producers.clone());
+        tasks.spawn(async move {
+            loop {
+                let sample = tokio::select! {
+                    _ = stop.cancelled() => break,
+                    s = sub.recv_async() => match s { Ok(s) => s, Err(_) => break },
+                };
+                let bytes = sample.payload().to_bytes();
+                let Some(msg) = decode_on(kind, sample.key_expr().as_str(), &bytes, &metrics, &once) else { continue };
+                let event = match msg {
+                    Message::Beacon(b) if b.from == me => continue,
+                    Message::Beacon(b) => {
+                        metrics.message("in", "beacon", "ok", bytes.len());
+                        Event::Beacon(b)
+                    }
+                    Message::Step(s) => {
+                        metrics.message("in", "step", "ok", bytes.len());
+                        Event::Step(s)
+                    }
+                    Message::Exchange(x) => {
+                        metrics.message("in", "exchange", "ok", bytes.len());
+                        Event::Exchange(x)
+                    }
+                    _ => continue,
+                };
+                if tx.send(event).await.is_err() {
+                    break;
+                }
+            }
+        });
+    }
+    let queryable = session.declare_queryable(keys::snapshot(me)).await.map_err(|e| zerr("queryable", e))?;
+    {
+        let (tx, stop) = (tx.clone(), stop_producers.clone());
+        tasks.spawn(async move {
+            loop {
+                let q = tokio::select! {
+                    _ = stop.cancelled() => break,
+                    q = queryable.recv_async() => match q { Ok(q) => q, Err(_) => break },
+                };
+                if tx.send(Event::SnapshotQuery(q)).await.is_err() {
+                    break;
+                }
+            }
+        });
+    }
+    let alive_sub = session
+        .liveliness()
+        .declare_subscriber(keys::ALIVE_ALL)
+        .history(true)
+        .await
+        .map_err(|e| zerr("liveliness subscriber", e))?;
+    {
+        let (tx, stop) = (tx.clone(), stop_producers.clone());
+        tasks.spawn(async move {
+            loop {
+                let s = tokio::select! {
+                    _ = stop.cancelled() => break,
+                    s = alive_sub.recv_async() => match s { Ok(s) => s, Err(_) => break },
+                };
+                let Some(peer) = keys::robot_of(s.key_expr().as_str()) else { continue };
+                let event = if s.kind() == SampleKind::Put { Event::PeerAlive(peer) } else { Event::PeerGone(peer) };
+                if tx.send(event).await.is_err() {
+                    break;
+                }
+            }
+        });
+    }
+    drop(tx);
+    let publisher = |key: String| {
+        let session = session.clone();
+        async move {
+            session
+                .declare_publisher(key.clone())
+                // Lockstep messages must not be dropped under load: block instead.
+                .congestion_control(CongestionControl::Block)
+                .await
+                .map_err(|e| anyhow::anyhow!("zenoh: publisher {key}: {e}"))
+        }
+    };
+    let beacon_pub = publisher(keys::beacon(me)).await?;
+    let ack_pub = publisher(keys::ack(me)).await?;
+    // Last: peers that see the token can reach every key above.
+    let token = session.liveliness().declare_token(keys::alive(me)).await.map_err(|e| zerr("liveliness token", e))?;
+
+    let mut d = Daemon {
+        radio: cfg.gate.enabled.then(|| Radio::new(cfg.gate.radio.clone(), cfg.gate.seed)),
+        me,
+        node,
+        metrics: metrics.clone(),
+        session: session.clone(),
+        beacon_pub,
+        ack_pub,
+        poses: BTreeMap::new(),
+        alive: BTreeSet::new(),
+        current: None,
+        last_done: resumed_step,
+        inbox: Inbox::default(),
+        traffic: wire::Traffic::default(),
+        last_now: SimTime(0),
+        dirty: false,
+        tasks: tasks.clone(),
+        cfg,
+    };
+    d.update_gauges();
+    ready(&Ready {
+        robot: me,
+        metrics_url: format!("http://{metrics_addr}/metrics"),
+        zenoh_id: session.zid().to_string(),
+        resumed_classes,
+    });
+
+    let mut snapshot_tick = tokio::time::interval(Duration::from_secs_f64(d.cfg.snapshot_every_secs));
+    snapshot_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut write_in_flight: Option<tokio::task::JoinHandle<()>> = None;
+    loop {
+        let deadline = d.current.as_ref().map(|c| c.deadline);
+        tokio::select! {
+            _ = shutdown.cancelled() => break,
+            ev = rx.recv() => match ev {
+                Some(ev) => d.handle(ev).await,
+                None => break,
+            },
+            _ = sleep_until(deadline) => d.on_deadline().await,
+            _ = snapshot_tick.tick() => {
+                if d.dirty && write_in_flight.as_ref().is_none_or(|h| h.is_finished()) {
+                    write_in_flight = d.write_snapshot().map(tokio::task::spawn_blocking);
+                }
+            }
+        }
+    }
+    // Shutdown: stop taking input, flush the snapshot, leave zenoh cleanly.
+    tracing::info!("shutting down");
+    stop_producers.cancel();
+    if let Some(h) = write_in_flight {
+        let _ = h.await;
+    }
+    if let Some(job) = d.write_snapshot() {
+        let _ = tokio::task::spawn_blocking(job).await;
+    }
+    drop(token);
+    tasks.close();
+    // Producers end at the cancellation; a grace period bounds a stuck one.
+    let _ = tokio::time::timeout(Duration::from_secs(5), tasks.wait()).await;
+    drop(d);
+    session.close().await.map_err(|e| anyhow::anyhow!("zenoh close: {e}"))?;
+    Ok(())
+}
+
+async fn sleep_until(deadline: Option<Instant>) {
+    match deadline {
+        Some(d) => tokio::time::sleep_until(d).await,
+        None => std::future::pending().await,
+    }
+}
+
+impl Daemon {
+    async fn handle(&mut self, ev: Event) {
+        match ev {
+            Event::Step(s) => self.on_step(s).await,
+            Event::Beacon(b) => {
+                let fresh = b.step > self.last_done && b.step <= self.last_done + EARLY_STEPS;
+                let probe = b.step == 0 && self.last_done == 0;
+                if fresh || probe {
+                    self.inbox.beacons.entry(b.step).or_default().insert(b.from, b);
+                }
+                self.advance().await;
+            }
+            Event::Exchange(x) => {
+                if x.to != self.me {
+                    self.metrics.message("in", "exchange", "misaddressed", 0);
+                } else if x.step > self.last_done && x.step <= self.last_done + EARLY_STEPS {
+                    self.inbox.exchanges.entry(x.step).or_default().insert(x.from, x);
+                }
+                self.advance().await;
+            }
+            Event::PeerAlive(p) => {
+                if p != self.me {
+                    self.alive.insert(p);
+                }
+            }
+            Event::PeerGone(p) => {
+                self.alive.remove(&p);
+                if let Some(c) = self.current.as_mut()
+                    && c.waiting.remove(&p)
+                {
+                    c.missed.insert(p);
+                }
+                let out = self.node.on_peer(self.last_now, RobotId(p), None);
+                self.record_meetings(out);
+                self.advance().await;
+            }
+            Event::SnapshotQuery(q) => self.reply_snapshot(q),
+        }
+    }
+
+    async fn on_step(&mut self, s: wire::Step) {
+        let probe = s.step == 0 && self.last_done == 0;
+        if !probe && s.step <= self.last_done {
+            return; // a repeat of a step already done
+        }
+        if let Some(c) = &self.current {
+            if c.step == s.step && !probe {
+                return;
+            }
+            // A new step while one is open: the world gave up on this one; go on with the new.
+            tracing::warn!(open = c.step, new = s.step, "a step arrived before the open one finished");
+        }
+        self.metrics.frames.inc();
+        let now = SimTime(s.now_us);
+        self.last_now = now;
+        let beacon = Message::Beacon(wire::Beacon { from: self.me, step: s.step, now_us: s.now_us, pose: s.pose });
+        self.publish_beacon(&beacon).await;
+        let waiting: BTreeSet<u32> =
+            s.live.iter().copied().filter(|&p| p != self.me && self.alive.contains(&p)).collect();
+        let missed: BTreeSet<u32> =
+            s.live.iter().copied().filter(|&p| p != self.me && !self.alive.contains(&p)).collect();
+        let started = Instant::now();
+        let wait = if probe { Duration::from_millis(300) } else { Duration::from_secs_f64(self.cfg.step_wait_secs) };
+        self.current = Some(Current {
+            step: s.step,
+            now,
+            pose: convert::pose_from_wire(s.pose),
+            observations: s.observations.into_iter().map(convert::observation_from_wire).collect(),
+            live: s.live,
+            started,
+            deadline: started + wait,
+            phase: Phase::Beacons,
+            waiting,
+            meetings: Vec::new(),
+            missed,
+        });
+        if probe {
+            self.inbox.beacons.remove(&0);
+        }
+        self.advance().await;
+    }
+
+    async fn publish_beacon(&self, msg: &Message) {
+        let bytes = wire::encode(msg);
+        let n = bytes.len();
+        match self.beacon_pub.put(bytes).await {
+            Ok(()) => self.metrics.message("out", "beacon", "ok", n),
+            Err(e) => {
+                self.metrics.message("out", "beacon", "error", n);
+                tracing::warn!(error = %e, "beacon not sent");
+            }
+        }
+    }
+
+    /// Move the open step forward as far as what has arrived allows.
+    async fn advance(&mut self) {
+        loop {
+            let Some(c) = self.current.as_mut() else { return };
+            let have: Vec<u32> = match c.phase {
+                Phase::Beacons => self.inbox.beacons.get(&c.step).map(|m| m.keys().copied().collect()),
+                Phase::Exchanges => self.inbox.exchanges.get(&c.step).map(|m| m.keys().copied().collect()),
+            }
+            .unwrap_or_default();
+            for p in have {
+                c.waiting.remove(&p);
+            }
+            if !c.waiting.is_empty() {
+                return;
+            }
+            match c.phase {
+                Phase::Beacons => self.finish_beacons().await,
+                Phase::Exchanges => {
+                    self.finish_exchanges().await;
+                    return;
+                }
+            }
+        }
+    }
+
+    /// The wait of the open step expired: go on without the peers still missing.
+    async fn on_deadline(&mut self) {
+        if let Some(c) = self.current.as_mut() {
+            let late = std::mem::take(&mut c.waiting);
+            if c.step > 0 {
+                tracing::warn!(step = c.step, peers = ?late, "step went on without peers");
+            }
+            self.metrics.peers_missed.inc_by(late.len() as u64);
+            c.missed.extend(late);
+        }
+        self.advance().await;
+    }
+
+    async fn finish_beacons(&mut self) {
+        let Some(c) = self.current.as_mut() else { return };
+        let (step, now, pose) = (c.step, c.now, c.pose);
+        let observations = std::mem::take(&mut c.observations);
+        let beacons = self.inbox.beacons.remove(&step).unwrap_or_default();
+        if step == 0 {
+            // The probe: no node, just who was heard.
+            let missed: Vec<u32> = c.missed.iter().copied().collect();
+            let heard: BTreeSet<u32> = beacons.keys().copied().collect();
+            let missed =
+                missed.into_iter().chain(c.live.iter().copied().filter(|p| *p != self.me && !heard.contains(p)));
+            let missed: BTreeSet<u32> = missed.collect();
+            self.current = None;
+            self.send_ack(0, Vec::new(), missed.into_iter().collect()).await;
+            return;
+        }
+        for (from, b) in beacons {
+            let p = convert::pose_from_wire(b.pose);
+            self.poses.insert(from, p);
+            if self.gate(Kind::Beacon, from, self.me, now, &p, &pose) {
+                self.traffic.beacons_delivered += 1;
+                self.node.on_peer(now, RobotId(from), Some(p));
+            } else {
+                self.traffic.beacons_lost += 1;
+                self.metrics.message("in", "beacon", "out_of_range", 0);
+            }
+        }
+        self.metrics.observations.inc_by(observations.len() as u64);
+        let (decisions, out) = self.node.on_step(now, pose, observations);
+        self.dirty = true;
+        for d in &decisions {
+            self.metrics.decisions.get_or_create(&OutcomeLabel { outcome: d.outcome() }).inc();
+            if let Decision::Rejected(r) = d {
+                self.metrics.rejected.get_or_create(&ReasonLabel { reason: RejectReason::as_str(*r) }).inc();
+            }
+        }
+        let mut offers: BTreeMap<u32, swarm_reid_core::Offer> = BTreeMap::new();
+        let mut rest = Vec::new();
+        for o in out {
+            match o {
+                Outgoing::Offer { to, offer } => {
+                    let to_pose = self.poses.get(&to.0).copied().unwrap_or_default();
+                    if self.gate(Kind::Offer, self.me, to.0, now, &pose, &to_pose) {
+                        offers.insert(to.0, offer);
+                    } else {
+                        self.traffic.offers_lost += 1;
+                        self.metrics.message("out", "offer", "out_of_range", 0);
+                    }
+                }
+                other => rest.push(other),
+            }
+        }
+        self.record_meetings(rest);
+        // One exchange message to every live peer, carrying the offer or telling it none comes.
+        let Some(c) = self.current.as_mut() else { return };
+        let peers: Vec<u32> = c.live.iter().copied().filter(|&p| p != self.me && self.alive.contains(&p)).collect();
+        c.phase = Phase::Exchanges;
+        c.waiting = peers.iter().copied().collect();
+        for p in c.missed.iter() {
+            c.waiting.remove(p);
+        }
+        c.deadline = Instant::now() + Duration::from_secs_f64(self.cfg.step_wait_secs);
+        for to in peers {
+            let offer = offers.remove(&to).map(|o| convert::offer_to_wire(&o));
+            let has_offer = offer.is_some();
+            let msg = Message::Exchange(wire::Exchange { from: self.me, to, step, offer });
+            let bytes = wire::encode(&msg);
+            let n = bytes.len();
+            let res =
+                self.session.put(keys::exchange(to, self.me), bytes).congestion_control(CongestionControl::Block).await;
+            let kind = if has_offer { "offer" } else { "exchange" };
+            match res {
+                Ok(()) => self.metrics.message("out", kind, "ok", n),
+                Err(e) => {
+                    self.metrics.message("out", kind, "error", n);
+                    tracing::warn!(to, error = %e, "exchange not sent");
+                }
+            }
+        }
+    }
+
+    async fn finish_exchanges(&mut self) {
+        let Some(c) = self.current.take() else { return };
+        let exchanges = self.inbox.exchanges.remove(&c.step).unwrap_or_default();
+        // Sender order: the order the in-process swarm merges in.
+        for (from, x) in exchanges {
+            let Some(offer) = x.offer else { continue };
+            let from_pose = self.poses.get(&from).copied().unwrap_or_default();
+            if !self.gate(Kind::Offer, from, self.me, c.now, &from_pose, &c.pose) {
+                self.metrics.message("in", "offer", "out_of_range", 0);
+                continue;
+            }
+            let offer = convert::offer_from_wire(offer);
+            self.traffic.offers_delivered += 1;
+            self.traffic.offer_bytes += offer.payload_bytes() as u64;
+            if let Some(r) = self.node.on_offer(c.now, &offer) {
+                self.metrics
+                    .merged_samples
+                    .get_or_create(&ResultLabel { result: "taken" })
+                    .inc_by(r.samples_taken.into());
+                self.metrics
+                    .merged_samples
+                    .get_or_create(&ResultLabel { result: "duplicate" })
+                    .inc_by(r.samples_duplicate.into());
+                self.metrics
+                    .merged_samples
+                    .get_or_create(&ResultLabel { result: "rejected" })
+                    .inc_by(r.samples_rejected.into());
+            }
+        }
+        // Drop what is older than the next step.
+        self.inbox.beacons.retain(|&s, _| s > c.step);
+        self.inbox.exchanges.retain(|&s, _| s > c.step);
+        self.last_done = c.step;
+        self.update_gauges();
+        self.metrics.step_latency.observe(c.started.elapsed().as_secs_f64());
+        let missed: Vec<u32> = c.missed.into_iter().collect();
+        self.send_ack(c.step, c.meetings, missed).await;
+    }
+
+    async fn send_ack(&mut self, step: u64, meetings: Vec<wire::MeetingEvent>, peers_missed: Vec<u32>) {
+        let msg = Message::Ack(wire::Ack { robot: self.me, step, meetings, traffic: self.traffic, peers_missed });
+        let bytes = wire::encode(&msg);
+        let n = bytes.len();
+        match self.ack_pub.put(bytes).await {
+            Ok(()) => self.metrics.message("out", "ack", "ok", n),
+            Err(e) => {
+                self.metrics.message("out", "ack", "error", n);
+                tracing::warn!(error = %e, "ack not sent");
+            }
+        }
+    }
+
+    fn record_meetings(&mut self, out: Vec<Outgoing>) {
+        for o in out {
+            let ev = match o {
+                Outgoing::MeetingStarted { peer, at } => {
+                    self.metrics.meetings.inc();
+                    wire::MeetingEvent::Started { peer: peer.0, at_us: at.0 }
+                }
+                Outgoing::MeetingEnded { peer, started_at, at } => {
+                    self.metrics.meeting_duration.observe(at.saturating_since(started_at));
+                    wire::MeetingEvent::Ended { peer: peer.0, started_us: started_at.0, at_us: at.0 }
+                }
+                Outgoing::Offer { .. } => continue,
+            };
+            if let Some(c) = self.current.as_mut() {
+                c.meetings.push(ev);
+            }
+        }
+    }
+
+    /// The simulated radio (when on): both ends compute the same answer for a message.
+    fn gate(&self, kind: Kind, from: u32, to: u32, at: SimTime, from_pose: &Pose, to_pose: &Pose) -> bool {
+        match &self.radio {
+            None => true,
+            Some(r) => r.delivers(Link { kind, from: RobotId(from), to: RobotId(to), at }, from_pose, to_pose),
+        }
+    }
+
+    fn update_gauges(&self) {
+        let e = self.node.engine();
+        self.metrics.classes.set(e.class_count() as i64);
+        self.metrics.samples.set(e.sample_count() as i64);
+        self.metrics.unknowns.set(e.pending_count() as i64);
+        let (known, in_range) = self.node.peer_counts();
+        self.metrics.peers_known.set(known as i64);
+        self.metrics.peers_in_range.set(in_range as i64);
+    }
+
+    fn snapshot_message(&self) -> Message {
+        Message::Snapshot(convert::state_to_wire(&self.node.engine().export(), self.last_done, self.last_now))
+    }
+
+    fn reply_snapshot(&self, q: zenoh::query::Query) {
+        let bytes = wire::encode(&self.snapshot_message());
+        let metrics = self.metrics.clone();
+        self.tasks.spawn(async move {
+            let n = bytes.len();
+            match q.reply(q.key_expr().clone(), bytes).await {
+                Ok(()) => metrics.message("out", "snapshot", "ok", n),
+                Err(e) => {
+                    metrics.message("out", "snapshot", "error", n);
+                    tracing::warn!(error = %e, "snapshot reply failed");
+                }
+            }
+        });
+    }
+
+    /// The snapshot write, to run off the loop; `None` without a snapshot directory.
+    fn write_snapshot(&mut self) -> Option<impl FnOnce() + Send + 'static> {
+        let dir = self.cfg.snapshot_dir.clone()?;
+        let bytes = wire::encode(&self.snapshot_message());
+        let path = persist::path_of(&dir, self.me);
+        let metrics = self.metrics.clone();
+        self.dirty = false;
+        Some(move || match persist::write_atomic(&path, &bytes) {
+            Ok(()) => {
+                metrics.snapshot_writes.get_or_create(&ResultLabel { result: "ok" }).inc();
+            }
+            Err(e) => {
+                metrics.snapshot_writes.get_or_create(&ResultLabel { result: "error" }).inc();
+                tracing::error!(error = %e, "snapshot not written");
+            }
+        })
+    }
+}

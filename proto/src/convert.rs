@@ -1,0 +1,158 @@
+//! Conversions between the core's types and the wire's (feature `core`): the one boundary the
+//! daemon and the harness both cross. Nothing here validates vectors: the core does, when the
+//! samples reach a gallery.
+
+use crate as wire;
+use swarm_reid_core as core;
+
+pub fn pose_to_wire(p: core::Pose) -> wire::Pose {
+    wire::Pose { x_m: p.x_m, y_m: p.y_m, heading_rad: p.heading_rad }
+}
+
+pub fn pose_from_wire(p: wire::Pose) -> core::Pose {
+    core::Pose { x_m: p.x_m, y_m: p.y_m, heading_rad: p.heading_rad }
+}
+
+pub fn meta_to_wire(m: &core::SampleMeta) -> wire::SampleMeta {
+    wire::SampleMeta {
+        id: m.id.0,
+        origin: m.origin.0,
+        joints_visible: m.joints_visible,
+        observed_at_us: m.observed_at.0,
+        track: m.track.map(|t| t.0),
+    }
+}
+
+pub fn meta_from_wire(m: &wire::SampleMeta) -> core::SampleMeta {
+    core::SampleMeta {
+        id: core::ObservationId(m.id),
+        origin: core::RobotId(m.origin),
+        joints_visible: m.joints_visible,
+        observed_at: core::SimTime(m.observed_at_us),
+        track: m.track.map(core::TrackId),
+    }
+}
+
+pub fn observation_to_wire(o: &core::Observation) -> wire::Observation {
+    wire::Observation { meta: meta_to_wire(&o.meta), embedding: o.embedding.clone() }
+}
+
+pub fn observation_from_wire(o: wire::Observation) -> core::Observation {
+    core::Observation { meta: meta_from_wire(&o.meta), embedding: o.embedding }
+}
+
+fn key_to_wire(k: core::ClassKey) -> wire::ClassKey {
+    wire::ClassKey { origin: k.origin.0, counter: k.counter }
+}
+
+fn key_from_wire(k: wire::ClassKey) -> core::ClassKey {
+    core::ClassKey { origin: core::RobotId(k.origin), counter: k.counter }
+}
+
+fn embedding_to_wire(e: &core::Embedding) -> wire::Embedding {
+    match e {
+        core::Embedding::F32(v) => wire::Embedding::F32(v.clone()),
+        core::Embedding::F16(v) => wire::Embedding::F16(v.iter().map(|x| x.to_bits()).collect()),
+    }
+}
+
+fn embedding_from_wire(e: wire::Embedding) -> core::Embedding {
+    match e {
+        wire::Embedding::F32(v) => core::Embedding::F32(v),
+        wire::Embedding::F16(v) => core::Embedding::F16(v.into_iter().map(half::f16::from_bits).collect()),
+    }
+}
+
+fn shared_to_wire(s: &core::SharedSample) -> wire::SharedSample {
+    wire::SharedSample { meta: meta_to_wire(&s.meta), embedding: embedding_to_wire(&s.embedding) }
+}
+
+fn shared_from_wire(s: wire::SharedSample) -> core::SharedSample {
+    core::SharedSample { meta: meta_from_wire(&s.meta), embedding: embedding_from_wire(s.embedding) }
+}
+
+pub fn offer_to_wire(o: &core::Offer) -> wire::Offer {
+    wire::Offer {
+        from: o.from.0,
+        created_at_us: o.created_at.0,
+        classes: o
+            .classes
+            .iter()
+            .map(|c| wire::ClassSummary {
+                key: key_to_wire(c.key),
+                swarm_id: key_to_wire(c.swarm_id),
+                size: c.size,
+                centroid: embedding_to_wire(&c.centroid),
+                members: c.members.iter().map(shared_to_wire).collect(),
+            })
+            .collect(),
+        unknowns: o.unknowns.iter().map(shared_to_wire).collect(),
+        unknowns_high_water: o.unknowns_high_water,
+    }
+}
+
+pub fn offer_from_wire(o: wire::Offer) -> core::Offer {
+    core::Offer {
+        from: core::RobotId(o.from),
+        created_at: core::SimTime(o.created_at_us),
+        classes: o
+            .classes
+            .into_iter()
+            .map(|c| core::ClassSummary {
+                key: key_from_wire(c.key),
+                swarm_id: key_from_wire(c.swarm_id),
+                size: c.size,
+                centroid: embedding_from_wire(c.centroid),
+                members: c.members.into_iter().map(shared_from_wire).collect(),
+            })
+            .collect(),
+        unknowns: o.unknowns.into_iter().map(shared_from_wire).collect(),
+        unknowns_high_water: o.unknowns_high_water,
+    }
+}
+
+pub fn state_to_wire(s: &core::GalleryState, step: u64, now: core::SimTime) -> wire::Snapshot {
+    wire::Snapshot {
+        robot: s.snapshot.robot.0,
+        dim: s.snapshot.dim as u32,
+        step,
+        now_us: now.0,
+        classes: s
+            .snapshot
+            .classes
+            .iter()
+            .map(|c| wire::SnapshotClass {
+                key: key_to_wire(c.key),
+                swarm_id: key_to_wire(c.swarm_id),
+                members: c.members.iter().map(meta_to_wire).collect(),
+                embeddings: c.embeddings.clone(),
+            })
+            .collect(),
+        pending: s.pending.iter().map(observation_to_wire).collect(),
+        next_counter: s.next_counter,
+    }
+}
+
+/// The snapshot as the core's state (the harness scores the `snapshot` part).
+pub fn state_from_wire(s: wire::Snapshot) -> core::GalleryState {
+    let pending_count = s.pending.len();
+    core::GalleryState {
+        snapshot: core::GallerySnapshot {
+            robot: core::RobotId(s.robot),
+            dim: s.dim as usize,
+            classes: s
+                .classes
+                .into_iter()
+                .map(|c| core::SnapshotClass {
+                    key: key_from_wire(c.key),
+                    swarm_id: key_from_wire(c.swarm_id),
+                    members: c.members.iter().map(meta_from_wire).collect(),
+                    embeddings: c.embeddings,
+                })
+                .collect(),
+            pending: pending_count,
+        },
+        pending: s.pending.into_iter().map(observation_from_wire).collect(),
+        next_counter: s.next_counter,
+    }
+}
