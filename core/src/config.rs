@@ -299,3 +299,31 @@ mod tests {
         }
     }
 }
+
+/// Serde for an optional distance where `None` means "no limit": written as the string
+/// `"none"` (TOML has no null, so an omitted key would silently take the default instead).
+pub mod opt_limit {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<f64>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            Some(x) => s.serialize_f64(*x),
+            None => s.serialize_str("none"),
+        }
+    }
+
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Raw {
+        Number(f64),
+        Text(String),
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+        match Raw::deserialize(d)? {
+            Raw::Number(x) => Ok(Some(x)),
+            Raw::Text(t) if t == "none" => Ok(None),
+            Raw::Text(t) => Err(serde::de::Error::custom(format!("expected a number or \"none\", found {t:?}"))),
+        }
+    }
+}

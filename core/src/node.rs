@@ -58,7 +58,9 @@ impl Strategy {
 #[serde(default, deny_unknown_fields)]
 pub struct NodeConfig {
     pub strategy: Strategy,
-    /// Communication radius R_c; `None`: every known peer is in range.
+    /// Communication radius R_c; `None` ("none"; the default): every known peer is in range,
+    /// the driver's radio being the gate.
+    #[serde(with = "crate::config::opt_limit")]
     pub radius_m: Option<f64>,
     /// *chosen*: while a meeting lasts, offer again this often (and at its start).
     pub exchange_period_secs: f64,
@@ -68,7 +70,7 @@ pub struct NodeConfig {
 
 impl Default for NodeConfig {
     fn default() -> Self {
-        NodeConfig { strategy: Strategy::Both, radius_m: Some(10.0), exchange_period_secs: 2.0, peer_timeout_secs: 5.0 }
+        NodeConfig { strategy: Strategy::Both, radius_m: None, exchange_period_secs: 2.0, peer_timeout_secs: 5.0 }
     }
 }
 

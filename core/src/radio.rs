@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 #[serde(default, deny_unknown_fields)]
 pub struct RadioConfig {
     /// R_c (m); `None`: no range limit.
+    #[serde(with = "crate::config::opt_limit")]
     pub radius_m: Option<f64>,
     /// Use the log-distance RSSI model instead of the hard disc.
     pub rssi: bool,
@@ -122,6 +123,16 @@ mod tests {
         // Near the median range with 30 % loss, some but not all get through.
         let through = forward.iter().filter(|&&d| d).count();
         assert!((30..170).contains(&through), "{through}");
+    }
+
+    #[test]
+    fn no_limit_survives_a_config_file() {
+        let cfg = RadioConfig { radius_m: None, ..RadioConfig::default() };
+        let text = toml::to_string(&cfg).unwrap();
+        assert!(text.contains("radius_m = \"none\""), "{text}");
+        assert_eq!(toml::from_str::<RadioConfig>(&text).unwrap(), cfg);
+        assert_eq!(toml::from_str::<RadioConfig>("radius_m = 4.5").unwrap().radius_m, Some(4.5));
+        assert!(toml::from_str::<RadioConfig>("radius_m = \"far\"").is_err());
     }
 
     #[test]

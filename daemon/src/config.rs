@@ -122,7 +122,7 @@ impl Default for DaemonConfig {
             snapshot_every_secs: 5.0,
             step_wait_secs: 5.0,
             // The radio gate (when on) decides who is in range; the node trusts it.
-            node: NodeConfig { radius_m: None, ..NodeConfig::default() },
+            node: NodeConfig::default(),
             gate: GateSettings::default(),
             zenoh: ZenohSettings::default(),
             gallery: GalleryConfig::default(),

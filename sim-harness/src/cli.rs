@@ -64,9 +64,21 @@ pub struct ExperimentArgs {
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
-    /// Run the robots in this process (the only mode until the daemon lands).
+    /// Run the robots in this process (the fast mode for sweeps) instead of as daemons.
     #[arg(long)]
     pub inprocess: bool,
+    /// The daemon program (default: swarm-reid-daemon next to this program).
+    #[arg(long, conflicts_with = "inprocess")]
+    pub daemon: Option<PathBuf>,
+    /// Folder for the daemons' configs, logs and snapshots (default: a fresh temporary one).
+    #[arg(long, conflicts_with = "inprocess")]
+    pub run_dir: Option<PathBuf>,
+    /// Pace the simulated clock to the wall clock (for demos).
+    #[arg(long, conflicts_with = "inprocess")]
+    pub realtime: bool,
+    /// A daemon that does not acknowledge a step within this many seconds is dead.
+    #[arg(long, default_value_t = 10.0, conflicts_with = "inprocess")]
+    pub ack_timeout: f64,
     /// TOML file with any RunConfig field ([world], [radio], [gallery], ...); flags override it.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -87,7 +99,7 @@ pub struct RunArgs {
     /// Gallery optimisation on or off.
     #[arg(long)]
     pub optimize: Option<bool>,
-    #[arg(long, value_enum)]
+    #[arg(long)]
     pub method: Option<Method>,
     /// Simulated seconds.
     #[arg(long, allow_negative_numbers = true)]
@@ -278,16 +290,46 @@ pub fn run_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
 }
 
 fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
-    if !args.inprocess {
-        anyhow::bail!("only --inprocess exists so far: the socket mode arrives with the daemon");
-    }
     let cfg = run_config(&args)?;
     let bar = indicatif::ProgressBar::new(1000);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{spinner} run [{bar:40}] {percent}% ({eta})")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let r = swarm::run(&cfg, |f| bar.set_position((f * 1000.0) as u64));
+    let r = if args.inprocess {
+        swarm::run(&cfg, |f| bar.set_position((f * 1000.0) as u64))
+    } else {
+        if !(args.ack_timeout > 0.0 && args.ack_timeout.is_finite()) {
+            anyhow::bail!("--ack-timeout must be a positive number of seconds");
+        }
+        let run_dir = match &args.run_dir {
+            Some(d) => d.clone(),
+            None => std::env::temp_dir().join(format!("swarm-sim-{}", std::process::id())),
+        };
+        let opts = crate::socket::SocketOptions {
+            daemon: args.daemon.clone().unwrap_or_else(crate::socket::SocketOptions::default_daemon),
+            run_dir: run_dir.clone(),
+            realtime: args.realtime,
+            ack_timeout: std::time::Duration::from_secs_f64(args.ack_timeout),
+        };
+        let r = swarm::run_sockets(
+            &cfg,
+            opts,
+            |urls| {
+                bar.suspend(|| {
+                    eprintln!("{} daemons up (logs and snapshots in {}); metrics:", urls.len(), run_dir.display());
+                    for (i, u) in urls.iter().enumerate() {
+                        eprintln!("  robot {i}: {u}");
+                    }
+                })
+            },
+            |f| bar.set_position((f * 1000.0) as u64),
+        );
+        if args.run_dir.is_none() {
+            let _ = std::fs::remove_dir_all(&run_dir);
+        }
+        r?
+    };
     bar.finish_and_clear();
     let mut stdout = std::io::stdout().lock();
     if args.json {
@@ -332,6 +374,14 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         None => writeln!(stdout, "swarm-id agreement - (no person held by two robots)")?,
     }
     writeln!(stdout, "queries           {} of {} observations", r.queries, r.observations + r.queries as u64)?;
+    if let Some(s) = &r.sockets {
+        writeln!(stdout, "step latency      p50 {:.2} ms, p99 {:.2} ms", s.step_p50_ms, s.step_p99_ms)?;
+        let rss: Vec<String> = s.daemon_peak_rss_mb.iter().map(|m| format!("{m:.0}")).collect();
+        writeln!(stdout, "daemon peak RSS   {} MB", rss.join(" / "))?;
+        if !s.dead.is_empty() {
+            writeln!(stdout, "dead robots       {:?}", s.dead)?;
+        }
+    }
     Ok(())
 }
 

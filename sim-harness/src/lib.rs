@@ -1,11 +1,13 @@
-//! `swarm-reid-sim`: the Swarm-ReID harness. For now it replays recorded or synthetic feature
-//! streams through one gallery (`swarm-sim replay`); the simulated world, the in-process swarm
-//! and the experiment grid come next.
+//! `swarm-reid-sim`: the Swarm-ReID harness. `swarm-sim replay` runs one gallery over a recorded
+//! or synthetic feature stream; `swarm-sim run` runs the simulated world with a swarm of robots,
+//! as real daemons over zenoh ([`socket`]) or in this process ([`swarm::InProcessFleet`]);
+//! `swarm-sim experiment` runs the paper's grid.
 
 pub mod calibrate;
 pub mod cli;
 pub mod experiment;
 pub mod replay;
+pub mod socket;
 pub mod stream;
 pub mod svg;
 pub mod swarm;

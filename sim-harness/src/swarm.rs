@@ -2,8 +2,8 @@
 //! the radio, and the harness scores every robot's gallery against withheld queries.
 //!
 //! [`Fleet`] is the seam between the world loop and the robots: [`InProcessFleet`] drives N
-//! [`Node`]s over in-memory queues through the [`Radio`]; the socket mode (next issue) puts real
-//! daemons behind the same trait, so [`run`] is the one loop both modes use.
+//! [`Node`]s over in-memory queues through the [`Radio`]; [`crate::socket::SocketFleet`] puts
+//! real daemons behind the same trait, so [`drive`] is the one loop both modes use.
 
 use crate::replay::Method;
 use crate::world::{World, WorldConfig};
@@ -302,6 +302,9 @@ pub struct RunReport {
     pub meeting_log: Vec<MeetingRecord>,
     /// Wall-clock seconds (timing: not deterministic).
     pub wall_secs: f64,
+    /// The socket mode's process and timing facts (none in process).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sockets: Option<crate::socket::SocketStats>,
 }
 
 type Truth = HashMap<(RobotId, ObservationId), i64>;
@@ -392,6 +395,25 @@ pub fn run(cfg: &RunConfig, mut progress: impl FnMut(f64)) -> RunReport {
     let mut fleet = InProcessFleet::new(cfg, poses);
     let report = drive(cfg, &mut world, &mut fleet, &mut progress);
     RunReport { wall_secs: started.elapsed().as_secs_f64(), ..report }
+}
+
+/// Run one experiment over real daemons (see [`crate::socket`]). `started` is called with the
+/// daemons' metrics URLs once they all hear each other.
+#[allow(clippy::disallowed_methods)] // wall-clock timing of the run is reported, never used
+pub fn run_sockets(
+    cfg: &RunConfig,
+    opts: crate::socket::SocketOptions,
+    started: impl FnOnce(&[String]),
+    mut progress: impl FnMut(f64),
+) -> anyhow::Result<RunReport> {
+    let t0 = std::time::Instant::now();
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
+    let mut fleet = crate::socket::SocketFleet::start(cfg, &poses, opts)?;
+    started(&fleet.metrics_urls());
+    let report = drive(cfg, &mut world, &mut fleet, &mut progress);
+    let stats = fleet.shutdown();
+    Ok(RunReport { wall_secs: t0.elapsed().as_secs_f64(), sockets: Some(stats), ..report })
 }
 
 /// The world loop over any [`Fleet`].
@@ -490,5 +512,6 @@ pub fn drive(cfg: &RunConfig, world: &mut World, fleet: &mut dyn Fleet, progress
         curve,
         meeting_log: meetings,
         wall_secs: 0.0,
+        sockets: None,
     }
 }

@@ -1,0 +1,496 @@
+//! The socket mode: N real `swarm-reid-daemon` processes, each its own zenoh peer, behind the
+//! same [`Fleet`] trait as the in-process swarm; the world (this process, also a zenoh peer) is
+//! the time master.
+//!
+//! Per step the world publishes each live robot its `Step` (pose, observations, who is live)
+//! and waits for every live robot's `Ack`; a robot that does not ack within the time-out, or
+//! whose liveliness token disappears, is marked dead and the run goes on without it. Snapshots
+//! are fetched with a zenoh query (a dead robot's from its snapshot file). The daemons run the
+//! exchange among themselves; see the daemon's `runtime` module for the step protocol.
+//!
+//! Everything stays on loopback: the world listens on `tcp/127.0.0.1:0` with multicast off, and
+//! every daemon connects to it as its seed with gossip on, which builds the full mesh.
+
+use crate::swarm::{Fleet, MeetingRecord, RobotStep, RunConfig, Traffic};
+use anyhow::Context;
+use std::collections::{BTreeMap, BTreeSet};
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+use swarm_reid_core::{GallerySnapshot, Pose, RobotId, SimTime};
+use swarm_reid_proto::{self as wire, Message, convert, keys};
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+
+/// How the socket mode runs.
+#[derive(Clone, Debug)]
+pub struct SocketOptions {
+    /// The daemon program.
+    pub daemon: PathBuf,
+    /// Per-robot configs, logs and snapshots go here.
+    pub run_dir: PathBuf,
+    /// Pace simulated time to the wall clock.
+    pub realtime: bool,
+    /// A robot silent this long after a step is dead.
+    pub ack_timeout: Duration,
+}
+
+impl SocketOptions {
+    /// The daemon next to this program (both are built into the same target folder).
+    pub fn default_daemon() -> PathBuf {
+        let exe = std::env::current_exe().unwrap_or_default();
+        let dir = exe.parent().map(Path::to_path_buf).unwrap_or_default();
+        // Test binaries live one level down, in deps/.
+        [dir.join("swarm-reid-daemon"), dir.join("../swarm-reid-daemon")]
+            .into_iter()
+            .find(|p| p.exists())
+            .unwrap_or_else(|| dir.join("swarm-reid-daemon"))
+    }
+}
+
+/// What the socket mode adds to a run's report (all of it timing or process facts, not
+/// deterministic).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct SocketStats {
+    pub metrics_urls: Vec<String>,
+    /// Robots marked dead during the run.
+    pub dead: Vec<u32>,
+    /// Wall time of one lockstep step (publish to the last ack), milliseconds.
+    pub step_p50_ms: f64,
+    pub step_p99_ms: f64,
+    /// Peak resident memory of each daemon (VmHWM), MB.
+    pub daemon_peak_rss_mb: Vec<f64>,
+}
+
+struct Robot {
+    id: u32,
+    child: Child,
+    metrics_url: String,
+    alive: bool,
+    traffic: wire::Traffic,
+    last_snapshot: Option<GallerySnapshot>,
+    peak_rss_mb: f64,
+}
+
+/// N daemons over zenoh.
+pub struct SocketFleet {
+    rt: tokio::runtime::Runtime,
+    session: zenoh::Session,
+    acks: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    alive: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    robots: Vec<Robot>,
+    opts: SocketOptions,
+    step: u64,
+    open: BTreeMap<(u32, u32), f64>,
+    step_ms: Vec<f64>,
+    started: std::time::Instant,
+    dim: usize,
+}
+
+impl std::fmt::Debug for SocketFleet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SocketFleet").field("robots", &self.robots.len()).field("step", &self.step).finish()
+    }
+}
+
+/// The config file of robot `r` for this run.
+fn daemon_config(cfg: &RunConfig, r: u32, seed_locator: &str, snapshots: &Path) -> anyhow::Result<String> {
+    let mut t = toml::Table::new();
+    fn v<T: serde::Serialize>(x: &T) -> anyhow::Result<toml::Value> {
+        Ok(toml::Value::try_from(x)?)
+    }
+    t.insert("robot_id".into(), toml::Value::Integer(i64::from(r)));
+    t.insert("method".into(), toml::Value::String(cfg.method.as_str().into()));
+    t.insert("dim".into(), toml::Value::Integer(cfg.world.dim as i64));
+    t.insert("log".into(), toml::Value::String("warn".into()));
+    t.insert("metrics_listen".into(), toml::Value::String("127.0.0.1:0".into()));
+    t.insert("snapshot_dir".into(), toml::Value::String(snapshots.display().to_string()));
+    t.insert("snapshot_every_secs".into(), toml::Value::Float(2.0));
+    let node = swarm_reid_core::NodeConfig {
+        strategy: cfg.strategy,
+        // The radio gate decides who is in range, as in the in-process swarm.
+        radius_m: None,
+        exchange_period_secs: cfg.exchange_period_secs,
+        peer_timeout_secs: cfg.peer_timeout_secs,
+    };
+    t.insert("node".into(), v(&node)?);
+    let mut gate = toml::Table::new();
+    gate.insert("enabled".into(), toml::Value::Boolean(true));
+    gate.insert("seed".into(), toml::Value::Integer(cfg.seed as i64));
+    gate.insert("radio".into(), v(&cfg.radio)?);
+    t.insert("gate".into(), toml::Value::Table(gate));
+    let mut z = toml::Table::new();
+    z.insert("listen".into(), toml::Value::from(vec!["tcp/127.0.0.1:0"]));
+    z.insert("connect".into(), toml::Value::from(vec![seed_locator]));
+    z.insert("multicast".into(), toml::Value::Boolean(false));
+    z.insert("gossip".into(), toml::Value::Boolean(true));
+    t.insert("zenoh".into(), toml::Value::Table(z));
+    t.insert("gallery".into(), v(&cfg.gallery)?);
+    t.insert("baseline".into(), v(&cfg.baseline)?);
+    t.insert("exchange".into(), v(&cfg.exchange)?);
+    Ok(toml::to_string(&t)?)
+}
+
+fn peak_rss_mb(pid: u32) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+impl SocketFleet {
+    /// Start the world's zenoh peer and the daemons; returns once every robot hears every other.
+    #[allow(clippy::disallowed_methods)] // wall-clock timing of the steps is reported, never used
+    pub fn start(cfg: &RunConfig, poses: &[Pose], opts: SocketOptions) -> anyhow::Result<SocketFleet> {
+        anyhow::ensure!(
+            opts.daemon.exists(),
+            "{}: no daemon program (build it: cargo build --release -p swarm-reid-daemon)",
+            opts.daemon.display()
+        );
+        std::fs::create_dir_all(&opts.run_dir).with_context(|| format!("{}", opts.run_dir.display()))?;
+        let snapshots = opts.run_dir.join("snapshots");
+        // A run starts fresh: snapshots of an earlier run in this folder would be resumed.
+        let _ = std::fs::remove_dir_all(&snapshots);
+        // zenoh needs a multi-thread runtime; one worker is enough.
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+        // The daemons need the world's port to connect to. zenoh reports its own locators only
+        // through an unstable API that leaves loopback out, so the world picks a free loopback
+        // port itself (bound and released here; zenoh binds it a moment later).
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        let locator = format!("tcp/127.0.0.1:{port}");
+        let (session, acks, alive) = rt.block_on(async {
+            let mut zc = zenoh::Config::default();
+            let listen = format!(r#"["{locator}"]"#);
+            for (k, v) in [
+                ("mode", r#""peer""#),
+                ("listen/endpoints", listen.as_str()),
+                ("scouting/multicast/enabled", "false"),
+                ("scouting/gossip/enabled", "true"),
+            ] {
+                zc.insert_json5(k, v).map_err(|e| anyhow::anyhow!("zenoh config {k}: {e}"))?;
+            }
+            let session = zenoh::open(zc).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            let acks = session.declare_subscriber(keys::ACK_ALL).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+            let alive = session
+                .liveliness()
+                .declare_subscriber(keys::ALIVE_ALL)
+                .history(true)
+                .await
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            anyhow::Ok((session, acks, alive))
+        })?;
+        let mut robots = Vec::new();
+        for r in 0..poses.len() as u32 {
+            let file = opts.run_dir.join(format!("robot-{r}.toml"));
+            std::fs::write(&file, daemon_config(cfg, r, &locator, &snapshots)?)?;
+            let log = std::fs::File::create(opts.run_dir.join(format!("robot-{r}.log")))?;
+            let mut child = Command::new(&opts.daemon)
+                .arg("--config")
+                .arg(&file)
+                .stdin(Stdio::null())
+                .stdout(Stdio::piped())
+                .stderr(log)
+                .spawn()
+                .with_context(|| format!("cannot start {}", opts.daemon.display()))?;
+            // The first stdout line says where the daemon is; it comes within seconds.
+            let out = child.stdout.take().context("daemon stdout")?;
+            let mut line = String::new();
+            std::io::BufReader::new(out).read_line(&mut line)?;
+            let ready: serde_json::Value = serde_json::from_str(&line).with_context(|| {
+                format!("robot {r} did not start; see {}", opts.run_dir.join(format!("robot-{r}.log")).display())
+            })?;
+            let metrics_url = ready["ready"]["metrics_url"].as_str().unwrap_or_default().to_string();
+            robots.push(Robot {
+                id: r,
+                child,
+                metrics_url,
+                alive: true,
+                traffic: wire::Traffic::default(),
+                last_snapshot: None,
+                peak_rss_mb: 0.0,
+            });
+        }
+        let mut fleet = SocketFleet {
+            rt,
+            session,
+            acks,
+            alive,
+            robots,
+            opts,
+            step: 0,
+            open: BTreeMap::new(),
+            step_ms: Vec::new(),
+            started: std::time::Instant::now(),
+            dim: cfg.world.dim,
+        };
+        fleet.wait_for_mesh(poses)?;
+        fleet.started = std::time::Instant::now();
+        Ok(fleet)
+    }
+
+    pub fn metrics_urls(&self) -> Vec<String> {
+        self.robots.iter().map(|r| r.metrics_url.clone()).collect()
+    }
+
+    fn live(&self) -> Vec<u32> {
+        self.robots.iter().filter(|r| r.alive).map(|r| r.id).collect()
+    }
+
+    /// Every token seen, then probe rounds (step 0) until every robot hears every other.
+    fn wait_for_mesh(&mut self, poses: &[Pose]) -> anyhow::Result<()> {
+        let n = self.robots.len() as u32;
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+        self.rt.handle().clone().block_on(async {
+            let mut seen = BTreeSet::new();
+            while seen.len() < n as usize {
+                let s = tokio::time::timeout_at(deadline, self.alive.recv_async())
+                    .await
+                    .map_err(|_| anyhow::anyhow!("daemons not all up after 60 s: {seen:?} of {n}"))?
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                if s.kind() == SampleKind::Put {
+                    seen.extend(keys::robot_of(s.key_expr().as_str()));
+                }
+            }
+            for _round in 0..200 {
+                let mut complete = true;
+                let acks =
+                    self.exchange_step(0, SimTime(0), poses, &mut BTreeMap::new(), Duration::from_secs(5)).await?;
+                for a in acks.values() {
+                    complete &= a.peers_missed.is_empty();
+                }
+                if complete && acks.len() == n as usize {
+                    return Ok(());
+                }
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            anyhow::bail!("the robots never all heard each other")
+        })
+    }
+
+    /// Publish step `k` to every live robot and collect the acks (`obs` is consumed).
+    async fn exchange_step(
+        &mut self,
+        k: u64,
+        now: SimTime,
+        poses: &[Pose],
+        obs: &mut BTreeMap<u32, Vec<swarm_reid_core::Observation>>,
+        timeout: Duration,
+    ) -> anyhow::Result<BTreeMap<u32, wire::Ack>> {
+        let live = self.live();
+        for &r in &live {
+            let observations = obs.remove(&r).unwrap_or_default().iter().map(convert::observation_to_wire).collect();
+            let msg = Message::Step(wire::Step {
+                step: k,
+                now_us: now.0,
+                pose: convert::pose_to_wire(poses[r as usize]),
+                observations,
+                live: live.clone(),
+            });
+            self.session
+                .put(keys::step(r), wire::encode(&msg))
+                .congestion_control(CongestionControl::Block)
+                .await
+                .map_err(|e| anyhow::anyhow!("step to robot {r}: {e}"))?;
+        }
+        let mut waiting: BTreeSet<u32> = live.iter().copied().collect();
+        let mut acks = BTreeMap::new();
+        let deadline = tokio::time::Instant::now() + timeout;
+        while !waiting.is_empty() {
+            tokio::select! {
+                s = self.acks.recv_async() => {
+                    let s = s.map_err(|e| anyhow::anyhow!("{e}"))?;
+                    match wire::decode(&s.payload().to_bytes()) {
+                        Ok(Message::Ack(a)) if a.step == k && waiting.remove(&a.robot) => {
+                            acks.insert(a.robot, a);
+                        }
+                        Ok(_) => {} // a late ack of an earlier step
+                        Err(e) => tracing::warn!(error = %e, "a malformed ack"),
+                    }
+                }
+                s = self.alive.recv_async() => {
+                    let s = s.map_err(|e| anyhow::anyhow!("{e}"))?;
+                    if s.kind() == SampleKind::Delete
+                        && let Some(r) = keys::robot_of(s.key_expr().as_str())
+                        && waiting.remove(&r)
+                    {
+                        self.mark_dead(r, "its liveliness token is gone");
+                    }
+                }
+                _ = tokio::time::sleep_until(deadline) => {
+                    for r in std::mem::take(&mut waiting) {
+                        self.mark_dead(r, "no ack within the time-out");
+                    }
+                }
+            }
+        }
+        Ok(acks)
+    }
+
+    fn mark_dead(&mut self, r: u32, why: &str) {
+        if let Some(robot) = self.robots.iter_mut().find(|x| x.id == r && x.alive) {
+            robot.alive = false;
+            eprintln!("robot {r} is dead: {why}; the run goes on without it");
+        }
+    }
+
+    /// A robot's snapshot: from the daemon if alive, else its last file on disk.
+    fn fetch(&mut self, r: usize) -> GallerySnapshot {
+        let robot = &self.robots[r];
+        let empty = GallerySnapshot { robot: RobotId(robot.id), dim: self.dim, classes: Vec::new(), pending: 0 };
+        let from_disk = || {
+            let path = self.opts.run_dir.join("snapshots").join(format!("robot-{}.snapshot", robot.id));
+            std::fs::read(path).ok().and_then(|b| match wire::decode(&b) {
+                Ok(Message::Snapshot(s)) => Some(convert::state_from_wire(s).snapshot),
+                _ => None,
+            })
+        };
+        if !robot.alive {
+            return from_disk().or_else(|| robot.last_snapshot.clone()).unwrap_or(empty);
+        }
+        let got = self.rt.block_on(async {
+            let replies = self.session.get(keys::snapshot(robot.id)).timeout(Duration::from_secs(30)).await.ok()?;
+            let reply = replies.recv_async().await.ok()?;
+            let sample = reply.result().ok()?;
+            match wire::decode(&sample.payload().to_bytes()) {
+                Ok(Message::Snapshot(s)) => Some(convert::state_from_wire(s).snapshot),
+                _ => None,
+            }
+        });
+        match got {
+            Some(s) => {
+                self.robots[r].last_snapshot = Some(s.clone());
+                s
+            }
+            None => {
+                eprintln!("robot {} did not answer the snapshot query", self.robots[r].id);
+                self.robots[r].last_snapshot.clone().unwrap_or(empty)
+            }
+        }
+    }
+
+    /// Stop every daemon (SIGTERM, then SIGKILL after a grace period) and report.
+    pub fn shutdown(&mut self) -> SocketStats {
+        for r in &mut self.robots {
+            r.peak_rss_mb = peak_rss_mb(r.child.id()).unwrap_or(0.0);
+            if let Some(pid) = rustix::process::Pid::from_raw(r.child.id() as i32) {
+                let _ = rustix::process::kill_process(pid, rustix::process::Signal::TERM);
+            }
+        }
+        for r in &mut self.robots {
+            let mut waited = Duration::ZERO;
+            while waited < Duration::from_secs(10) {
+                if let Ok(Some(_)) = r.child.try_wait() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+                waited += Duration::from_millis(20);
+            }
+            if !matches!(r.child.try_wait(), Ok(Some(_))) {
+                let _ = r.child.kill();
+                let _ = r.child.wait();
+            }
+        }
+        let mut ms = self.step_ms.clone();
+        ms.sort_by(f64::total_cmp);
+        let pct = |p: f64| if ms.is_empty() { 0.0 } else { ms[((ms.len() - 1) as f64 * p).round() as usize] };
+        SocketStats {
+            metrics_urls: self.metrics_urls(),
+            dead: self.robots.iter().filter(|r| !r.alive).map(|r| r.id).collect(),
+            step_p50_ms: pct(0.5),
+            step_p99_ms: pct(0.99),
+            daemon_peak_rss_mb: self.robots.iter().map(|r| r.peak_rss_mb).collect(),
+        }
+    }
+
+    /// The pid of robot `r`'s daemon (for fault tests).
+    pub fn pid(&self, r: usize) -> u32 {
+        self.robots[r].child.id()
+    }
+}
+
+impl Drop for SocketFleet {
+    fn drop(&mut self) {
+        // Never leave daemons behind, whatever happened to the run.
+        for r in &mut self.robots {
+            if matches!(r.child.try_wait(), Ok(None)) {
+                let _ = r.child.kill();
+                let _ = r.child.wait();
+            }
+        }
+    }
+}
+
+impl Fleet for SocketFleet {
+    #[allow(clippy::disallowed_methods)] // wall-clock timing of the steps is reported, never used
+    fn step(&mut self, now: SimTime, steps: Vec<RobotStep>) -> Vec<MeetingRecord> {
+        self.step += 1;
+        let k = self.step;
+        if self.opts.realtime {
+            let due = Duration::from_secs_f64(now.as_secs_f64());
+            if let Some(wait) = due.checked_sub(self.started.elapsed()) {
+                std::thread::sleep(wait);
+            }
+        }
+        let mut poses = vec![Pose::default(); self.robots.len()];
+        let mut obs = BTreeMap::new();
+        for s in steps {
+            poses[s.robot.0 as usize] = s.pose;
+            obs.insert(s.robot.0, s.observations);
+        }
+        let t0 = std::time::Instant::now();
+        let timeout = self.opts.ack_timeout;
+        let acks = self.rt.handle().clone().block_on(self.exchange_step(k, now, &poses, &mut obs, timeout));
+        self.step_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        let acks = match acks {
+            Ok(a) => a,
+            Err(e) => {
+                eprintln!("step {k}: {e:#}");
+                BTreeMap::new()
+            }
+        };
+        let mut ended = Vec::new();
+        for (r, a) in acks {
+            if let Some(robot) = self.robots.iter_mut().find(|x| x.id == r) {
+                robot.traffic = a.traffic;
+            }
+            for ev in a.meetings {
+                match ev {
+                    wire::MeetingEvent::Started { peer, at_us } if r < peer => {
+                        self.open.insert((r, peer), SimTime(at_us).as_secs_f64());
+                    }
+                    wire::MeetingEvent::Ended { peer, at_us, .. } if r < peer => {
+                        if let Some(started) = self.open.remove(&(r, peer)) {
+                            ended.push(MeetingRecord { a: r, b: peer, started, ended: SimTime(at_us).as_secs_f64() });
+                        }
+                    }
+                    _ => {}
+                }
+            }
+        }
+        ended
+    }
+
+    fn snapshots(&mut self) -> Vec<GallerySnapshot> {
+        (0..self.robots.len()).map(|r| self.fetch(r)).collect()
+    }
+
+    fn close(&mut self, now: SimTime) -> Vec<MeetingRecord> {
+        std::mem::take(&mut self.open)
+            .into_iter()
+            .map(|((a, b), started)| MeetingRecord { a, b, started, ended: now.as_secs_f64() })
+            .collect()
+    }
+
+    fn traffic(&self) -> Traffic {
+        let mut t = Traffic::default();
+        for r in &self.robots {
+            t.offers_delivered += r.traffic.offers_delivered;
+            t.offers_lost += r.traffic.offers_lost;
+            t.offer_bytes += r.traffic.offer_bytes;
+            t.beacons_delivered += r.traffic.beacons_delivered;
+            t.beacons_lost += r.traffic.beacons_lost;
+        }
+        t
+    }
+}
