@@ -29,6 +29,18 @@ pub enum Decision {
 
 impl Decision {
     /// Stable name of the outcome, a metrics label.
+    /// Every value [`Decision::outcome`] returns.
+    pub const OUTCOMES: [&'static str; 8] = [
+        "rejected",
+        "filtered",
+        "candidate",
+        "candidate_refused",
+        "accepted_stored",
+        "accepted_not_stored",
+        "unknown",
+        "unknown_dropped",
+    ];
+
     pub fn outcome(&self) -> &'static str {
         match self {
             Decision::Rejected(_) => "rejected",

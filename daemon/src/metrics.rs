@@ -14,8 +14,8 @@ use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
-use prometheus_client::metrics::info::Info;
 use prometheus_client::registry::{Registry, Unit};
+use std::collections::HashSet;
 use std::convert::Infallible;
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -100,6 +100,13 @@ impl Metrics {
             peers_missed: Counter::default(),
             snapshot_writes: Family::default(),
         };
+        // Closed label sets start at zero, so that a page always names every series.
+        for reason in swarm_reid_core::RejectReason::ALL {
+            m.rejected.get_or_create(&ReasonLabel { reason: reason.as_str() }).inc_by(0);
+        }
+        for outcome in swarm_reid_core::Decision::OUTCOMES {
+            m.decisions.get_or_create(&OutcomeLabel { outcome }).inc_by(0);
+        }
         r.register("frames_ingested", "Frames (world steps or camera frames) ingested", m.frames.clone());
         r.register("observations_ingested", "Person observations ingested", m.observations.clone());
         r.register("samples_rejected", "Samples refused as invalid, by reason", m.rejected.clone());
@@ -131,15 +138,17 @@ impl Metrics {
         );
         r.register("peers_missed", "Peers a step went on without after the wait", m.peers_missed.clone());
         r.register("snapshot_writes", "Gallery snapshot writes, by result", m.snapshot_writes.clone());
-        r.register(
-            "build",
-            "Build information",
-            Info::new(BuildLabels {
+        // A gauge at 1 rather than an OpenMetrics `info` metric: Prometheus' own text parser
+        // (promtool, older servers) does not know the `info` type.
+        let build: Family<BuildLabels, Gauge> = Family::default();
+        build
+            .get_or_create(&BuildLabels {
                 version: env!("CARGO_PKG_VERSION"),
                 wire_version: swarm_reid_proto::WIRE_VERSION.to_string(),
                 method,
-            }),
-        );
+            })
+            .set(1);
+        r.register("build_info", "Build information (always 1)", build);
         Metrics { registry: r, ..m }
     }
 
@@ -156,6 +165,34 @@ impl Metrics {
         let _ = prometheus_client::encoding::text::encode(&mut s, &self.registry);
         s
     }
+
+    /// The exposition in Prometheus' classic text format (0.0.4), for clients that do not ask
+    /// for OpenMetrics (promtool, curl, older scrapers).
+    pub fn render_classic(&self) -> String {
+        openmetrics_to_classic(&self.render())
+    }
+}
+
+/// OpenMetrics text to Prometheus text 0.0.4. prometheus-client writes OpenMetrics only; the
+/// two differ, for what we export, in three ways: a counter family is named without `_total`
+/// in its HELP and TYPE lines (its samples carry it), `# UNIT` lines, and the `# EOF` marker.
+pub fn openmetrics_to_classic(text: &str) -> String {
+    let counters: HashSet<&str> =
+        text.lines().filter_map(|l| l.strip_prefix("# TYPE ")).filter_map(|l| l.strip_suffix(" counter")).collect();
+    let mut out = String::with_capacity(text.len());
+    for line in text.lines() {
+        if line.starts_with("# UNIT ") || line == "# EOF" {
+            continue;
+        }
+        let rewritten = ["# HELP ", "# TYPE "].iter().find_map(|p| {
+            let rest = line.strip_prefix(p)?;
+            let (name, tail) = rest.split_once(' ').unwrap_or((rest, ""));
+            counters.contains(name).then(|| format!("{p}{name}_total {tail}"))
+        });
+        out.push_str(rewritten.as_deref().unwrap_or(line));
+        out.push('\n');
+    }
+    out
 }
 
 /// Serve `/metrics` (and `/healthz`) on `listener` until `shutdown`.
@@ -186,7 +223,10 @@ pub async fn serve(listener: TcpListener, metrics: Arc<Metrics>, shutdown: Cance
 
 fn respond(req: &Request<hyper::body::Incoming>, metrics: &Metrics) -> Response<Full<Bytes>> {
     let (status, ctype, body) = match req.uri().path() {
-        "/metrics" => (200, "application/openmetrics-text; version=1.0.0; charset=utf-8", metrics.render()),
+        "/metrics" if wants_openmetrics(req) => {
+            (200, "application/openmetrics-text; version=1.0.0; charset=utf-8", metrics.render())
+        }
+        "/metrics" => (200, "text/plain; version=0.0.4; charset=utf-8", metrics.render_classic()),
         "/healthz" => (200, "text/plain", "ok\n".to_string()),
         _ => (404, "text/plain", "not found\n".to_string()),
     };
@@ -196,6 +236,15 @@ fn respond(req: &Request<hyper::body::Incoming>, metrics: &Metrics) -> Response<
         resp.headers_mut().insert(hyper::header::CONTENT_TYPE, v);
     }
     resp
+}
+
+/// Prometheus asks for OpenMetrics in its Accept header; everyone else gets the classic format.
+fn wants_openmetrics(req: &Request<hyper::body::Incoming>) -> bool {
+    req.headers()
+        .get_all(hyper::header::ACCEPT)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .any(|v| v.contains("application/openmetrics-text"))
 }
 
 /// Bind the endpoint (port 0 picks one) and report where it is.
@@ -226,5 +275,10 @@ mod tests {
         ] {
             assert!(text.contains(name), "{name} missing:\n{text}");
         }
+        let classic = m.render_classic();
+        assert!(classic.contains("# TYPE swarmreid_frames_ingested_total counter\n"));
+        assert!(classic.contains("# HELP swarmreid_meetings_total Meetings started"));
+        assert!(classic.contains("# TYPE swarmreid_step_latency_seconds histogram\n"));
+        assert!(!classic.contains("# EOF") && !classic.contains("# UNIT"));
     }
 }

@@ -86,6 +86,7 @@ pub struct SocketFleet {
     step_ms: Vec<f64>,
     started: std::time::Instant,
     dim: usize,
+    locator: String,
 }
 
 impl std::fmt::Debug for SocketFleet {
@@ -106,7 +107,7 @@ fn daemon_config(cfg: &RunConfig, r: u32, seed_locator: &str, snapshots: &Path) 
     t.insert("log".into(), toml::Value::String("warn".into()));
     t.insert("metrics_listen".into(), toml::Value::String("127.0.0.1:0".into()));
     t.insert("snapshot_dir".into(), toml::Value::String(snapshots.display().to_string()));
-    t.insert("snapshot_every_secs".into(), toml::Value::Float(2.0));
+    t.insert("snapshot_every_secs".into(), toml::Value::Float(1.0));
     let node = swarm_reid_core::NodeConfig {
         strategy: cfg.strategy,
         // The radio gate decides who is in range, as in the in-process swarm.
@@ -223,10 +224,16 @@ impl SocketFleet {
             step_ms: Vec::new(),
             started: std::time::Instant::now(),
             dim: cfg.world.dim,
+            locator,
         };
         fleet.wait_for_mesh(poses)?;
         fleet.started = std::time::Instant::now();
         Ok(fleet)
+    }
+
+    /// The world's zenoh endpoint, the seed every daemon connects to.
+    pub fn locator(&self) -> &str {
+        &self.locator
     }
 
     pub fn metrics_urls(&self) -> Vec<String> {
