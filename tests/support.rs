@@ -31,6 +31,8 @@ pub fn options(name: &str) -> SocketOptions {
         run_dir: scratch(name),
         realtime: false,
         ack_timeout: std::time::Duration::from_secs(10),
+        // Often, so that the kill test finds a recent snapshot.
+        snapshot_every_secs: 1.0,
     }
 }
 

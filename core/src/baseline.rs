@@ -3,7 +3,7 @@
 //! cluster database on a meeting. No unknown manager, no optimisation.
 
 use crate::config::{BaselineConfig, ExchangeConfig};
-use crate::engine::{Decision, Engine, GallerySnapshot, GalleryState, RestoreError, SnapshotClass, Stats};
+use crate::engine::{ClassView, Decision, Engine, GallerySnapshot, GalleryState, RestoreError, SnapshotClass, Stats};
 use crate::ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
 use crate::kernels;
 use crate::offer::{
@@ -319,6 +319,24 @@ impl Engine for BaselineGallery {
 
     fn export(&self) -> GalleryState {
         GalleryState { snapshot: self.snapshot(), pending: Vec::new(), next_counter: self.next_counter }
+    }
+
+    fn class_views(&self) -> Vec<ClassView<'_>> {
+        // Members are not stored contiguously here: the views own copies.
+        self.snapshot()
+            .classes
+            .into_iter()
+            .map(|c| ClassView {
+                key: c.key,
+                swarm_id: c.swarm_id,
+                members: std::borrow::Cow::Owned(c.members),
+                embeddings: std::borrow::Cow::Owned(c.embeddings),
+            })
+            .collect()
+    }
+
+    fn pending_and_counter(&self) -> (Vec<Observation>, u32) {
+        (Vec::new(), self.next_counter)
     }
 
     /// The baseline is the comparison method of the experiments, which never restart a robot;

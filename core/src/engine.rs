@@ -137,6 +137,17 @@ pub struct SnapshotClass {
     pub embeddings: Vec<f32>,
 }
 
+/// A class as the engine holds it, borrowed where the engine stores it contiguously (the
+/// snapshot writer encodes these without copying a whole gallery first).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClassView<'a> {
+    pub key: ClassKey,
+    pub swarm_id: ClassKey,
+    pub members: std::borrow::Cow<'a, [SampleMeta]>,
+    /// `members.len() x dim`, row-major, unit rows.
+    pub embeddings: std::borrow::Cow<'a, [f32]>,
+}
+
 /// Everything a gallery holds that evaluation or persistence needs, classes sorted by key.
 #[derive(Clone, Debug, PartialEq)]
 pub struct GallerySnapshot {
@@ -196,6 +207,11 @@ pub trait Engine: Send {
     fn pending_count(&self) -> usize;
     /// Everything needed to resume this gallery after a restart.
     fn export(&self) -> GalleryState;
+    /// The classes, sorted by key, borrowed where possible (see [`ClassView`]).
+    fn class_views(&self) -> Vec<ClassView<'_>>;
+    /// The samples waiting (unknowns, initialisation candidates) in arrival order, and the next
+    /// own class counter: with [`Engine::class_views`], what [`Engine::export`] returns.
+    fn pending_and_counter(&self) -> (Vec<Observation>, u32);
     /// Resume an empty gallery from `state`, checked whole before anything is taken.
     fn restore(&mut self, now: SimTime, state: &GalleryState) -> Result<(), RestoreError>;
 }

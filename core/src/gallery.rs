@@ -9,7 +9,7 @@
 
 use crate::class::Class;
 use crate::config::{EvictionRule, ExchangeConfig, GalleryConfig};
-use crate::engine::{Decision, Engine, GallerySnapshot, GalleryState, RestoreError, SnapshotClass, Stats};
+use crate::engine::{ClassView, Decision, Engine, GallerySnapshot, GalleryState, RestoreError, SnapshotClass, Stats};
 use crate::ids::{ClassKey, ObservationId, RobotId, SimTime};
 use crate::kernels;
 use crate::offer::{BoundedMap, BoundedSet, ClassSummary, Embedding, MergeReport, Offer, OfferRequest, SharedSample};
@@ -823,6 +823,26 @@ impl Engine for SwarmReidGallery {
     }
 
     fn export(&self) -> GalleryState {
+        let (pending, next_counter) = self.pending_and_counter();
+        GalleryState { snapshot: self.snapshot(), pending, next_counter }
+    }
+
+    fn class_views(&self) -> Vec<ClassView<'_>> {
+        let mut v: Vec<ClassView<'_>> = self
+            .classes
+            .iter()
+            .map(|c| ClassView {
+                key: c.key,
+                swarm_id: c.swarm_id,
+                members: std::borrow::Cow::Borrowed(c.metas()),
+                embeddings: std::borrow::Cow::Borrowed(c.data()),
+            })
+            .collect();
+        v.sort_by_key(|c| c.key);
+        v
+    }
+
+    fn pending_and_counter(&self) -> (Vec<Observation>, u32) {
         let mut pending: Vec<(u64, Observation)> = self
             .unknowns
             .iter()
@@ -837,11 +857,7 @@ impl Engine for SwarmReidGallery {
             .collect();
         // Arrival order, so that a restore re-buffers them as they came.
         pending.sort_by_key(|(seq, _)| *seq);
-        GalleryState {
-            snapshot: self.snapshot(),
-            pending: pending.into_iter().map(|(_, o)| o).collect(),
-            next_counter: self.next_counter,
-        }
+        (pending.into_iter().map(|(_, o)| o).collect(), self.next_counter)
     }
 
     fn restore(&mut self, now: SimTime, state: &GalleryState) -> Result<(), RestoreError> {

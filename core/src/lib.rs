@@ -29,7 +29,9 @@ mod unknown;
 
 pub use baseline::BaselineGallery;
 pub use config::{BaselineConfig, ConfigErrors, EvictionRule, ExchangeConfig, GalleryConfig};
-pub use engine::{Decision, Engine, GallerySnapshot, GalleryState, Method, RestoreError, SnapshotClass, Stats};
+pub use engine::{
+    ClassView, Decision, Engine, GallerySnapshot, GalleryState, Method, RestoreError, SnapshotClass, Stats,
+};
 pub use gallery::SwarmReidGallery;
 pub use ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
 pub use node::{Node, NodeConfig, NodeStats, Outgoing, Pose, Strategy};

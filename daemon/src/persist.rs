@@ -77,6 +77,34 @@ mod tests {
         d
     }
 
+    /// What the daemon writes (borrowed from the gallery) reads back as the gallery's state.
+    #[test]
+    fn the_borrowed_snapshot_reads_back_as_the_exported_state() {
+        use swarm_reid_core::synth::SplitMix64;
+        use swarm_reid_core::*;
+        let cfg = GalleryConfig { min_class_size: 3, min_classes: 2, cluster_every: 5, ..GalleryConfig::default() };
+        let mut g = SwarmReidGallery::new(RobotId(4), 8, cfg, ExchangeConfig::default());
+        let mut rng = SplitMix64::new(3);
+        for i in 0..40u64 {
+            let axis = (i % 3) as usize;
+            let v: Vec<f32> = (0..8).map(|j| if j == axis { 1.0 } else { 0.02 * rng.normal() as f32 }).collect();
+            let meta = SampleMeta {
+                id: ObservationId(i),
+                origin: RobotId(4),
+                joints_visible: 17,
+                observed_at: SimTime(i),
+                track: None,
+            };
+            g.observe(SimTime(i), Observation { embedding: v, meta });
+        }
+        assert!(g.class_count() >= 2);
+        let views = g.class_views();
+        let bytes = wire::encode_snapshot(&swarm_reid_proto::convert::engine_snapshot_ref(&g, &views, 7, SimTime(40)));
+        let Ok(Message::Snapshot(s)) = wire::decode(&bytes) else { panic!("not a snapshot") };
+        assert_eq!((s.step, s.now_us), (7, 40));
+        assert_eq!(swarm_reid_proto::convert::state_from_wire(s), g.export());
+    }
+
     #[test]
     fn round_trip_and_refusals() {
         let dir = tmpdir("rt");

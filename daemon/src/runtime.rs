@@ -665,12 +665,16 @@ impl Daemon {
         self.metrics.peers_in_range.set(in_range as i64);
     }
 
-    fn snapshot_message(&self) -> Message {
-        Message::Snapshot(convert::state_to_wire(&self.node.engine().export(), self.last_done, self.last_now))
+    /// The encoded snapshot, written straight from the gallery's storage (a full gallery is
+    /// megabytes: no intermediate copy).
+    fn snapshot_bytes(&self) -> Vec<u8> {
+        let engine = self.node.engine();
+        let views = engine.class_views();
+        wire::encode_snapshot(&convert::engine_snapshot_ref(engine, &views, self.last_done, self.last_now))
     }
 
     fn reply_snapshot(&self, q: zenoh::query::Query) {
-        let bytes = wire::encode(&self.snapshot_message());
+        let bytes = self.snapshot_bytes();
         let metrics = self.metrics.clone();
         self.tasks.spawn(async move {
             let n = bytes.len();
@@ -687,7 +691,7 @@ impl Daemon {
     /// The snapshot write, to run off the loop; `None` without a snapshot directory.
     fn write_snapshot(&mut self) -> Option<impl FnOnce() + Send + 'static> {
         let dir = self.cfg.snapshot_dir.clone()?;
-        let bytes = wire::encode(&self.snapshot_message());
+        let bytes = self.snapshot_bytes();
         let path = persist::path_of(&dir, self.me);
         let metrics = self.metrics.clone();
         self.dirty = false;

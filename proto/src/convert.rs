@@ -111,28 +111,6 @@ pub fn offer_from_wire(o: wire::Offer) -> core::Offer {
     }
 }
 
-pub fn state_to_wire(s: &core::GalleryState, step: u64, now: core::SimTime) -> wire::Snapshot {
-    wire::Snapshot {
-        robot: s.snapshot.robot.0,
-        dim: s.snapshot.dim as u32,
-        step,
-        now_us: now.0,
-        classes: s
-            .snapshot
-            .classes
-            .iter()
-            .map(|c| wire::SnapshotClass {
-                key: key_to_wire(c.key),
-                swarm_id: key_to_wire(c.swarm_id),
-                members: c.members.iter().map(meta_to_wire).collect(),
-                embeddings: c.embeddings.clone(),
-            })
-            .collect(),
-        pending: s.pending.iter().map(observation_to_wire).collect(),
-        next_counter: s.next_counter,
-    }
-}
-
 /// The snapshot as the core's state (the harness scores the `snapshot` part).
 pub fn state_from_wire(s: wire::Snapshot) -> core::GalleryState {
     let pending_count = s.pending.len();
@@ -154,5 +132,36 @@ pub fn state_from_wire(s: wire::Snapshot) -> core::GalleryState {
         },
         pending: s.pending.into_iter().map(observation_from_wire).collect(),
         next_counter: s.next_counter,
+    }
+}
+
+/// The engine's classes and waiting samples as a borrowed wire snapshot (see
+/// [`wire::encode_snapshot`]).
+pub fn engine_snapshot_ref<'a>(
+    e: &'a dyn core::Engine,
+    views: &'a [core::ClassView<'a>],
+    step: u64,
+    now: core::SimTime,
+) -> wire::SnapshotRef<'a> {
+    let (pending, next_counter) = e.pending_and_counter();
+    wire::SnapshotRef {
+        robot: e.robot().0,
+        dim: e.dim() as u32,
+        step,
+        now_us: now.0,
+        classes: views
+            .iter()
+            .map(|c| wire::SnapshotClassRef {
+                key: key_to_wire(c.key),
+                swarm_id: key_to_wire(c.swarm_id),
+                members: c.members.iter().map(meta_to_wire).collect(),
+                embeddings: &c.embeddings,
+            })
+            .collect(),
+        pending: pending
+            .into_iter()
+            .map(|o| wire::Observation { meta: meta_to_wire(&o.meta), embedding: o.embedding })
+            .collect(),
+        next_counter,
     }
 }

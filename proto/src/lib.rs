@@ -196,6 +196,55 @@ impl Message {
     }
 }
 
+/// A [`Snapshot`] that borrows its vectors; [`encode_snapshot`] writes exactly the bytes of
+/// `encode(&Message::Snapshot(..))`, without first copying a whole gallery into owned vectors.
+#[derive(Clone, Debug, Serialize)]
+pub struct SnapshotRef<'a> {
+    pub robot: u32,
+    pub dim: u32,
+    pub step: u64,
+    pub now_us: u64,
+    pub classes: Vec<SnapshotClassRef<'a>>,
+    pub pending: Vec<Observation>,
+    pub next_counter: u32,
+}
+
+/// One class of a [`SnapshotRef`].
+#[derive(Clone, Debug, Serialize)]
+pub struct SnapshotClassRef<'a> {
+    pub key: ClassKey,
+    pub swarm_id: ClassKey,
+    pub members: Vec<SampleMeta>,
+    pub embeddings: &'a [f32],
+}
+
+/// [`Message`]'s layout with only the snapshot variant filled: serde numbers variants by
+/// position, so the placeholders keep `Snapshot` at the same index.
+#[derive(Serialize)]
+enum MessageRef<'a> {
+    #[allow(dead_code)]
+    Step(()),
+    #[allow(dead_code)]
+    Ack(()),
+    #[allow(dead_code)]
+    Beacon(()),
+    #[allow(dead_code)]
+    Exchange(()),
+    Snapshot(&'a SnapshotRef<'a>),
+}
+
+#[derive(Serialize)]
+struct EnvelopeOf<'a> {
+    version: u16,
+    body: MessageRef<'a>,
+}
+
+/// `encode(&Message::Snapshot(..))` of a borrowed snapshot.
+pub fn encode_snapshot(s: &SnapshotRef<'_>) -> Vec<u8> {
+    postcard::to_stdvec(&EnvelopeOf { version: WIRE_VERSION, body: MessageRef::Snapshot(s) })
+        .expect("wire types always serialise")
+}
+
 /// Why bytes were not a message.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum DecodeError {
@@ -366,6 +415,33 @@ mod tests {
                 0x3d, 1, 3, 0, 2, 0, 0, 0x80, 0x3f, 0, 0, 0, 0, 0, 9
             ]
         );
+    }
+
+    #[test]
+    fn a_borrowed_snapshot_encodes_like_the_owned_one() {
+        let meta = SampleMeta { id: 7, origin: 2, joints_visible: 17, observed_at_us: 5, track: None };
+        let key = ClassKey { origin: 2, counter: 1 };
+        let data = vec![0.6f32, 0.8];
+        let pending = vec![Observation { meta, embedding: vec![1.0, 0.0] }];
+        let owned = Message::Snapshot(Snapshot {
+            robot: 2,
+            dim: 2,
+            step: 3,
+            now_us: 9,
+            classes: vec![SnapshotClass { key, swarm_id: key, members: vec![meta], embeddings: data.clone() }],
+            pending: pending.clone(),
+            next_counter: 4,
+        });
+        let borrowed = SnapshotRef {
+            robot: 2,
+            dim: 2,
+            step: 3,
+            now_us: 9,
+            classes: vec![SnapshotClassRef { key, swarm_id: key, members: vec![meta], embeddings: &data }],
+            pending,
+            next_counter: 4,
+        };
+        assert_eq!(encode_snapshot(&borrowed), encode(&owned));
     }
 
     #[test]

@@ -311,6 +311,7 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
             run_dir: run_dir.clone(),
             realtime: args.realtime,
             ack_timeout: std::time::Duration::from_secs_f64(args.ack_timeout),
+            snapshot_every_secs: 5.0,
         };
         let r = swarm::run_sockets(
             &cfg,

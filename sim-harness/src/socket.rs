@@ -34,6 +34,8 @@ pub struct SocketOptions {
     pub realtime: bool,
     /// A robot silent this long after a step is dead.
     pub ack_timeout: Duration,
+    /// Wall-clock period of each daemon's snapshot writes.
+    pub snapshot_every_secs: f64,
 }
 
 impl SocketOptions {
@@ -96,7 +98,7 @@ impl std::fmt::Debug for SocketFleet {
 }
 
 /// The config file of robot `r` for this run.
-fn daemon_config(cfg: &RunConfig, r: u32, seed_locator: &str, snapshots: &Path) -> anyhow::Result<String> {
+fn daemon_config(cfg: &RunConfig, r: u32, seed_locator: &str, snapshots: &Path, every: f64) -> anyhow::Result<String> {
     let mut t = toml::Table::new();
     fn v<T: serde::Serialize>(x: &T) -> anyhow::Result<toml::Value> {
         Ok(toml::Value::try_from(x)?)
@@ -107,7 +109,7 @@ fn daemon_config(cfg: &RunConfig, r: u32, seed_locator: &str, snapshots: &Path) 
     t.insert("log".into(), toml::Value::String("warn".into()));
     t.insert("metrics_listen".into(), toml::Value::String("127.0.0.1:0".into()));
     t.insert("snapshot_dir".into(), toml::Value::String(snapshots.display().to_string()));
-    t.insert("snapshot_every_secs".into(), toml::Value::Float(1.0));
+    t.insert("snapshot_every_secs".into(), toml::Value::Float(every));
     let node = swarm_reid_core::NodeConfig {
         strategy: cfg.strategy,
         // The radio gate decides who is in range, as in the in-process swarm.
@@ -184,7 +186,7 @@ impl SocketFleet {
         let mut robots = Vec::new();
         for r in 0..poses.len() as u32 {
             let file = opts.run_dir.join(format!("robot-{r}.toml"));
-            std::fs::write(&file, daemon_config(cfg, r, &locator, &snapshots)?)?;
+            std::fs::write(&file, daemon_config(cfg, r, &locator, &snapshots, opts.snapshot_every_secs)?)?;
             let log = std::fs::File::create(opts.run_dir.join(format!("robot-{r}.log")))?;
             let mut child = Command::new(&opts.daemon)
                 .arg("--config")
