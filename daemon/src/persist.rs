@@ -31,18 +31,50 @@ pub fn path_of(dir: &Path, robot: u32) -> PathBuf {
 /// Write `bytes` to `path` so that a crash at any point leaves either the old file or the new
 /// one, never a mix.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), PersistError> {
+    begin(path, |mut w| {
+        w.write_all(bytes)?;
+        Ok(w)
+    })?
+    .commit()
+}
+
+/// A snapshot file being written: the bytes go to a temporary file now (into the page cache,
+/// cheap), the durable part ([`Pending::commit`]: fsync, rename, fsync of the directory) runs
+/// later, off the owner loop. No buffer of the snapshot's size is ever held.
+#[derive(Debug)]
+pub struct Pending {
+    path: PathBuf,
+    tmp: PathBuf,
+    file: File,
+}
+
+/// Start writing `path` with `write`, which streams the content into the file.
+pub fn begin(
+    path: &Path,
+    write: impl FnOnce(std::io::BufWriter<File>) -> std::io::Result<std::io::BufWriter<File>>,
+) -> Result<Pending, PersistError> {
     let io = |source| PersistError::Io { path: path.to_path_buf(), source };
     let dir = path.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(io)?;
     let tmp = path.with_extension("snapshot.tmp");
-    let mut f = File::create(&tmp).map_err(io)?;
-    f.write_all(bytes).map_err(io)?;
-    f.sync_all().map_err(io)?;
-    drop(f);
-    std::fs::rename(&tmp, path).map_err(io)?;
-    // The rename itself is durable only once the directory is synced.
-    File::open(dir).and_then(|d| d.sync_all()).map_err(io)?;
-    Ok(())
+    let file = File::create(&tmp).map_err(io)?;
+    let w = write(std::io::BufWriter::with_capacity(1 << 16, file)).map_err(io)?;
+    let file = w.into_inner().map_err(|e| io(e.into_error()))?;
+    Ok(Pending { path: path.to_path_buf(), tmp, file })
+}
+
+impl Pending {
+    /// Make it durable and visible: after this the file is the new snapshot; a crash before
+    /// it leaves the old one.
+    pub fn commit(self) -> Result<(), PersistError> {
+        let io = |source| PersistError::Io { path: self.path.clone(), source };
+        self.file.sync_all().map_err(io)?;
+        drop(self.file);
+        std::fs::rename(&self.tmp, &self.path).map_err(io)?;
+        let dir = self.path.parent().unwrap_or(Path::new("."));
+        File::open(dir).and_then(|d| d.sync_all()).map_err(io)?;
+        Ok(())
+    }
 }
 
 /// Read the snapshot of `robot`; `Ok(None)` when there is none yet.

@@ -688,20 +688,36 @@ impl Daemon {
         });
     }
 
-    /// The snapshot write, to run off the loop; `None` without a snapshot directory.
+    /// Stream the snapshot into a temporary file now; return the durable part (fsync, rename)
+    /// to run off the loop. `None` without a snapshot directory (or when the write failed,
+    /// which is counted and logged: the previous snapshot stays).
     fn write_snapshot(&mut self) -> Option<impl FnOnce() + Send + 'static> {
         let dir = self.cfg.snapshot_dir.clone()?;
-        let bytes = self.snapshot_bytes();
         let path = persist::path_of(&dir, self.me);
+        let engine = self.node.engine();
+        let views = engine.class_views();
+        let snap = convert::engine_snapshot_ref(engine, &views, self.last_done, self.last_now);
         let metrics = self.metrics.clone();
         self.dirty = false;
-        Some(move || match persist::write_atomic(&path, &bytes) {
+        let failed = |e: persist::PersistError| {
+            metrics.snapshot_writes.get_or_create(&ResultLabel { result: "error" }).inc();
+            tracing::error!(error = %e, "snapshot not written; the previous one stays");
+        };
+        let pending = match persist::begin(&path, |w| wire::encode_snapshot_to(&snap, w)) {
+            Ok(p) => p,
+            Err(e) => {
+                failed(e);
+                return None;
+            }
+        };
+        let metrics = self.metrics.clone();
+        Some(move || match pending.commit() {
             Ok(()) => {
                 metrics.snapshot_writes.get_or_create(&ResultLabel { result: "ok" }).inc();
             }
             Err(e) => {
                 metrics.snapshot_writes.get_or_create(&ResultLabel { result: "error" }).inc();
-                tracing::error!(error = %e, "snapshot not written");
+                tracing::error!(error = %e, "snapshot not committed; the previous one stays");
             }
         })
     }

@@ -241,8 +241,13 @@ struct EnvelopeOf<'a> {
 
 /// `encode(&Message::Snapshot(..))` of a borrowed snapshot.
 pub fn encode_snapshot(s: &SnapshotRef<'_>) -> Vec<u8> {
-    postcard::to_stdvec(&EnvelopeOf { version: WIRE_VERSION, body: MessageRef::Snapshot(s) })
-        .expect("wire types always serialise")
+    exact(&EnvelopeOf { version: WIRE_VERSION, body: MessageRef::Snapshot(s) })
+}
+
+/// [`encode_snapshot`] straight into a writer (a snapshot file), with no buffer of its size.
+pub fn encode_snapshot_to<W: std::io::Write>(s: &SnapshotRef<'_>, w: W) -> std::io::Result<W> {
+    postcard::to_io(&EnvelopeOf { version: WIRE_VERSION, body: MessageRef::Snapshot(s) }, w)
+        .map_err(|e| std::io::Error::other(e.to_string()))
 }
 
 /// Why bytes were not a message.
@@ -280,7 +285,14 @@ struct EnvelopeRef<'a> {
 pub fn encode(msg: &Message) -> Vec<u8> {
     // Serialising these plain structs into a Vec cannot fail (no maps with non-string keys, no
     // custom serialisers); an error here would be a bug in this crate.
-    postcard::to_stdvec(&EnvelopeRef { version: WIRE_VERSION, body: msg }).expect("wire types always serialise")
+    exact(&EnvelopeRef { version: WIRE_VERSION, body: msg })
+}
+
+/// Serialise into a buffer of exactly the right size: a growing buffer would, at its last
+/// doubling, briefly hold twice a multi-megabyte snapshot.
+fn exact<T: Serialize>(v: &T) -> Vec<u8> {
+    let n = postcard::experimental::serialized_size(v).expect("wire types always serialise");
+    postcard::to_extend(v, Vec::with_capacity(n)).expect("wire types always serialise")
 }
 
 /// [`decode_with_limit`] with [`MAX_MESSAGE_BYTES`].
@@ -442,6 +454,7 @@ mod tests {
             next_counter: 4,
         };
         assert_eq!(encode_snapshot(&borrowed), encode(&owned));
+        assert_eq!(encode_snapshot_to(&borrowed, Vec::new()).unwrap(), encode(&owned));
     }
 
     #[test]
