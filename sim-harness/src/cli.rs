@@ -48,7 +48,10 @@ pub struct CalibrateArgs {
 }
 
 #[derive(Debug, Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
 pub struct ExperimentArgs {
+    #[command(subcommand)]
+    pub action: Option<ExperimentAction>,
     #[arg(long, value_enum, default_value_t = crate::experiment::Grid::Quick)]
     pub grid: crate::experiment::Grid,
     /// Seeds per grid cell (1..=K).
@@ -57,7 +60,30 @@ pub struct ExperimentArgs {
     /// Runs in parallel (default: the number of cores).
     #[arg(long)]
     pub jobs: Option<usize>,
+    /// Override every run's simulated duration (seconds), e.g. for a smoke test of the grid.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Run only slice I of N of the grid (1-based) and write shard-I-of-N.json into --out;
+    /// `experiment merge` joins the slices.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<crate::experiment::Shard>,
     /// Output folder.
+    #[arg(long, required = true)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ExperimentAction {
+    /// Join the slices written by `--shard` runs into runs.csv, tables and figures, exactly
+    /// as one unsharded run writes them.
+    Merge(MergeArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct MergeArgs {
+    /// Folders holding shard-*-of-*.json files.
+    #[arg(required = true)]
+    pub dirs: Vec<PathBuf>,
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -200,10 +226,18 @@ fn calibrate_cmd(args: CalibrateArgs) -> anyhow::Result<()> {
 }
 
 fn experiment_cmd(args: ExperimentArgs) -> anyhow::Result<()> {
+    if let Some(ExperimentAction::Merge(m)) = &args.action {
+        let reports = crate::experiment::merge(&m.dirs)?;
+        crate::experiment::write_outputs(&m.out, &reports)
+            .with_context(|| format!("{}: cannot write the results", m.out.display()))?;
+        println!("{} runs merged; results in {}", reports.len(), m.out.display());
+        return Ok(());
+    }
+    let out = args.out.clone().context("--out is required")?;
     if args.seeds == 0 {
         anyhow::bail!("--seeds must be at least 1");
     }
-    let cfgs = crate::experiment::grid(args.grid, args.seeds);
+    let cfgs = crate::experiment::grid_with(args.grid, args.seeds, args.duration);
     for c in &cfgs {
         c.validate()?;
     }
@@ -215,11 +249,34 @@ fn experiment_cmd(args: ExperimentArgs) -> anyhow::Result<()> {
         )
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
+    if let Some(shard) = args.shard {
+        bar.set_length(shard.positions(cfgs.len()).len() as u64);
+        let file = crate::experiment::run_shard(args.grid, args.seeds, args.duration, shard, jobs, |done| {
+            bar.set_position(done as u64)
+        });
+        bar.finish_and_clear();
+        std::fs::create_dir_all(&out).with_context(|| format!("{}", out.display()))?;
+        let path = out.join(crate::experiment::ShardFile::name(shard));
+        let text = serde_json::to_string(&file)?;
+        // Written whole then renamed: a killed slice leaves no half file for `merge` to read.
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, text).with_context(|| format!("{}", tmp.display()))?;
+        std::fs::rename(&tmp, &path).with_context(|| format!("{}", path.display()))?;
+        println!(
+            "{} of {} runs (slice {}/{}); written to {}",
+            file.runs.len(),
+            file.total,
+            shard.index,
+            shard.of,
+            path.display()
+        );
+        return Ok(());
+    }
     let reports = crate::experiment::run_all(&cfgs, jobs, |done| bar.set_position(done as u64));
     bar.finish_and_clear();
-    crate::experiment::write_outputs(&args.out, &reports)
-        .with_context(|| format!("{}: cannot write the results", args.out.display()))?;
-    println!("{} runs; results in {}", reports.len(), args.out.display());
+    crate::experiment::write_outputs(&out, &reports)
+        .with_context(|| format!("{}: cannot write the results", out.display()))?;
+    println!("{} runs; results in {}", reports.len(), out.display());
     Ok(())
 }
 

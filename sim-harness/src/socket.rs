@@ -53,7 +53,7 @@ impl SocketOptions {
 
 /// What the socket mode adds to a run's report (all of it timing or process facts, not
 /// deterministic).
-#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SocketStats {
     pub metrics_urls: Vec<String>,
     /// Robots marked dead during the run.

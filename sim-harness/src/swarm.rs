@@ -103,7 +103,7 @@ pub struct RobotStep {
 }
 
 /// A meeting between two robots (`a < b`), from `started` to `ended` (seconds).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MeetingRecord {
     pub a: u32,
     pub b: u32,
@@ -249,7 +249,7 @@ struct Query {
 }
 
 /// One point of the accuracy-over-time curves.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CurvePoint {
     pub t_secs: f64,
     pub cmc1: f64,
@@ -257,14 +257,14 @@ pub struct CurvePoint {
 }
 
 /// The figures of one run. Timing fields aside, a pure function of the config.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunReport {
-    pub method: &'static str,
+    pub method: String,
     pub comm: Strategy,
     pub people: usize,
     pub robots: usize,
     pub obstacles: bool,
-    pub behaviour: &'static str,
+    pub behaviour: String,
     pub radius: Option<f64>,
     pub optimize: bool,
     /// Offers quantised to f16.
@@ -303,7 +303,7 @@ pub struct RunReport {
     /// Wall-clock seconds (timing: not deterministic).
     pub wall_secs: f64,
     /// The socket mode's process and timing facts (none in process).
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sockets: Option<crate::socket::SocketStats>,
 }
 
@@ -473,12 +473,12 @@ pub fn drive(cfg: &RunConfig, world: &mut World, fleet: &mut dyn Fleet, progress
     let traffic = fleet.traffic();
     let duration = end.as_secs_f64().max(1e-9);
     RunReport {
-        method: cfg.method.as_str(),
+        method: cfg.method.as_str().to_string(),
         comm: cfg.strategy,
         people: cfg.world.people,
         robots: cfg.world.robots,
         obstacles: cfg.world.obstacles,
-        behaviour: cfg.world.behaviour.as_str(),
+        behaviour: cfg.world.behaviour.as_str().to_string(),
         radius: cfg.radio.radius_m,
         optimize: cfg.gallery.optimize,
         f16: cfg.exchange.quantize_f16,

@@ -185,3 +185,54 @@ fn experiment_outputs_are_complete_and_rows_repeat() {
     let tables = std::fs::read_to_string(dir.path().join("tables.md")).unwrap();
     assert!(tables.contains("Table II") && tables.contains("0.859 / 0.784"));
 }
+
+/// `experiment --shard I/N` slices, joined by `experiment merge` from several folders, write
+/// exactly what one unsharded run writes (timing aside); a missing or repeated slice is refused.
+#[test]
+fn merged_shards_equal_the_unsharded_grid() {
+    let exe = env!("CARGO_BIN_EXE_swarm-sim");
+    let dir = tempfile::tempdir().unwrap();
+    let run = |extra: &[&str]| {
+        let out = Command::new(exe)
+            .args(["experiment", "--grid", "quick", "--duration", "40", "--jobs", "2"])
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    };
+    let whole = dir.path().join("whole");
+    run(&["--out", whole.to_str().unwrap()]);
+    let parts: Vec<_> = (1..=3).map(|i| dir.path().join(format!("part{i}"))).collect();
+    for (i, p) in parts.iter().enumerate() {
+        run(&["--shard", &format!("{}/3", i + 1), "--out", p.to_str().unwrap()]);
+    }
+    let merged = dir.path().join("merged");
+    let merge = |dirs: &[&std::path::PathBuf]| {
+        Command::new(exe)
+            .arg("experiment")
+            .arg("merge")
+            .args(dirs.iter().map(|d| d.as_os_str()))
+            .arg("--out")
+            .arg(&merged)
+            .output()
+            .unwrap()
+    };
+    let out = merge(&[&parts[0], &parts[1], &parts[2]]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut names: Vec<_> = std::fs::read_dir(&whole).unwrap().map(|e| e.unwrap().file_name()).collect();
+    names.sort();
+    assert!(names.len() > 5, "{names:?}");
+    for name in names {
+        if name == "timing.csv" {
+            continue;
+        }
+        let a = std::fs::read(whole.join(&name)).unwrap();
+        let b = std::fs::read(merged.join(&name)).unwrap();
+        assert!(a == b, "{name:?} differs between the whole grid and the merged slices");
+    }
+    let missing = merge(&[&parts[0], &parts[2]]);
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("slices missing: [2] of 3"));
+    let twice = merge(&[&parts[0], &parts[0], &parts[1], &parts[2]]);
+    assert!(String::from_utf8_lossy(&twice.stderr).contains("appears twice"));
+}
