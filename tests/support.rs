@@ -27,12 +27,9 @@ pub fn scratch(name: &str) -> PathBuf {
 
 pub fn options(name: &str) -> SocketOptions {
     SocketOptions {
-        daemon: daemon(),
-        run_dir: scratch(name),
-        realtime: false,
-        ack_timeout: std::time::Duration::from_secs(10),
         // Often, so that the kill test finds a recent snapshot.
         snapshot_every_secs: 1.0,
+        ..SocketOptions::new(daemon(), scratch(name))
     }
 }
 

@@ -102,6 +102,13 @@ pub struct RunArgs {
     /// Pace the simulated clock to the wall clock (for demos).
     #[arg(long, conflicts_with = "inprocess")]
     pub realtime: bool,
+    /// zenoh's own JSON5 config for the world and every daemon (TLS, user/password, access
+    /// control; see deploy/zenoh/).
+    #[arg(long, conflicts_with = "inprocess")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Link protocol of every endpoint (tcp, tls, quic), on 127.0.0.1.
+    #[arg(long, default_value = "tcp", value_parser = ["tcp", "tls", "quic"], conflicts_with = "inprocess")]
+    pub scheme: String,
     /// A daemon that does not acknowledge a step within this many seconds is dead.
     #[arg(long, default_value_t = 10.0, conflicts_with = "inprocess")]
     pub ack_timeout: f64,
@@ -364,11 +371,14 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
             None => std::env::temp_dir().join(format!("swarm-sim-{}", std::process::id())),
         };
         let opts = crate::socket::SocketOptions {
-            daemon: args.daemon.clone().unwrap_or_else(crate::socket::SocketOptions::default_daemon),
-            run_dir: run_dir.clone(),
             realtime: args.realtime,
             ack_timeout: std::time::Duration::from_secs_f64(args.ack_timeout),
-            snapshot_every_secs: 5.0,
+            zenoh_config: args.zenoh_config.clone(),
+            scheme: args.scheme.clone(),
+            ..crate::socket::SocketOptions::new(
+                args.daemon.clone().unwrap_or_else(crate::socket::SocketOptions::default_daemon),
+                run_dir.clone(),
+            )
         };
         let r = swarm::run_sockets(
             &cfg,

@@ -36,6 +36,26 @@ pub struct SocketOptions {
     pub ack_timeout: Duration,
     /// Wall-clock period of each daemon's snapshot writes.
     pub snapshot_every_secs: f64,
+    /// zenoh's own JSON5 config (TLS, user/password, access control) for the world and every
+    /// daemon; the harness still sets mode, endpoints, scouting and gossip.
+    pub zenoh_config: Option<PathBuf>,
+    /// The link protocol of every endpoint: `tcp`, `tls` or `quic`, always on 127.0.0.1.
+    pub scheme: String,
+}
+
+impl SocketOptions {
+    /// Plain TCP, no zenoh file, 10 s ack time-out, snapshots every 5 s.
+    pub fn new(daemon: PathBuf, run_dir: PathBuf) -> SocketOptions {
+        SocketOptions {
+            daemon,
+            run_dir,
+            realtime: false,
+            ack_timeout: Duration::from_secs(10),
+            snapshot_every_secs: 5.0,
+            zenoh_config: None,
+            scheme: "tcp".into(),
+        }
+    }
 }
 
 impl SocketOptions {
@@ -98,7 +118,13 @@ impl std::fmt::Debug for SocketFleet {
 }
 
 /// The config file of robot `r` for this run.
-fn daemon_config(cfg: &RunConfig, r: u32, seed_locator: &str, snapshots: &Path, every: f64) -> anyhow::Result<String> {
+fn daemon_config(
+    cfg: &RunConfig,
+    r: u32,
+    seed_locator: &str,
+    snapshots: &Path,
+    opts: &SocketOptions,
+) -> anyhow::Result<String> {
     let mut t = toml::Table::new();
     fn v<T: serde::Serialize>(x: &T) -> anyhow::Result<toml::Value> {
         Ok(toml::Value::try_from(x)?)
@@ -109,7 +135,7 @@ fn daemon_config(cfg: &RunConfig, r: u32, seed_locator: &str, snapshots: &Path, 
     t.insert("log".into(), toml::Value::String("warn".into()));
     t.insert("metrics_listen".into(), toml::Value::String("127.0.0.1:0".into()));
     t.insert("snapshot_dir".into(), toml::Value::String(snapshots.display().to_string()));
-    t.insert("snapshot_every_secs".into(), toml::Value::Float(every));
+    t.insert("snapshot_every_secs".into(), toml::Value::Float(opts.snapshot_every_secs));
     let node = swarm_reid_core::NodeConfig {
         strategy: cfg.strategy,
         // The radio gate decides who is in range, as in the in-process swarm.
@@ -124,7 +150,10 @@ fn daemon_config(cfg: &RunConfig, r: u32, seed_locator: &str, snapshots: &Path, 
     gate.insert("radio".into(), v(&cfg.radio)?);
     t.insert("gate".into(), toml::Value::Table(gate));
     let mut z = toml::Table::new();
-    z.insert("listen".into(), toml::Value::from(vec!["tcp/127.0.0.1:0"]));
+    if let Some(file) = &opts.zenoh_config {
+        z.insert("config_file".into(), toml::Value::String(file.display().to_string()));
+    }
+    z.insert("listen".into(), toml::Value::from(vec![format!("{}/127.0.0.1:0", opts.scheme)]));
     z.insert("connect".into(), toml::Value::from(vec![seed_locator]));
     z.insert("multicast".into(), toml::Value::Boolean(false));
     z.insert("gossip".into(), toml::Value::Boolean(true));
@@ -161,9 +190,17 @@ impl SocketFleet {
         // through an unstable API that leaves loopback out, so the world picks a free loopback
         // port itself (bound and released here; zenoh binds it a moment later).
         let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
-        let locator = format!("tcp/127.0.0.1:{port}");
+        anyhow::ensure!(
+            ["tcp", "tls", "quic"].contains(&opts.scheme.as_str()),
+            "scheme {:?}: tcp, tls or quic",
+            opts.scheme
+        );
+        let locator = format!("{}/127.0.0.1:{port}", opts.scheme);
         let (session, acks, alive) = rt.block_on(async {
-            let mut zc = zenoh::Config::default();
+            let mut zc = match &opts.zenoh_config {
+                Some(p) => zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+                None => zenoh::Config::default(),
+            };
             let listen = format!(r#"["{locator}"]"#);
             for (k, v) in [
                 ("mode", r#""peer""#),
@@ -186,7 +223,7 @@ impl SocketFleet {
         let mut robots = Vec::new();
         for r in 0..poses.len() as u32 {
             let file = opts.run_dir.join(format!("robot-{r}.toml"));
-            std::fs::write(&file, daemon_config(cfg, r, &locator, &snapshots, opts.snapshot_every_secs)?)?;
+            std::fs::write(&file, daemon_config(cfg, r, &locator, &snapshots, &opts)?)?;
             let log = std::fs::File::create(opts.run_dir.join(format!("robot-{r}.log")))?;
             let mut child = Command::new(&opts.daemon)
                 .arg("--config")

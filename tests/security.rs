@@ -1,0 +1,161 @@
+//! A secured swarm over loopback: with zenoh user/password authentication a stranger cannot
+//! join and its messages never reach a daemon; with the right credentials (and under the
+//! deny-by-default access-control policy) the swarm computes what it computes unsecured. The
+//! deploy/zenoh configs parse.
+//!
+//! Mutual TLS is not exercised here: on this machine a debug-build daemon aborted inside rustls
+//! (an unsafe-precondition check while dropping a handshake's `ClientExtensions`) when a peer
+//! without a certificate tried to connect, and TLS links made the lockstep run 10-15x slower
+//! (see the project notes).
+
+#![allow(clippy::unwrap_used)] // a test: a failed unwrap is a failed test
+#![allow(clippy::disallowed_methods)] // the stranger's wait is bounded in wall time
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+use swarm_reid_core::Pose;
+use swarm_reid_e2e::{http_get, metric, options, scratch, short};
+use swarm_reid_proto::keys;
+use swarm_reid_sim::socket::{SocketFleet, SocketOptions};
+use swarm_reid_sim::swarm::{self, Fleet, InProcessFleet};
+use swarm_reid_sim::world::World;
+
+fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// Run a 2-robot swarm with `opts`; while it is up, a stranger with `stranger` (a JSON5 zenoh
+/// config, endpoints added here) tries to join and inject. Returns (stranger's peers, robot 0's
+/// count of refused messages); asserts the run equals the in-process one.
+fn secured_run(opts: SocketOptions, stranger: &str) -> (usize, f64) {
+    let cfg = short(2, 120.0);
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
+    let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
+    let url = fleet.metrics_urls()[0].clone();
+    let locator = fleet.locator().to_string();
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    let peers = rt.block_on(async {
+        let mut zc = zenoh::Config::from_json5(stranger).unwrap();
+        zc.insert_json5("mode", r#""peer""#).unwrap();
+        // It only dials out (a TLS listener would need a certificate it does not have).
+        zc.insert_json5("listen/endpoints", "[]").unwrap();
+        zc.insert_json5("connect/endpoints", &format!(r#"["{locator}"]"#)).unwrap();
+        zc.insert_json5("scouting/multicast/enabled", "false").unwrap();
+        let s = zenoh::open(zc).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        // Malformed messages on robot 0's keys: counted if they ever arrived.
+        for key in [keys::step(0), keys::exchange(0, 1), keys::beacon(1)] {
+            let _ = s.put(key, vec![0xffu8; 16]).await;
+        }
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let peers = s.info().peers_zid().await.count();
+        s.close().await.unwrap();
+        peers
+    });
+    let mut over_sockets = swarm::drive(&cfg, &mut world, &mut fleet, &mut |_| {});
+    let page = http_get(&url).unwrap();
+    let galleries = fleet.snapshots();
+    let stats = fleet.shutdown();
+    assert!(stats.dead.is_empty(), "{stats:?}");
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let mut local = InProcessFleet::new(&cfg, poses);
+    let mut in_process = swarm::drive(&cfg, &mut world, &mut local, &mut |_| {});
+    assert_eq!(galleries, local.snapshots());
+    over_sockets.wall_secs = 0.0;
+    in_process.wall_secs = 0.0;
+    assert_eq!(over_sockets, in_process, "the secured swarm works as before");
+    (peers, metric(&page, "swarmreid_exchange_messages_total", "result=\"malformed\""))
+}
+
+#[test]
+fn a_stranger_with_the_wrong_password_cannot_join_or_inject() {
+    let dir = scratch("usrpwd");
+    let dict = write(&dir, "users.txt", "robot:s3cret\n");
+    let conf = format!(
+        r#"{{ transport: {{ auth: {{ usrpwd: {{ user: "robot", password: "s3cret", dictionary_file: "{}" }} }} }} }}"#,
+        dict.display()
+    );
+    let file = write(&dir, "zenoh.json5", &conf);
+    let opts = SocketOptions { zenoh_config: Some(file), ..options("usrpwd-run") };
+    let wrong = format!(
+        r#"{{ transport: {{ auth: {{ usrpwd: {{ user: "robot", password: "guess", dictionary_file: "{}" }} }} }} }}"#,
+        write(&dir, "stranger.txt", "robot:guess\n").display()
+    );
+    let (peers, refused) = secured_run(opts, &wrong);
+    assert_eq!(peers, 0, "the stranger joined");
+    assert_eq!(refused, 0.0, "a stranger's message reached a daemon");
+}
+
+#[test]
+fn a_stranger_with_the_right_password_is_heard_which_is_what_the_test_above_rules_out() {
+    // The control: the same injection with the right password does reach robot 0 (and is
+    // refused there as malformed), so the test above fails if authentication stops working.
+    let dir = scratch("usrpwd-ok");
+    let dict = write(&dir, "users.txt", "robot:s3cret\n");
+    let conf = format!(
+        r#"{{ transport: {{ auth: {{ usrpwd: {{ user: "robot", password: "s3cret", dictionary_file: "{}" }} }} }} }}"#,
+        dict.display()
+    );
+    let file = write(&dir, "zenoh.json5", &conf);
+    let opts = SocketOptions { zenoh_config: Some(file), ..options("usrpwd-ok-run") };
+    let (peers, refused) = secured_run(opts, &conf);
+    assert!(peers >= 1);
+    assert!(refused >= 1.0, "{refused}");
+}
+
+#[test]
+fn under_the_access_control_policy_the_swarm_works_and_other_keys_are_dropped() {
+    let policy =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/zenoh/access-control.json5")).unwrap();
+    let dir = scratch("acl");
+    let file = write(&dir, "zenoh.json5", &policy);
+    let opts = SocketOptions { zenoh_config: Some(file.clone()), ..options("acl-run") };
+    // The swarm under the policy equals the in-process one (asserted inside).
+    let (_, _) = secured_run(opts, "{}");
+    // A session under the policy receives swarm/** but not another application's keys.
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    rt.block_on(async {
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let mut guarded = zenoh::Config::from_file(&file).unwrap();
+        guarded.insert_json5("mode", r#""peer""#).unwrap();
+        guarded.insert_json5("listen/endpoints", &format!(r#"["tcp/127.0.0.1:{port}"]"#)).unwrap();
+        guarded.insert_json5("scouting/multicast/enabled", "false").unwrap();
+        let g = zenoh::open(guarded).await.unwrap();
+        let swarm_sub = g.declare_subscriber("swarm/**").await.unwrap();
+        let other_sub = g.declare_subscriber("elsewhere/**").await.unwrap();
+        let mut other = zenoh::Config::default();
+        other.insert_json5("mode", r#""peer""#).unwrap();
+        other.insert_json5("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#).unwrap();
+        other.insert_json5("connect/endpoints", &format!(r#"["tcp/127.0.0.1:{port}"]"#)).unwrap();
+        other.insert_json5("scouting/multicast/enabled", "false").unwrap();
+        let o = zenoh::open(other).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        for _ in 0..3 {
+            o.put("elsewhere/data", "no").await.unwrap();
+            o.put("swarm/9/beacon", "yes").await.unwrap();
+        }
+        let got = tokio::time::timeout(Duration::from_secs(2), swarm_sub.recv_async()).await;
+        assert!(got.is_ok_and(|s| s.is_ok_and(|s| s.key_expr().as_str() == "swarm/9/beacon")));
+        let leaked = tokio::time::timeout(Duration::from_millis(500), other_sub.recv_async()).await;
+        assert!(leaked.is_err(), "a key outside swarm/** got through: {leaked:?}");
+        o.close().await.unwrap();
+        g.close().await.unwrap();
+    });
+}
+
+#[test]
+fn the_deploy_zenoh_configs_parse() {
+    let dir = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/zenoh"));
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let path = e.unwrap().path();
+        if path.extension().is_some_and(|x| x == "json5") {
+            zenoh::Config::from_file(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            n += 1;
+        }
+    }
+    assert!(n >= 5, "{n} configs");
+}
