@@ -34,3 +34,50 @@ fn four_daemons_equal_the_in_process_swarm() {
     in_process.wall_secs = 0.0;
     assert_eq!(over_sockets, in_process);
 }
+
+/// `--attach`: the world drives daemons it did not start (as in a compose or Kubernetes swarm)
+/// through a zenoh endpoint, and computes what the in-process swarm computes.
+#[test]
+fn the_world_attaches_to_daemons_it_did_not_start() {
+    use std::io::BufRead;
+    let cfg = short(2, 120.0);
+    let dir = swarm_reid_e2e::scratch("attach");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let seed = format!("tcp/127.0.0.1:{port}");
+    let mut children = Vec::new();
+    for r in 0..2u32 {
+        let file = dir.join(format!("robot-{r}.toml"));
+        let text =
+            swarm_reid_sim::socket::daemon_config(&cfg, r, &seed, &dir.join("snapshots"), &options("attach-opts"))
+                .unwrap();
+        std::fs::write(&file, text).unwrap();
+        let mut cmd = std::process::Command::new(swarm_reid_e2e::daemon());
+        cmd.arg("--config").arg(&file).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::null());
+        if r == 0 {
+            cmd.args(["--listen", &seed]);
+        }
+        let mut child = cmd.spawn().unwrap();
+        let mut line = String::new();
+        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        assert!(line.contains("ready"), "{line}");
+        children.push(child);
+    }
+    let opts = swarm_reid_sim::socket::SocketOptions { attach: Some(vec![seed]), ..options("attach-world") };
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
+    let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
+    let mut attached = swarm::drive(&cfg, &mut world, &mut fleet, &mut |_| {});
+    let galleries = fleet.snapshots();
+    drop(fleet);
+    for mut c in children {
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let mut local = InProcessFleet::new(&cfg, poses);
+    let mut in_process = swarm::drive(&cfg, &mut world, &mut local, &mut |_| {});
+    assert_eq!(galleries, local.snapshots());
+    attached.wall_secs = 0.0;
+    in_process.wall_secs = 0.0;
+    assert_eq!(attached, in_process);
+}

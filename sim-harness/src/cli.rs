@@ -106,6 +106,10 @@ pub struct RunArgs {
     /// control; see deploy/zenoh/).
     #[arg(long, conflicts_with = "inprocess")]
     pub zenoh_config: Option<PathBuf>,
+    /// Drive daemons that already run (compose, Kubernetes) instead of spawning them: the
+    /// world connects to this zenoh endpoint (repeatable), e.g. tcp/router:7447.
+    #[arg(long, conflicts_with_all = ["inprocess", "daemon"])]
+    pub attach: Vec<String>,
     /// Link protocol of every endpoint (tcp, tls, quic), on 127.0.0.1.
     #[arg(long, default_value = "tcp", value_parser = ["tcp", "tls", "quic"], conflicts_with = "inprocess")]
     pub scheme: String,
@@ -375,6 +379,7 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
             ack_timeout: std::time::Duration::from_secs_f64(args.ack_timeout),
             zenoh_config: args.zenoh_config.clone(),
             scheme: args.scheme.clone(),
+            attach: (!args.attach.is_empty()).then(|| args.attach.clone()),
             ..crate::socket::SocketOptions::new(
                 args.daemon.clone().unwrap_or_else(crate::socket::SocketOptions::default_daemon),
                 run_dir.clone(),

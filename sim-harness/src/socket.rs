@@ -41,6 +41,10 @@ pub struct SocketOptions {
     pub zenoh_config: Option<PathBuf>,
     /// The link protocol of every endpoint: `tcp`, `tls` or `quic`, always on 127.0.0.1.
     pub scheme: String,
+    /// Drive daemons that are already running (a compose or Kubernetes swarm): connect to these
+    /// zenoh endpoints (a router) instead of spawning, and wait for robots `0..N` to show up.
+    /// Their configs must match the run's (method, dim, gate seed and radio, gallery).
+    pub attach: Option<Vec<String>>,
 }
 
 impl SocketOptions {
@@ -54,6 +58,7 @@ impl SocketOptions {
             snapshot_every_secs: 5.0,
             zenoh_config: None,
             scheme: "tcp".into(),
+            attach: None,
         }
     }
 }
@@ -87,7 +92,8 @@ pub struct SocketStats {
 
 struct Robot {
     id: u32,
-    child: Child,
+    /// None when attached to a daemon this harness did not start.
+    child: Option<Child>,
     metrics_url: String,
     alive: bool,
     traffic: wire::Traffic,
@@ -117,8 +123,9 @@ impl std::fmt::Debug for SocketFleet {
     }
 }
 
-/// The config file of robot `r` for this run.
-fn daemon_config(
+/// The config file of robot `r` for this run: the run's method, gallery, node, radio gate and
+/// seed, and zenoh on loopback with `seed_locator` as the seed peer.
+pub fn daemon_config(
     cfg: &RunConfig,
     r: u32,
     seed_locator: &str,
@@ -176,7 +183,7 @@ impl SocketFleet {
     #[allow(clippy::disallowed_methods)] // wall-clock timing of the steps is reported, never used
     pub fn start(cfg: &RunConfig, poses: &[Pose], opts: SocketOptions) -> anyhow::Result<SocketFleet> {
         anyhow::ensure!(
-            opts.daemon.exists(),
+            opts.attach.is_some() || opts.daemon.exists(),
             "{}: no daemon program (build it: cargo build --release -p swarm-reid-daemon)",
             opts.daemon.display()
         );
@@ -202,9 +209,11 @@ impl SocketFleet {
                 None => zenoh::Config::default(),
             };
             let listen = format!(r#"["{locator}"]"#);
+            let connect = serde_json::to_string(opts.attach.as_deref().unwrap_or(&[]))?;
             for (k, v) in [
                 ("mode", r#""peer""#),
                 ("listen/endpoints", listen.as_str()),
+                ("connect/endpoints", connect.as_str()),
                 ("scouting/multicast/enabled", "false"),
                 ("scouting/gossip/enabled", "true"),
             ] {
@@ -221,7 +230,19 @@ impl SocketFleet {
             anyhow::Ok((session, acks, alive))
         })?;
         let mut robots = Vec::new();
-        for r in 0..poses.len() as u32 {
+        let spawn = opts.attach.is_none();
+        for r in (0..poses.len() as u32).filter(|_| !spawn) {
+            robots.push(Robot {
+                id: r,
+                child: None,
+                metrics_url: String::new(),
+                alive: true,
+                traffic: wire::Traffic::default(),
+                last_snapshot: None,
+                peak_rss_mb: 0.0,
+            });
+        }
+        for r in (0..poses.len() as u32).filter(|_| spawn) {
             let file = opts.run_dir.join(format!("robot-{r}.toml"));
             std::fs::write(&file, daemon_config(cfg, r, &locator, &snapshots, &opts)?)?;
             let log = std::fs::File::create(opts.run_dir.join(format!("robot-{r}.log")))?;
@@ -243,7 +264,7 @@ impl SocketFleet {
             let metrics_url = ready["ready"]["metrics_url"].as_str().unwrap_or_default().to_string();
             robots.push(Robot {
                 id: r,
-                child,
+                child: Some(child),
                 metrics_url,
                 alive: true,
                 traffic: wire::Traffic::default(),
@@ -418,23 +439,25 @@ impl SocketFleet {
     /// Stop every daemon (SIGTERM, then SIGKILL after a grace period) and report.
     pub fn shutdown(&mut self) -> SocketStats {
         for r in &mut self.robots {
-            r.peak_rss_mb = peak_rss_mb(r.child.id()).unwrap_or(0.0);
-            if let Some(pid) = rustix::process::Pid::from_raw(r.child.id() as i32) {
+            let Some(child) = &r.child else { continue };
+            r.peak_rss_mb = peak_rss_mb(child.id()).unwrap_or(0.0);
+            if let Some(pid) = rustix::process::Pid::from_raw(child.id() as i32) {
                 let _ = rustix::process::kill_process(pid, rustix::process::Signal::TERM);
             }
         }
         for r in &mut self.robots {
+            let Some(child) = r.child.as_mut() else { continue };
             let mut waited = Duration::ZERO;
             while waited < Duration::from_secs(10) {
-                if let Ok(Some(_)) = r.child.try_wait() {
+                if let Ok(Some(_)) = child.try_wait() {
                     break;
                 }
                 std::thread::sleep(Duration::from_millis(20));
                 waited += Duration::from_millis(20);
             }
-            if !matches!(r.child.try_wait(), Ok(Some(_))) {
-                let _ = r.child.kill();
-                let _ = r.child.wait();
+            if !matches!(child.try_wait(), Ok(Some(_))) {
+                let _ = child.kill();
+                let _ = child.wait();
             }
         }
         let mut ms = self.step_ms.clone();
@@ -449,19 +472,19 @@ impl SocketFleet {
         }
     }
 
-    /// The pid of robot `r`'s daemon (for fault tests).
+    /// The pid of robot `r`'s daemon, if this harness started it (for fault tests).
     pub fn pid(&self, r: usize) -> u32 {
-        self.robots[r].child.id()
+        self.robots[r].child.as_ref().map_or(0, Child::id)
     }
 }
 
 impl Drop for SocketFleet {
     fn drop(&mut self) {
         // Never leave daemons behind, whatever happened to the run.
-        for r in &mut self.robots {
-            if matches!(r.child.try_wait(), Ok(None)) {
-                let _ = r.child.kill();
-                let _ = r.child.wait();
+        for child in self.robots.iter_mut().filter_map(|r| r.child.as_mut()) {
+            if matches!(child.try_wait(), Ok(None)) {
+                let _ = child.kill();
+                let _ = child.wait();
             }
         }
     }
