@@ -1,19 +1,27 @@
 #!/usr/bin/env bash
 # Every test of the workspace, from a fresh checkout: format, lints, unit, property and
-# end-to-end tests (daemons over zenoh on loopback). Installs what the tests need beyond the
-# Rust toolchain: promtool (Debian's `prometheus` package) for the metrics-page test.
+# end-to-end tests (daemons over zenoh on loopback) and the checks of deploy/. Installs what
+# the tests need beyond the Rust toolchain (below).
 # CI (.ci/run) calls exactly this.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-if ! command -v promtool >/dev/null 2>&1; then
-    echo "installing promtool (Debian package prometheus)" >&2
+# Tools the tests call, from Debian's packages: promtool (package prometheus) for the metrics
+# page and the Prometheus config, kubectl for the kustomize render, systemd-analyze for the
+# unit; and PyYAML (from PyPI) to read the compose file.
+need=()
+command -v promtool >/dev/null 2>&1 || need+=(prometheus)
+command -v kubectl >/dev/null 2>&1 || need+=(kubectl)
+command -v systemd-analyze >/dev/null 2>&1 || need+=(systemd)
+if [ ${#need[@]} -gt 0 ]; then
+    echo "installing ${need[*]}" >&2
     sudo_=""
     if [ "$(id -u)" -ne 0 ]; then sudo_="sudo"; fi
-    $sudo_ env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends prometheus >/dev/null \
-        || { $sudo_ apt-get update >/dev/null && $sudo_ env DEBIAN_FRONTEND=noninteractive \
-             apt-get install -y --no-install-recommends prometheus >/dev/null; }
+    install() { $sudo_ env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends "$@" >/dev/null; }
+    install "${need[@]}" || { $sudo_ apt-get update >/dev/null && install "${need[@]}"; }
 fi
+# PyYAML for whichever python3 is first on the PATH (pyenv's here, not Debian's).
+python3 -c "import yaml" >/dev/null 2>&1 || python3 -m pip install --quiet pyyaml
 promtool --version | head -1
 
 cargo fmt --all -- --check

@@ -288,6 +288,8 @@ mod tests {
         let cfg = DaemonConfig::load(&Layers { file: Some(path), ..Layers::default() }).unwrap();
         assert_eq!(cfg.robot_id, 1);
         assert!(cfg.snapshot_dir.is_some());
+        let k8s = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/k8s/robot.toml");
+        DaemonConfig::load(&Layers { file: Some(k8s), ..Layers::default() }).unwrap();
     }
 
     #[test]
