@@ -23,7 +23,7 @@ fn run(cmd: &mut Command) -> String {
 }
 
 /// A YAML file as JSON (PyYAML: the one YAML parser the test set-up can count on).
-fn yaml(path: &PathBuf) -> serde_json::Value {
+fn yaml(path: &std::path::Path) -> serde_json::Value {
     let text = run(Command::new("python3").args([
         "-c",
         "import json, sys, yaml; print(json.dumps(list(yaml.safe_load_all(open(sys.argv[1])))))",
