@@ -8,11 +8,12 @@ cd "$(dirname "$0")/.."
 
 # Tools the tests call, from Debian's packages: promtool (package prometheus) for the metrics
 # page and the Prometheus config, kubectl for the kustomize render, systemd-analyze for the
-# unit; and PyYAML (from PyPI) to read the compose file.
+# unit, docker-compose to validate the compose file; and PyYAML (from PyPI) to read the compose file.
 need=()
 command -v promtool >/dev/null 2>&1 || need+=(prometheus)
 command -v kubectl >/dev/null 2>&1 || need+=(kubectl)
 command -v systemd-analyze >/dev/null 2>&1 || need+=(systemd)
+command -v docker-compose >/dev/null 2>&1 || need+=(docker-compose)
 if [ ${#need[@]} -gt 0 ]; then
     echo "installing ${need[*]}" >&2
     sudo_=""

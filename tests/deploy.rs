@@ -1,6 +1,6 @@
 //! The deployment files, checked with the real tools: `promtool check config`, `kubectl
-//! kustomize`, `systemd-analyze verify`; the compose file and the Grafana dashboard against what
-//! the daemon exports. The test set-up (scripts/test.sh) installs the tools.
+//! kustomize`, `systemd-analyze verify`, `docker-compose config`; the compose file and the
+//! Grafana dashboard against what the daemon exports. The test set-up (scripts/test.sh) installs the tools.
 
 #![allow(clippy::unwrap_used)] // a test: a failed unwrap is a failed test
 
@@ -69,6 +69,8 @@ fn the_systemd_unit_verifies() {
 
 #[test]
 fn the_compose_swarm_is_consistent() {
+    // Debian's docker-compose validates the file without a container daemon.
+    run(Command::new("docker-compose").arg("-f").arg(deploy().join("compose/compose.yaml")).args(["config", "-q"]));
     let doc = yaml(&deploy().join("compose/compose.yaml"));
     let services = doc[0]["services"].as_object().unwrap();
     let robots: Vec<(&String, &serde_json::Value)> = services.iter().filter(|(k, _)| k.starts_with("robot-")).collect();

@@ -1,10 +1,9 @@
 # A local swarm: one zenoh router, four robot daemons, the harness's world driving them, and
 # Prometheus + Grafana. From the repository root:
-#   docker compose -f deploy/compose/compose.yaml up --build
+#   docker compose -p swarm-reid -f deploy/compose/compose.yaml up --build
 # Grafana: http://localhost:3000 (dashboard "Swarm-ReID"); Prometheus: http://localhost:9090.
 # The daemons' settings must match the world's run (seed, radio, gallery): both use defaults
 # here, and the node's peer time-out is the run's (1 s).
-name: swarm-reid
 
 x-daemon: &daemon
   image: swarm-reid:latest
