@@ -11,7 +11,7 @@
 //! Everything stays on loopback: the world listens on `tcp/127.0.0.1:0` with multicast off, and
 //! every daemon connects to it as its seed with gossip on, which builds the full mesh.
 
-use crate::swarm::{Fleet, MeetingRecord, RobotStep, RunConfig, Traffic};
+use crate::swarm::{Fleet, MeetingRecord, RobotStep, RunConfig, Traffic, close_meetings};
 use anyhow::Context;
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::BufRead;
@@ -545,10 +545,7 @@ impl Fleet for SocketFleet {
     }
 
     fn close(&mut self, now: SimTime) -> Vec<MeetingRecord> {
-        std::mem::take(&mut self.open)
-            .into_iter()
-            .map(|((a, b), started)| MeetingRecord { a, b, started, ended: now.as_secs_f64() })
-            .collect()
+        close_meetings(&mut self.open, now)
     }
 
     fn traffic(&self) -> Traffic {

@@ -121,6 +121,14 @@ pub struct Traffic {
     pub beacons_lost: u64,
 }
 
+/// The meetings still open (by robot pair, start in seconds), closed at `now`.
+pub fn close_meetings(open: &mut BTreeMap<(u32, u32), f64>, now: SimTime) -> Vec<MeetingRecord> {
+    std::mem::take(open)
+        .into_iter()
+        .map(|((a, b), started)| MeetingRecord { a, b, started, ended: now.as_secs_f64() })
+        .collect()
+}
+
 /// The robots, as the world loop sees them.
 pub trait Fleet {
     /// Run one step on every robot; returns meetings that ended during it.
@@ -229,10 +237,7 @@ impl Fleet for InProcessFleet {
     }
 
     fn close(&mut self, now: SimTime) -> Vec<MeetingRecord> {
-        std::mem::take(&mut self.open)
-            .into_iter()
-            .map(|((a, b), started)| MeetingRecord { a, b, started, ended: now.as_secs_f64() })
-            .collect()
+        close_meetings(&mut self.open, now)
     }
 
     fn traffic(&self) -> Traffic {
