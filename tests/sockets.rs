@@ -5,7 +5,7 @@
 use swarm_reid_core::Pose;
 use swarm_reid_e2e::{options, short};
 use swarm_reid_sim::socket::SocketFleet;
-use swarm_reid_sim::swarm::{self, Fleet, InProcessFleet};
+use swarm_reid_sim::swarm::{self, Fleet, InProcessFleet, RunConfig};
 use swarm_reid_sim::world::World;
 
 /// Four daemons compute exactly what the in-process swarm computes: the same galleries, the
@@ -68,6 +68,19 @@ fn the_world_attaches_to_daemons_it_did_not_start() {
     let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
     let mut attached = swarm::drive(&cfg, &mut world, &mut fleet, &mut |_| {});
     let galleries = fleet.snapshots();
+    assert!(fleet.shutdown().dead.is_empty());
+    drop(fleet);
+    // A second run of a world against the same daemons: their step numbers start again (the
+    // probe tells them), and the run completes with every robot alive.
+    let opts = swarm_reid_sim::socket::SocketOptions {
+        attach: Some(vec![format!("tcp/127.0.0.1:{port}")]),
+        ..options("attach-again")
+    };
+    let mut world2 = World::new(cfg.world.clone(), cfg.seed + 1);
+    let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
+    let again = swarm::drive(&RunConfig { duration_secs: 30.0, ..cfg.clone() }, &mut world2, &mut fleet, &mut |_| {});
+    assert!(fleet.shutdown().dead.is_empty(), "a daemon that outlived a run takes part in the next");
+    assert!(again.observations > 0);
     drop(fleet);
     for mut c in children {
         let _ = c.kill();

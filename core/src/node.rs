@@ -153,6 +153,12 @@ impl Node {
         self.engine.restore(now, state)
     }
 
+    /// Forget every peer without ending meetings: the clock is starting again (a new run of a
+    /// simulated world), so the peers' times no longer compare with the new ones.
+    pub fn reset_peers(&mut self) {
+        self.peers.clear();
+    }
+
     /// Peers known (heard within the time-out) and peers in a meeting now.
     pub fn peer_counts(&self) -> (usize, usize) {
         (self.peers.len(), self.peers.values().filter(|v| v.meeting_since.is_some()).count())

@@ -180,15 +180,14 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     let engine = cfg.method.engine(RobotId(me), cfg.dim, &cfg.gallery, &cfg.baseline, &cfg.exchange);
     let mut node = Node::new(cfg.node.clone(), engine, Pose::default());
     // Resume before anything else: a refused snapshot stops the daemon here.
-    let mut resumed_step = 0;
     if let Some(dir) = &cfg.snapshot_dir
         && let Some(snap) = persist::load(dir, me)?
     {
-        resumed_step = snap.step;
+        let saved_at_step = snap.step;
         let now = SimTime(snap.now_us);
         let state = convert::state_from_wire(snap);
         node.restore(now, &state).with_context(|| format!("{}", persist::path_of(dir, me).display()))?;
-        tracing::info!(classes = node.engine().class_count(), step = resumed_step, "resumed from the snapshot");
+        tracing::info!(classes = node.engine().class_count(), step = saved_at_step, "resumed from the snapshot");
     }
     let resumed_classes = node.engine().class_count();
     let (listener, metrics_addr) =
@@ -303,7 +302,8 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
         poses: BTreeMap::new(),
         alive: BTreeSet::new(),
         current: None,
-        last_done: resumed_step,
+        // Step numbers belong to one run of the world; a resumed gallery joins the next run.
+        last_done: 0,
         inbox: Inbox::default(),
         traffic: wire::Traffic::default(),
         last_now: SimTime(0),
@@ -404,6 +404,16 @@ impl Daemon {
     }
 
     async fn on_step(&mut self, s: wire::Step) {
+        if s.step == 0 && self.last_done > 0 {
+            // A probe after steps: the world started a new run (this daemon outlived the last
+            // one, or was restarted into a new one). Its step numbers start again.
+            tracing::info!(after = self.last_done, "a new run of the world begins");
+            self.last_done = 0;
+            self.current = None;
+            self.inbox = Inbox::default();
+            self.node.reset_peers();
+            self.poses.clear();
+        }
         let probe = s.step == 0 && self.last_done == 0;
         if !probe && s.step <= self.last_done {
             return; // a repeat of a step already done
