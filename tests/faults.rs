@@ -164,12 +164,15 @@ fn bad_messages_are_counted_and_change_nothing() {
         // A beacon claiming to be robot 1 on robot 3's key.
         (keys::beacon(3), good, "sender_mismatch"),
     ];
-    let locator = fleet.locator().to_string();
+    // The injector dials the world and every daemon directly (the harness's mesh has no gossip).
+    let mut dial = vec![fleet.locator().to_string()];
+    dial.extend(fleet.endpoints().iter().cloned());
+    let dial = serde_json::to_string(&dial).unwrap();
     rt.block_on(async {
         let mut zc = zenoh::Config::default();
         zc.insert_json5("mode", r#""peer""#).unwrap();
         zc.insert_json5("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#).unwrap();
-        zc.insert_json5("connect/endpoints", &format!(r#"["{locator}"]"#)).unwrap();
+        zc.insert_json5("connect/endpoints", &dial).unwrap();
         zc.insert_json5("scouting/multicast/enabled", "false").unwrap();
         let s = zenoh::open(zc).await.unwrap();
         // Wait until the injector's session sees robot 0's subscriptions (its queryable answers).

@@ -35,14 +35,17 @@ fn secured_run(opts: SocketOptions, stranger: &str) -> (usize, f64) {
     let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
     let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
     let url = fleet.metrics_urls()[0].clone();
-    let locator = fleet.locator().to_string();
+    // The stranger dials the world and every daemon directly.
+    let mut dial = vec![fleet.locator().to_string()];
+    dial.extend(fleet.endpoints().iter().cloned());
+    let dial = serde_json::to_string(&dial).unwrap();
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
     let peers = rt.block_on(async {
         let mut zc = zenoh::Config::from_json5(stranger).unwrap();
         zc.insert_json5("mode", r#""peer""#).unwrap();
         // It only dials out (a TLS listener would need a certificate it does not have).
         zc.insert_json5("listen/endpoints", "[]").unwrap();
-        zc.insert_json5("connect/endpoints", &format!(r#"["{locator}"]"#)).unwrap();
+        zc.insert_json5("connect/endpoints", &dial).unwrap();
         zc.insert_json5("scouting/multicast/enabled", "false").unwrap();
         let s = zenoh::open(zc).await.unwrap();
         tokio::time::sleep(Duration::from_millis(1500)).await;

@@ -47,9 +47,15 @@ fn the_world_attaches_to_daemons_it_did_not_start() {
     let mut children = Vec::new();
     for r in 0..2u32 {
         let file = dir.join(format!("robot-{r}.toml"));
-        let text =
-            swarm_reid_sim::socket::daemon_config(&cfg, r, &seed, &dir.join("snapshots"), &options("attach-opts"))
-                .unwrap();
+        let text = swarm_reid_sim::socket::daemon_config(
+            &cfg,
+            r,
+            &seed,
+            &swarm_reid_sim::socket::Mesh::gossip("tcp"),
+            &dir.join("snapshots"),
+            &options("attach-opts"),
+        )
+        .unwrap();
         std::fs::write(&file, text).unwrap();
         let mut cmd = std::process::Command::new(swarm_reid_e2e::daemon());
         cmd.arg("--config").arg(&file).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::null());

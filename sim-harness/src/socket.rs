@@ -9,7 +9,8 @@
 //! exchange among themselves; see the daemon's `runtime` module for the step protocol.
 //!
 //! Everything stays on loopback: the world listens on `tcp/127.0.0.1:0` with multicast off, and
-//! every daemon connects to it as its seed with gossip on, which builds the full mesh.
+//! every daemon gets its own loopback port and dials the world and every robot below it: the
+//! harness builds the full mesh itself (see `start`).
 
 use crate::swarm::{Fleet, MeetingRecord, RobotStep, RunConfig, Traffic, close_meetings};
 use anyhow::Context;
@@ -115,11 +116,30 @@ pub struct SocketFleet {
     started: std::time::Instant,
     dim: usize,
     locator: String,
+    endpoints: Vec<String>,
 }
 
 impl std::fmt::Debug for SocketFleet {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("SocketFleet").field("robots", &self.robots.len()).field("step", &self.step).finish()
+    }
+}
+
+/// How one daemon joins the others.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Mesh {
+    /// Its own endpoint.
+    pub listen: String,
+    /// The peers it dials besides the seed.
+    pub connect: Vec<String>,
+    /// Learn the other peers from the seed (zenoh gossip) instead.
+    pub gossip: bool,
+}
+
+impl Mesh {
+    /// Any port, the other peers found through the seed's gossip.
+    pub fn gossip(scheme: &str) -> Mesh {
+        Mesh { listen: format!("{scheme}/127.0.0.1:0"), connect: Vec::new(), gossip: true }
     }
 }
 
@@ -129,6 +149,7 @@ pub fn daemon_config(
     cfg: &RunConfig,
     r: u32,
     seed_locator: &str,
+    mesh: &Mesh,
     snapshots: &Path,
     opts: &SocketOptions,
 ) -> anyhow::Result<String> {
@@ -160,10 +181,12 @@ pub fn daemon_config(
     if let Some(file) = &opts.zenoh_config {
         z.insert("config_file".into(), toml::Value::String(file.display().to_string()));
     }
-    z.insert("listen".into(), toml::Value::from(vec![format!("{}/127.0.0.1:0", opts.scheme)]));
-    z.insert("connect".into(), toml::Value::from(vec![seed_locator]));
+    z.insert("listen".into(), toml::Value::from(vec![mesh.listen.clone()]));
+    let mut connect = vec![seed_locator.to_string()];
+    connect.extend(mesh.connect.iter().cloned());
+    z.insert("connect".into(), toml::Value::from(connect));
     z.insert("multicast".into(), toml::Value::Boolean(false));
-    z.insert("gossip".into(), toml::Value::Boolean(true));
+    z.insert("gossip".into(), toml::Value::Boolean(mesh.gossip));
     t.insert("zenoh".into(), toml::Value::Table(z));
     t.insert("gallery".into(), v(&cfg.gallery)?);
     t.insert("baseline".into(), v(&cfg.baseline)?);
@@ -229,6 +252,19 @@ impl SocketFleet {
                 .map_err(|e| anyhow::anyhow!("{e}"))?;
             anyhow::Ok((session, acks, alive))
         })?;
+        // The harness builds the full mesh itself: every daemon gets a port, and robot r dials
+        // the world and every robot below r. (Gossip builds it too, but two peers that learn of
+        // each other at once both dial, and with zenoh user/password authentication that
+        // collision was seen to leave the pair unconnected for good.)
+        let mut ports = Vec::new();
+        for _ in 0..poses.len() {
+            ports.push(std::net::TcpListener::bind("127.0.0.1:0")?);
+        }
+        let endpoints: Vec<String> = ports
+            .iter()
+            .map(|l| l.local_addr().map(|a| format!("{}/127.0.0.1:{}", opts.scheme, a.port())))
+            .collect::<Result<_, _>>()?;
+        drop(ports);
         let mut robots = Vec::new();
         let spawn = opts.attach.is_none();
         for r in (0..poses.len() as u32).filter(|_| !spawn) {
@@ -244,7 +280,12 @@ impl SocketFleet {
         }
         for r in (0..poses.len() as u32).filter(|_| spawn) {
             let file = opts.run_dir.join(format!("robot-{r}.toml"));
-            std::fs::write(&file, daemon_config(cfg, r, &locator, &snapshots, &opts)?)?;
+            let mesh = Mesh {
+                listen: endpoints[r as usize].clone(),
+                connect: endpoints[..r as usize].to_vec(),
+                gossip: false,
+            };
+            std::fs::write(&file, daemon_config(cfg, r, &locator, &mesh, &snapshots, &opts)?)?;
             let log = std::fs::File::create(opts.run_dir.join(format!("robot-{r}.log")))?;
             let mut child = Command::new(&opts.daemon)
                 .arg("--config")
@@ -285,6 +326,7 @@ impl SocketFleet {
             started: std::time::Instant::now(),
             dim: cfg.world.dim,
             locator,
+            endpoints: if spawn { endpoints } else { Vec::new() },
         };
         fleet.wait_for_mesh(poses)?;
         fleet.started = std::time::Instant::now();
@@ -294,6 +336,11 @@ impl SocketFleet {
     /// The world's zenoh endpoint, the seed every daemon connects to.
     pub fn locator(&self) -> &str {
         &self.locator
+    }
+
+    /// The daemons' zenoh endpoints, robot by robot (empty when attached).
+    pub fn endpoints(&self) -> &[String] {
+        &self.endpoints
     }
 
     pub fn metrics_urls(&self) -> Vec<String> {
@@ -319,19 +366,21 @@ impl SocketFleet {
                     seen.extend(keys::robot_of(s.key_expr().as_str()));
                 }
             }
-            for _round in 0..200 {
-                let mut complete = true;
+            // Each daemon only waits for the peers it already sees (their liveliness tokens come
+            // with the direct links), so rounds are quick while the mesh forms: wait
+            // on the clock, not on a number of rounds, which a loaded machine runs through early.
+            let mut last_missed = BTreeMap::new();
+            while tokio::time::Instant::now() < deadline {
                 let acks =
                     self.exchange_step(0, SimTime(0), poses, &mut BTreeMap::new(), Duration::from_secs(5)).await?;
-                for a in acks.values() {
-                    complete &= a.peers_missed.is_empty();
-                }
-                if complete && acks.len() == n as usize {
+                let complete = acks.len() == n as usize && acks.values().all(|a| a.peers_missed.is_empty());
+                if complete {
                     return Ok(());
                 }
+                last_missed = acks.into_iter().map(|(r, a)| (r, a.peers_missed)).collect();
                 tokio::time::sleep(Duration::from_millis(50)).await;
             }
-            anyhow::bail!("the robots never all heard each other")
+            anyhow::bail!("the robots did not all hear each other within 60 s (robot: peers missed): {last_missed:?}")
         })
     }
 
