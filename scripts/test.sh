@@ -27,9 +27,9 @@ promtool --version | head -1
 
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets --locked -- -D warnings
-# The end-to-end tests start the daemon program: build every binary first (nextest and
-# cargo test both do for the workspace, this makes it explicit).
-cargo build --workspace --bins --locked
+# The end-to-end tests start the daemon and swarm-sim programs: cargo builds them for the
+# integration tests of their own packages (daemon/tests, sim-harness/tests), with the test
+# build's features, so nothing is compiled twice.
 if cargo nextest --version >/dev/null 2>&1; then
     cargo nextest run --workspace --locked --no-fail-fast
 else

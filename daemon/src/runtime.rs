@@ -449,9 +449,8 @@ impl Daemon {
             meetings: Vec::new(),
             missed,
         });
-        if probe {
-            self.inbox.beacons.remove(&0);
-        }
+        // A probe's beacons that arrived before this step did count: any beacon from a peer
+        // proves the link (the previous round's were consumed when it finished).
         self.advance().await;
     }
 
