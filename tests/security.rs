@@ -73,20 +73,27 @@ fn secured_run(opts: SocketOptions, stranger: &str) -> (usize, f64) {
     (peers, metric(&page, "swarmreid_exchange_messages_total", "result=\"malformed\""))
 }
 
+/// A zenoh config for user `robot` with `password`, its dictionary written into `dir`.
+fn usrpwd(dir: &Path, password: &str) -> String {
+    let dict = write(dir, &format!("users-{password}.txt"), &format!("robot:{password}\n"));
+    format!(
+        r#"{{ transport: {{ auth: {{ usrpwd: {{ user: "robot", password: "{password}", dictionary_file: "{}" }} }} }} }}"#,
+        dict.display()
+    )
+}
+
+/// The swarm's options under user/password authentication, and its zenoh config.
+fn swarm_with_password(dir: &Path, run: &str) -> (SocketOptions, String) {
+    let conf = usrpwd(dir, "s3cret");
+    let file = write(dir, "zenoh.json5", &conf);
+    (SocketOptions { zenoh_config: Some(file), ..options(run) }, conf)
+}
+
 #[test]
 fn a_stranger_with_the_wrong_password_cannot_join_or_inject() {
     let dir = scratch("usrpwd");
-    let dict = write(&dir, "users.txt", "robot:s3cret\n");
-    let conf = format!(
-        r#"{{ transport: {{ auth: {{ usrpwd: {{ user: "robot", password: "s3cret", dictionary_file: "{}" }} }} }} }}"#,
-        dict.display()
-    );
-    let file = write(&dir, "zenoh.json5", &conf);
-    let opts = SocketOptions { zenoh_config: Some(file), ..options("usrpwd-run") };
-    let wrong = format!(
-        r#"{{ transport: {{ auth: {{ usrpwd: {{ user: "robot", password: "guess", dictionary_file: "{}" }} }} }} }}"#,
-        write(&dir, "stranger.txt", "robot:guess\n").display()
-    );
+    let (opts, _) = swarm_with_password(&dir, "usrpwd-run");
+    let wrong = usrpwd(&dir, "guess");
     let (peers, refused) = secured_run(opts, &wrong);
     assert_eq!(peers, 0, "the stranger joined");
     assert_eq!(refused, 0.0, "a stranger's message reached a daemon");
@@ -97,13 +104,7 @@ fn a_stranger_with_the_right_password_is_heard_which_is_what_the_test_above_rule
     // The control: the same injection with the right password does reach robot 0 (and is
     // refused there as malformed), so the test above fails if authentication stops working.
     let dir = scratch("usrpwd-ok");
-    let dict = write(&dir, "users.txt", "robot:s3cret\n");
-    let conf = format!(
-        r#"{{ transport: {{ auth: {{ usrpwd: {{ user: "robot", password: "s3cret", dictionary_file: "{}" }} }} }} }}"#,
-        dict.display()
-    );
-    let file = write(&dir, "zenoh.json5", &conf);
-    let opts = SocketOptions { zenoh_config: Some(file), ..options("usrpwd-ok-run") };
+    let (opts, conf) = swarm_with_password(&dir, "usrpwd-ok-run");
     let (peers, refused) = secured_run(opts, &conf);
     assert!(peers >= 1);
     assert!(refused >= 1.0, "{refused}");

@@ -356,6 +356,20 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     Ok(())
 }
 
+/// Encode and put `msg`, counting it (bytes, ok or error) under its kind; a failure is logged
+/// (the step goes on: a peer that misses it is waited for, then counted missed).
+async fn publish(publisher: &zenoh::pubsub::Publisher<'static>, msg: &Message, metrics: &Metrics) {
+    let bytes = wire::encode(msg);
+    let n = bytes.len();
+    match publisher.put(bytes).await {
+        Ok(()) => metrics.message("out", msg.kind(), "ok", n),
+        Err(e) => {
+            metrics.message("out", msg.kind(), "error", n);
+            tracing::warn!(kind = msg.kind(), error = %e, "not sent");
+        }
+    }
+}
+
 async fn sleep_until(deadline: Option<Instant>) {
     match deadline {
         Some(d) => tokio::time::sleep_until(d).await,
@@ -455,15 +469,7 @@ impl Daemon {
     }
 
     async fn publish_beacon(&self, msg: &Message) {
-        let bytes = wire::encode(msg);
-        let n = bytes.len();
-        match self.beacon_pub.put(bytes).await {
-            Ok(()) => self.metrics.message("out", "beacon", "ok", n),
-            Err(e) => {
-                self.metrics.message("out", "beacon", "error", n);
-                tracing::warn!(error = %e, "beacon not sent");
-            }
-        }
+        publish(&self.beacon_pub, msg, &self.metrics).await;
     }
 
     /// Move the open step forward as far as what has arrived allows.
@@ -626,15 +632,7 @@ impl Daemon {
 
     async fn send_ack(&mut self, step: u64, meetings: Vec<wire::MeetingEvent>, peers_missed: Vec<u32>) {
         let msg = Message::Ack(wire::Ack { robot: self.me, step, meetings, traffic: self.traffic, peers_missed });
-        let bytes = wire::encode(&msg);
-        let n = bytes.len();
-        match self.ack_pub.put(bytes).await {
-            Ok(()) => self.metrics.message("out", "ack", "ok", n),
-            Err(e) => {
-                self.metrics.message("out", "ack", "error", n);
-                tracing::warn!(error = %e, "ack not sent");
-            }
-        }
+        publish(&self.ack_pub, &msg, &self.metrics).await;
     }
 
     fn record_meetings(&mut self, out: Vec<Outgoing>) {
