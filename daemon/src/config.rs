@@ -15,6 +15,9 @@ use swarm_reid_core::config::Checker;
 use swarm_reid_core::radio::RadioConfig;
 use swarm_reid_core::{BaselineConfig, ExchangeConfig, GalleryConfig, Method, NodeConfig};
 
+use crate::ingest::{PoseConfig, SourceConfig};
+use crate::perception::PerceptionConfig;
+
 /// Environment variables with this prefix are config keys.
 pub const ENV_PREFIX: &str = "SWARM_REID_";
 
@@ -107,6 +110,12 @@ pub struct DaemonConfig {
     pub gallery: GalleryConfig,
     pub baseline: BaselineConfig,
     pub exchange: ExchangeConfig,
+    /// `[source]`: the world (default) or a camera source, which makes the daemon free-running.
+    pub source: SourceConfig,
+    /// `[pose]`: the robot's pose for camera sources.
+    pub pose: PoseConfig,
+    /// `[perception]`: the models for camera sources.
+    pub perception: PerceptionConfig,
 }
 
 impl Default for DaemonConfig {
@@ -128,6 +137,9 @@ impl Default for DaemonConfig {
             gallery: GalleryConfig::default(),
             baseline: BaselineConfig::default(),
             exchange: ExchangeConfig::default(),
+            source: SourceConfig::default(),
+            pose: PoseConfig::default(),
+            perception: PerceptionConfig::default(),
         }
     }
 }
@@ -189,6 +201,9 @@ impl DaemonConfig {
         c.section("gallery.", |c| self.gallery.check(c));
         c.section("baseline.", |c| self.baseline.check(c));
         c.section("exchange.", |c| self.exchange.check(c));
+        c.section("source.", |c| self.source.check(c));
+        c.section("pose.", |c| self.pose.check(c));
+        c.section("perception.", |c| self.perception.check(c));
         let mut errors: Vec<String> = match c.finish() {
             Ok(()) => Vec::new(),
             Err(e) => e.0.iter().map(ToString::to_string).collect(),
@@ -265,6 +280,9 @@ fn from_table(mut table: toml::Table, errors: &mut Vec<String>) -> DaemonConfig 
     take(&mut table, "gallery", &mut c.gallery, errors);
     take(&mut table, "baseline", &mut c.baseline, errors);
     take(&mut table, "exchange", &mut c.exchange, errors);
+    take(&mut table, "source", &mut c.source, errors);
+    take(&mut table, "pose", &mut c.pose, errors);
+    take(&mut table, "perception", &mut c.perception, errors);
     let mut unknown: Vec<&String> = table.keys().collect();
     unknown.sort();
     errors.extend(unknown.into_iter().map(|k| format!("{k}: unknown setting")));

@@ -7,7 +7,9 @@
 //! the node's, so a swarm of daemons computes what the in-process swarm computes.
 
 pub mod config;
+pub mod ingest;
 pub mod metrics;
+pub mod perception;
 pub mod persist;
 pub mod runtime;
 

@@ -33,6 +33,11 @@ pub struct OutcomeLabel {
 }
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct StageLabel {
+    pub stage: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct ResultLabel {
     pub result: &'static str,
 }
@@ -73,7 +78,45 @@ pub struct Metrics {
     pub step_latency: Histogram,
     pub peers_missed: Counter,
     pub snapshot_writes: Family<ResultLabel, Counter>,
+    /// Perception (camera sources): frames refused or dropped, by reason.
+    pub frames_dropped: Family<ReasonLabel, Counter>,
+    pub detections: Counter,
+    pub perception_stage: Family<StageLabel, Histogram, fn() -> Histogram>,
 }
+
+/// Why a frame never reached the gallery (a closed set: every one starts at zero).
+pub const FRAME_DROP_REASONS: [&str; 10] = [
+    "queue_full",
+    "decode_error",
+    "bad_size",
+    "short_data",
+    "unsupported_encoding",
+    "malformed_cdr",
+    "read_error",
+    "perception_error",
+    "bad_embedding",
+    "camera_error",
+];
+
+fn stage_histogram() -> Histogram {
+    // 20 us .. ~1.3 s
+    Histogram::new(exponential_buckets(20e-6, 2.0, 17))
+}
+
+impl Metrics {
+    /// One stage's time on one frame.
+    pub fn stage(&self, stage: &'static str, d: std::time::Duration) {
+        self.perception_stage.get_or_create(&StageLabel { stage }).observe(d.as_secs_f64());
+    }
+
+    pub fn frame_dropped(&self, reason: &'static str) {
+        self.frames_dropped.get_or_create(&ReasonLabel { reason }).inc();
+    }
+}
+
+/// The timed stages of one frame: perception's, then the gallery's.
+pub const PERCEPTION_STAGES: [&str; 7] =
+    ["decode", "letterbox", "detector", "postprocess", "crops", "embedder", "gallery"];
 
 impl Metrics {
     pub fn new(method: &'static str) -> Metrics {
@@ -99,7 +142,16 @@ impl Metrics {
             step_latency: Histogram::new(exponential_buckets(50e-6, 2.0, 16)),
             peers_missed: Counter::default(),
             snapshot_writes: Family::default(),
+            frames_dropped: Family::default(),
+            detections: Counter::default(),
+            perception_stage: Family::new_with_constructor(stage_histogram),
         };
+        for reason in FRAME_DROP_REASONS {
+            m.frames_dropped.get_or_create(&ReasonLabel { reason }).inc_by(0);
+        }
+        for stage in PERCEPTION_STAGES {
+            let _ = m.perception_stage.get_or_create(&StageLabel { stage });
+        }
         // Closed label sets start at zero, so that a page always names every series.
         for reason in swarm_reid_core::RejectReason::ALL {
             m.rejected.get_or_create(&ReasonLabel { reason: reason.as_str() }).inc_by(0);
@@ -138,6 +190,14 @@ impl Metrics {
         );
         r.register("peers_missed", "Peers a step went on without after the wait", m.peers_missed.clone());
         r.register("snapshot_writes", "Gallery snapshot writes, by result", m.snapshot_writes.clone());
+        r.register("frames_dropped", "Camera frames refused or dropped before the gallery (bad_embedding: person crops), by reason", m.frames_dropped.clone());
+        r.register("detections", "People detected in camera frames", m.detections.clone());
+        r.register_with_unit(
+            "perception_stage",
+            "Wall time of each stage of a camera frame (decode .. embedder, then gallery)",
+            Unit::Seconds,
+            m.perception_stage.clone(),
+        );
         // A gauge at 1 rather than an OpenMetrics `info` metric: Prometheus' own text parser
         // (promtool, older servers) does not know the `info` type.
         let build: Family<BuildLabels, Gauge> = Family::default();

@@ -23,6 +23,7 @@
 //! until every robot hears every other.
 
 use crate::config::DaemonConfig;
+use crate::ingest::{self, FrameQueue, Pixels, RawFrame, SourceKind};
 use crate::metrics::{Metrics, OutcomeLabel, ReasonLabel, ResultLabel};
 use crate::persist;
 use anyhow::Context;
@@ -55,6 +56,30 @@ enum Event {
     PeerAlive(u32),
     PeerGone(u32),
     SnapshotQuery(zenoh::query::Query),
+    /// Free-running: a camera frame's people, from the perception thread.
+    Perceived(Box<Perceived>),
+    /// Free-running: the robot's pose, from the pose key.
+    Pose(Pose),
+}
+
+/// A perceived frame.
+#[derive(Debug)]
+pub struct Perceived {
+    pub seq: u64,
+    pub people: Vec<crate::perception::Person>,
+}
+
+/// A free-running daemon's clock: wall time since start, continuing a resumed snapshot's.
+#[derive(Clone, Copy, Debug)]
+struct Clock {
+    started: Instant,
+    base: SimTime,
+}
+
+impl Clock {
+    fn now(&self) -> SimTime {
+        SimTime(self.base.0 + self.started.elapsed().as_micros() as u64)
+    }
 }
 
 /// Where the daemon can be reached, once it is up.
@@ -153,6 +178,16 @@ struct Daemon {
     last_now: SimTime,
     dirty: bool,
     tasks: TaskTracker,
+    /// Free-running (a camera source): the clock and the robot's pose; `None` in lockstep.
+    free: Option<Free>,
+}
+
+#[derive(Debug)]
+struct Free {
+    clock: Clock,
+    pose: Pose,
+    beacons_sent: u64,
+    frames_done: u64,
 }
 
 impl std::fmt::Debug for Daemon {
@@ -178,18 +213,34 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     let me = cfg.robot_id;
     let metrics = Arc::new(Metrics::new(cfg.method.as_str()));
     let engine = cfg.method.engine(RobotId(me), cfg.dim, &cfg.gallery, &cfg.baseline, &cfg.exchange);
-    let mut node = Node::new(cfg.node.clone(), engine, Pose::default());
+    let free_running = cfg.source.kind != SourceKind::World;
+    let start_pose = if free_running { cfg.pose.fixed() } else { Pose::default() };
+    let mut node = Node::new(cfg.node.clone(), engine, start_pose);
+    let mut resumed_now = SimTime(0);
     // Resume before anything else: a refused snapshot stops the daemon here.
     if let Some(dir) = &cfg.snapshot_dir
         && let Some(snap) = persist::load(dir, me)?
     {
         let saved_at_step = snap.step;
         let now = SimTime(snap.now_us);
+        resumed_now = now;
         let state = convert::state_from_wire(snap);
         node.restore(now, &state).with_context(|| format!("{}", persist::path_of(dir, me).display()))?;
         tracing::info!(classes = node.engine().class_count(), step = saved_at_step, "resumed from the snapshot");
     }
     let resumed_classes = node.engine().class_count();
+    // A camera source needs its models: loaded and checked now, one clear error otherwise.
+    let perception = if free_running {
+        let (pc, dim) = (cfg.perception.clone(), cfg.dim);
+        let opened = tokio::task::spawn_blocking(move || crate::perception::Perception::open(&pc, dim))
+            .await
+            .context("the model loader stopped")?;
+        let p = opened.context("perception")?;
+        tracing::info!(detector = ?p.detector, embedder = ?p.embedder, "perception ready");
+        Some(p)
+    } else {
+        None
+    };
     let (listener, metrics_addr) =
         crate::metrics::bind(cfg.metrics_listen).await.with_context(|| format!("metrics on {}", cfg.metrics_listen))?;
     let session = open_zenoh(&cfg.zenoh).await?;
@@ -202,9 +253,12 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     let zerr = |what: &str, e: zenoh::Error| anyhow::anyhow!("zenoh: {what}: {e}");
 
     // Producers: subscribers decode off the loop and forward on the bounded channel.
-    for (key, kind) in
-        [(keys::step(me), "step"), (keys::BEACON_ALL.to_string(), "beacon"), (keys::exchange_to(me), "exchange")]
-    {
+    let mut subscribed =
+        vec![(keys::BEACON_ALL.to_string(), "beacon"), (keys::exchange_to(me), "exchange")];
+    if !free_running {
+        subscribed.push((keys::step(me), "step"));
+    }
+    for (key, kind) in subscribed {
         let sub = session.declare_subscriber(key.clone()).await.map_err(|e| zerr(&key, e))?;
         let (tx, metrics, once, stop) = (tx.clone(), metrics.clone(), once.clone(), stop_producers.clone());
         tasks.spawn(async move {
@@ -274,6 +328,9 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
             }
         });
     }
+    if let Some(p) = perception {
+        start_camera(&cfg, p, &session, &tx, &metrics, &tasks, &stop_producers).await?;
+    }
     drop(tx);
     let publisher = |key: String| {
         let session = session.clone();
@@ -309,6 +366,12 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
         last_now: SimTime(0),
         dirty: false,
         tasks: tasks.clone(),
+        free: free_running.then(|| Free {
+            clock: Clock { started: Instant::now(), base: resumed_now },
+            pose: start_pose,
+            beacons_sent: 0,
+            frames_done: 0,
+        }),
         cfg,
     };
     d.update_gauges();
@@ -322,10 +385,14 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     let mut snapshot_tick = tokio::time::interval(Duration::from_secs_f64(d.cfg.snapshot_every_secs));
     snapshot_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut write_in_flight: Option<tokio::task::JoinHandle<()>> = None;
+    // Free-running: beacons on the wall clock, and with each one the node's due offers.
+    let mut beacon_tick = tokio::time::interval(Duration::from_secs_f64(d.cfg.source.beacon_every_secs));
+    beacon_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         let deadline = d.current.as_ref().map(|c| c.deadline);
         tokio::select! {
             _ = shutdown.cancelled() => break,
+            _ = beacon_tick.tick(), if d.free.is_some() => d.free_tick().await,
             ev = rx.recv() => match ev {
                 Some(ev) => d.handle(ev).await,
                 None => break,
@@ -356,6 +423,157 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     Ok(())
 }
 
+/// Start a camera source: the source feeding the frame queue, the pose follower, and the
+/// perception thread that turns queued frames into [`Event::Perceived`].
+async fn start_camera(
+    cfg: &DaemonConfig,
+    mut perception: crate::perception::Perception,
+    session: &zenoh::Session,
+    tx: &mpsc::Sender<Event>,
+    metrics: &Arc<Metrics>,
+    tasks: &TaskTracker,
+    stop: &CancellationToken,
+) -> anyhow::Result<()> {
+    let queue = Arc::new(FrameQueue::new(cfg.source.queue));
+    let zerr = |what: &str, e: zenoh::Error| anyhow::anyhow!("zenoh: {what}: {e}");
+    match cfg.source.kind {
+        SourceKind::World => return Ok(()),
+        SourceKind::Images => {
+            tasks.spawn(ingest::run_folder(cfg.source.clone(), queue.clone(), metrics.clone(), stop.clone()));
+        }
+        SourceKind::Ros2 => {
+            let key = cfg.source.image_key();
+            let sub = session.declare_subscriber(key.clone()).await.map_err(|e| zerr(&key, e))?;
+            tracing::info!(key, "ROS 2 image source");
+            let (queue, metrics, stop) = (queue.clone(), metrics.clone(), stop.clone());
+            tasks.spawn(async move {
+                let once = LogOnce::default();
+                let mut seq = 0;
+                loop {
+                    let sample = tokio::select! {
+                        _ = stop.cancelled() => break,
+                        s = sub.recv_async() => match s { Ok(s) => s, Err(_) => break },
+                    };
+                    match ingest::cdr::decode_image(&sample.payload().to_bytes()) {
+                        Ok(img) => {
+                            let origin = sample.key_expr().to_string();
+                            ingest::offer(&queue, &metrics, RawFrame { seq, origin, pixels: Pixels::Rgb(img.rgb) });
+                            seq += 1;
+                        }
+                        Err(e) => {
+                            metrics.frame_dropped(e.reason());
+                            if once.first("image", e.reason()) {
+                                tracing::warn!(key = %sample.key_expr(), error = %e, "refused an image (counted; further ones only counted)");
+                            }
+                        }
+                    }
+                }
+            });
+        }
+        SourceKind::V4l2 => {
+            #[cfg(feature = "v4l2")]
+            {
+                let (src, queue, metrics, stop) = (cfg.source.clone(), queue.clone(), metrics.clone(), stop.clone());
+                std::thread::Builder::new()
+                    .name("v4l2".into())
+                    .spawn(move || ingest::v4l2::run(&src, &queue, &metrics, &stop))
+                    .context("cannot start the camera thread")?;
+            }
+            #[cfg(not(feature = "v4l2"))]
+            anyhow::bail!("this build has no V4L2 support (build with --features v4l2)");
+        }
+    }
+    if let Some(key) = cfg.pose.key.clone() {
+        let sub = session.declare_subscriber(key.clone()).await.map_err(|e| zerr(&key, e))?;
+        let (tx, metrics, stop, format) = (tx.clone(), metrics.clone(), stop.clone(), cfg.pose.format);
+        tasks.spawn(async move {
+            let once = LogOnce::default();
+            loop {
+                let sample = tokio::select! {
+                    _ = stop.cancelled() => break,
+                    s = sub.recv_async() => match s { Ok(s) => s, Err(_) => break },
+                };
+                let bytes = sample.payload().to_bytes();
+                match ingest::decode_pose(format, &bytes) {
+                    Ok(p) => {
+                        if tx.send(Event::Pose(p)).await.is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        metrics.message("in", "pose", "malformed", bytes.len());
+                        if once.first("pose", "malformed") {
+                            tracing::warn!(key = %sample.key_expr(), error = %e, "refused a pose (counted; further ones only counted)");
+                        }
+                    }
+                }
+            }
+        });
+    }
+    // The perception thread: blocking ONNX Runtime work, never on the async loop. It ends when
+    // the queue closes (at shutdown) or the loop is gone.
+    let joints_total = cfg.gallery.joints_total;
+    let (tx, thread_metrics, thread_queue) = (tx.clone(), metrics.clone(), queue.clone());
+    std::thread::Builder::new()
+        .name("perception".into())
+        .spawn(move || {
+            let once = LogOnce::default();
+            while let Some(f) = thread_queue.pop() {
+                let mut t = crate::perception::Timings::default();
+                let img = match f.pixels {
+                    Pixels::Rgb(img) => img,
+                    Pixels::Encoded(bytes) => {
+                        let start = std::time::Instant::now();
+                        match crate::perception::frame::Rgb::decode(&bytes) {
+                            Ok(img) => {
+                                t.decode = start.elapsed();
+                                img
+                            }
+                            Err(e) => {
+                                thread_metrics.frame_dropped(e.reason());
+                                if once.first("frame", e.reason()) {
+                                    tracing::warn!(frame = %f.origin, error = %e, "refused a frame (counted; further ones only counted)");
+                                }
+                                continue;
+                            }
+                        }
+                    }
+                };
+                match perception.perceive(&img, joints_total, t) {
+                    Ok(out) => {
+                        for (stage, d) in out.timings.by_stage() {
+                            thread_metrics.stage(stage, d);
+                        }
+                        thread_metrics.detections.inc_by((out.people.len() + out.bad_embeddings) as u64);
+                        if out.bad_embeddings > 0 {
+                            thread_metrics
+                                .frames_dropped
+                                .get_or_create(&ReasonLabel { reason: "bad_embedding" })
+                                .inc_by(out.bad_embeddings as u64);
+                        }
+                        let done = Perceived { seq: f.seq, people: out.people };
+                        if tx.blocking_send(Event::Perceived(Box::new(done))).is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        thread_metrics.frame_dropped("perception_error");
+                        if once.first("frame", "perception_error") {
+                            tracing::error!(frame = %f.origin, error = %e, "perception failed on a frame (counted)");
+                        }
+                    }
+                }
+            }
+        })
+        .context("cannot start the perception thread")?;
+    let stop = stop.clone();
+    tasks.spawn(async move {
+        stop.cancelled().await;
+        queue.close();
+    });
+    Ok(())
+}
+
 /// Encode and put `msg`, counting it (bytes, ok or error) under its kind; a failure is logged
 /// (the step goes on: a peer that misses it is waited for, then counted missed).
 async fn publish(publisher: &zenoh::pubsub::Publisher<'static>, msg: &Message, metrics: &Metrics) {
@@ -379,6 +597,9 @@ async fn sleep_until(deadline: Option<Instant>) {
 
 impl Daemon {
     async fn handle(&mut self, ev: Event) {
+        if self.free.is_some() {
+            return self.handle_free(ev).await;
+        }
         match ev {
             Event::Step(s) => self.on_step(s).await,
             Event::Beacon(b) => {
@@ -414,7 +635,128 @@ impl Daemon {
                 self.advance().await;
             }
             Event::SnapshotQuery(q) => self.reply_snapshot(q),
+            Event::Perceived(_) | Event::Pose(_) => {}
         }
+    }
+
+    /// A free-running daemon: every event applies at once, on the wall clock.
+    async fn handle_free(&mut self, ev: Event) {
+        let Some(free) = self.free.as_mut() else { return };
+        let now = free.clock.now();
+        let pose = free.pose;
+        match ev {
+            Event::Perceived(f) => self.on_perceived(now, *f).await,
+            Event::Pose(p) => free.pose = p,
+            Event::Beacon(b) => {
+                let p = convert::pose_from_wire(b.pose);
+                self.poses.insert(b.from, p);
+                if self.gate(Kind::Beacon, b.from, self.me, now, &p, &pose) {
+                    self.traffic.beacons_delivered += 1;
+                    let out = self.node.on_peer(now, RobotId(b.from), Some(p));
+                    self.record_meetings(out);
+                } else {
+                    self.traffic.beacons_lost += 1;
+                    self.metrics.message("in", "beacon", "out_of_range", 0);
+                }
+            }
+            Event::Exchange(x) => {
+                if x.to != self.me {
+                    self.metrics.message("in", "exchange", "misaddressed", 0);
+                } else if let Some(offer) = x.offer {
+                    self.merge(now, x.from, offer, &pose);
+                    self.dirty = true;
+                    self.update_gauges();
+                }
+            }
+            Event::PeerAlive(p) => {
+                if p != self.me {
+                    self.alive.insert(p);
+                }
+            }
+            Event::PeerGone(p) => {
+                self.alive.remove(&p);
+                let out = self.node.on_peer(now, RobotId(p), None);
+                self.record_meetings(out);
+            }
+            Event::SnapshotQuery(q) => self.reply_snapshot(q),
+            Event::Step(_) => {}
+        }
+    }
+
+    /// A frame's people into the gallery; then the offers that are due.
+    async fn on_perceived(&mut self, now: SimTime, f: Perceived) {
+        let Some(free) = self.free.as_mut() else { return };
+        free.frames_done += 1;
+        let pose = free.pose;
+        self.metrics.frames.inc();
+        // Unique across restarts: the clock goes on from the snapshot's time.
+        let observations: Vec<swarm_reid_core::Observation> = f
+            .people
+            .into_iter()
+            .enumerate()
+            .map(|(i, p)| swarm_reid_core::Observation {
+                embedding: p.embedding,
+                meta: swarm_reid_core::SampleMeta {
+                    id: swarm_reid_core::ObservationId(now.0 * 64 + (i as u64 % 64)),
+                    origin: RobotId(self.me),
+                    joints_visible: p.joints_visible,
+                    observed_at: now,
+                    track: None,
+                },
+            })
+            .collect();
+        tracing::debug!(frame = f.seq, people = observations.len(), "frame");
+        self.step_free(now, pose, observations).await;
+    }
+
+    /// The beacon, and the node's step without observations (due offers, silent peers).
+    async fn free_tick(&mut self) {
+        let Some(free) = self.free.as_mut() else { return };
+        let now = free.clock.now();
+        let pose = free.pose;
+        free.beacons_sent += 1;
+        let step = free.beacons_sent;
+        let beacon =
+            Message::Beacon(wire::Beacon { from: self.me, step, now_us: now.0, pose: convert::pose_to_wire(pose) });
+        self.publish_beacon(&beacon).await;
+        self.step_free(now, pose, Vec::new()).await;
+    }
+
+    async fn step_free(&mut self, now: SimTime, pose: Pose, observations: Vec<swarm_reid_core::Observation>) {
+        self.last_now = now;
+        let had = !observations.is_empty();
+        self.metrics.observations.inc_by(observations.len() as u64);
+        let start = Instant::now();
+        let (decisions, out) = self.node.on_step(now, pose, observations);
+        if had {
+            self.metrics.stage("gallery", start.elapsed());
+            self.dirty = true;
+        }
+        self.count_decisions(&decisions);
+        let mut rest = Vec::new();
+        for o in out {
+            match o {
+                Outgoing::Offer { to, offer } => {
+                    let to_pose = self.poses.get(&to.0).copied().unwrap_or_default();
+                    if !self.gate(Kind::Offer, self.me, to.0, now, &pose, &to_pose) {
+                        self.traffic.offers_lost += 1;
+                        self.metrics.message("out", "offer", "out_of_range", 0);
+                        continue;
+                    }
+                    let step = self.free.as_ref().map_or(0, |f| f.frames_done);
+                    let msg = Message::Exchange(wire::Exchange {
+                        from: self.me,
+                        to: to.0,
+                        step,
+                        offer: Some(convert::offer_to_wire(&offer)),
+                    });
+                    self.put_exchange(to.0, &msg, "offer").await;
+                }
+                other => rest.push(other),
+            }
+        }
+        self.record_meetings(rest);
+        self.update_gauges();
     }
 
     async fn on_step(&mut self, s: wire::Step) {
@@ -540,12 +882,7 @@ impl Daemon {
         self.metrics.observations.inc_by(observations.len() as u64);
         let (decisions, out) = self.node.on_step(now, pose, observations);
         self.dirty = true;
-        for d in &decisions {
-            self.metrics.decisions.get_or_create(&OutcomeLabel { outcome: d.outcome() }).inc();
-            if let Decision::Rejected(r) = d {
-                self.metrics.rejected.get_or_create(&ReasonLabel { reason: RejectReason::as_str(*r) }).inc();
-            }
-        }
+        self.count_decisions(&decisions);
         let mut offers: BTreeMap<u32, swarm_reid_core::Offer> = BTreeMap::new();
         let mut rest = Vec::new();
         for o in out {
@@ -574,19 +911,49 @@ impl Daemon {
         c.deadline = Instant::now() + Duration::from_secs_f64(self.cfg.step_wait_secs);
         for to in peers {
             let offer = offers.remove(&to).map(|o| convert::offer_to_wire(&o));
-            let has_offer = offer.is_some();
+            let kind = if offer.is_some() { "offer" } else { "exchange" };
             let msg = Message::Exchange(wire::Exchange { from: self.me, to, step, offer });
-            let bytes = wire::encode(&msg);
-            let n = bytes.len();
-            let res =
-                self.session.put(keys::exchange(to, self.me), bytes).congestion_control(CongestionControl::Block).await;
-            let kind = if has_offer { "offer" } else { "exchange" };
-            match res {
-                Ok(()) => self.metrics.message("out", kind, "ok", n),
-                Err(e) => {
-                    self.metrics.message("out", kind, "error", n);
-                    tracing::warn!(to, error = %e, "exchange not sent");
-                }
+            self.put_exchange(to, &msg, kind).await;
+        }
+    }
+
+    async fn put_exchange(&self, to: u32, msg: &Message, kind: &'static str) {
+        let bytes = wire::encode(msg);
+        let n = bytes.len();
+        let res = self.session.put(keys::exchange(to, self.me), bytes).congestion_control(CongestionControl::Block).await;
+        match res {
+            Ok(()) => self.metrics.message("out", kind, "ok", n),
+            Err(e) => {
+                self.metrics.message("out", kind, "error", n);
+                tracing::warn!(to, error = %e, "exchange not sent");
+            }
+        }
+    }
+
+    fn count_decisions(&self, decisions: &[Decision]) {
+        for d in decisions {
+            self.metrics.decisions.get_or_create(&OutcomeLabel { outcome: d.outcome() }).inc();
+            if let Decision::Rejected(r) = d {
+                self.metrics.rejected.get_or_create(&ReasonLabel { reason: RejectReason::as_str(*r) }).inc();
+            }
+        }
+    }
+
+    /// A peer's offer through the gate on receive, then into the node.
+    fn merge(&mut self, now: SimTime, from: u32, offer: wire::Offer, my_pose: &Pose) {
+        let from_pose = self.poses.get(&from).copied().unwrap_or_default();
+        if !self.gate(Kind::Offer, from, self.me, now, &from_pose, my_pose) {
+            self.metrics.message("in", "offer", "out_of_range", 0);
+            return;
+        }
+        let offer = convert::offer_from_wire(offer);
+        self.traffic.offers_delivered += 1;
+        self.traffic.offer_bytes += offer.payload_bytes() as u64;
+        if let Some(r) = self.node.on_offer(now, &offer) {
+            for (result, n) in
+                [("taken", r.samples_taken), ("duplicate", r.samples_duplicate), ("rejected", r.samples_rejected)]
+            {
+                self.metrics.merged_samples.get_or_create(&ResultLabel { result }).inc_by(n.into());
             }
         }
     }
@@ -596,28 +963,8 @@ impl Daemon {
         let exchanges = self.inbox.exchanges.remove(&c.step).unwrap_or_default();
         // Sender order: the order the in-process swarm merges in.
         for (from, x) in exchanges {
-            let Some(offer) = x.offer else { continue };
-            let from_pose = self.poses.get(&from).copied().unwrap_or_default();
-            if !self.gate(Kind::Offer, from, self.me, c.now, &from_pose, &c.pose) {
-                self.metrics.message("in", "offer", "out_of_range", 0);
-                continue;
-            }
-            let offer = convert::offer_from_wire(offer);
-            self.traffic.offers_delivered += 1;
-            self.traffic.offer_bytes += offer.payload_bytes() as u64;
-            if let Some(r) = self.node.on_offer(c.now, &offer) {
-                self.metrics
-                    .merged_samples
-                    .get_or_create(&ResultLabel { result: "taken" })
-                    .inc_by(r.samples_taken.into());
-                self.metrics
-                    .merged_samples
-                    .get_or_create(&ResultLabel { result: "duplicate" })
-                    .inc_by(r.samples_duplicate.into());
-                self.metrics
-                    .merged_samples
-                    .get_or_create(&ResultLabel { result: "rejected" })
-                    .inc_by(r.samples_rejected.into());
+            if let Some(offer) = x.offer {
+                self.merge(c.now, from, offer, &c.pose);
             }
         }
         // Drop what is older than the next step.

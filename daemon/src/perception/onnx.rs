@@ -1,0 +1,96 @@
+//! ONNX Runtime through `ort`, loaded at run time from a library file (`load-dynamic`): the
+//! daemon links no ONNX Runtime, so one binary runs with whichever 1.31+ CPU build is installed
+//! (models/fetch.py takes the PyPI wheel's), and a robot without perception needs none.
+//!
+//! One ort environment per process, made on first use and shared by every session; a second
+//! request for another library path is an error, not a silent second load.
+
+use ort::environment::Environment;
+use ort::session::Session;
+use ort::session::builder::GraphOptimizationLevel;
+use ort::value::{TensorElementType, ValueType};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// What can go wrong before the first frame: each names the file and what to do.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error(
+        "ONNX Runtime library {path}: {reason} (models/fetch.py provides one; or set perception.onnx_runtime)"
+    )]
+    Runtime { path: PathBuf, reason: String },
+    #[error("model {path}: {reason}")]
+    Model { path: PathBuf, reason: String },
+}
+
+static ENV: OnceLock<Result<(PathBuf, Environment), String>> = OnceLock::new();
+
+/// The process's ort environment, loading `library` on first use.
+pub fn environment(library: &Path) -> Result<Environment, ModelError> {
+    let err = |reason: String| ModelError::Runtime { path: library.to_path_buf(), reason };
+    let made = ENV.get_or_init(|| {
+        if !library.is_file() {
+            return Err("no such file".to_string());
+        }
+        // Resolved once so that a relative path names one file for the whole process.
+        let path = library.canonicalize().map_err(|e| e.to_string())?;
+        let builder = ort::init_from(&path).map_err(|e| format!("cannot load: {e}"))?;
+        let env = builder.with_name("swarm-reid").with_telemetry(false).build().map_err(|e| e.to_string())?;
+        Ok((path, env))
+    });
+    match made {
+        Ok((path, env)) => {
+            let asked = library.canonicalize().unwrap_or_else(|_| library.to_path_buf());
+            if &asked != path {
+                return Err(err(format!("this process already loaded ONNX Runtime from {}", path.display())));
+            }
+            Ok(env.clone())
+        }
+        Err(reason) => Err(err(reason.clone())),
+    }
+}
+
+/// Session settings shared by the detector and the embedder.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SessionSettings {
+    /// Intra-op threads (the whole machine has 2 cores).
+    pub threads: usize,
+    /// Let ONNX Runtime's workers spin between runs: lower latency, but they burn a core that
+    /// zenoh and the owner loop share.
+    pub spin: bool,
+}
+
+/// A session on `model`.
+pub fn open(env: &Environment, model: &Path, s: SessionSettings) -> Result<Session, ModelError> {
+    let err = |reason: String| ModelError::Model { path: model.to_path_buf(), reason };
+    if !model.is_file() {
+        return Err(err("no such file (models/fetch.py provides the default models)".into()));
+    }
+    let builder = Session::builder(env).map_err(|e| err(e.to_string()))?;
+    let builder = builder
+        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .and_then(|b| b.with_intra_threads(s.threads))
+        .and_then(|b| b.with_inter_threads(1))
+        .and_then(|b| b.with_intra_op_spinning(s.spin))
+        .map_err(|e| err(e.to_string()))?;
+    let mut builder = builder;
+    builder.commit_from_file(model).map_err(|e| err(format!("not a model ONNX Runtime can load: {e}")))
+}
+
+/// The one float tensor input or output of a model: its shape, `-1` for a dynamic dimension.
+pub fn float_tensor(session: &Session, model: &Path, output: bool) -> Result<Vec<i64>, ModelError> {
+    let (which, outlets) = if output { ("output", session.outputs()) } else { ("input", session.inputs()) };
+    let err = |reason: String| ModelError::Model { path: model.to_path_buf(), reason };
+    let [one] = outlets else {
+        return Err(err(format!("expected one {which}, the model has {}", outlets.len())));
+    };
+    match one.dtype() {
+        ValueType::Tensor { ty: TensorElementType::Float32, shape, .. } => Ok(shape.to_vec()),
+        other => Err(err(format!("{which} `{}` is {other:?}, expected a float32 tensor", one.name()))),
+    }
+}
+
+/// A metadata entry (Ultralytics writes `task`, `kpt_shape`, `names`, `imgsz`).
+pub fn meta(session: &Session, key: &str) -> Option<String> {
+    session.metadata().ok().and_then(|m| m.custom(key))
+}
