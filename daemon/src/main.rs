@@ -159,6 +159,7 @@ fn main() -> std::process::ExitCode {
 }
 
 /// `swarm-reid-daemon detect`.
+#[allow(clippy::disallowed_methods)] // the decode stage's wall-clock time, printed
 fn detect(cfg: &DaemonConfig, image: &Path, draw: Option<&Path>, embed: bool, json: bool) -> anyhow::Result<()> {
     use swarm_reid_daemon::perception::{Detector, Embedder, Timings, detect::COCO_KEYPOINTS, draw, frame::Rgb};
     let pc = &cfg.perception;
@@ -224,19 +225,30 @@ fn detect(cfg: &DaemonConfig, image: &Path, draw: Option<&Path>, embed: bool, js
     );
     for (i, d) in dets.iter().enumerate() {
         let b = d.bbox;
-        let joints = d.joints_visible(kt).map_or("no keypoints".to_string(), |j| format!("{j}/{} joints", d.keypoints.len()));
+        let joints =
+            d.joints_visible(kt).map_or("no keypoints".to_string(), |j| format!("{j}/{} joints", d.keypoints.len()));
         println!(
             "  person {i}: box ({:.0}, {:.0})-({:.0}, {:.0}), score {:.2}, class {}, {joints}",
             b.x1, b.y1, b.x2, b.y2, d.score, d.class
         );
         for (k, p) in d.keypoints.iter().enumerate().filter(|(_, p)| p.visibility >= kt) {
-            println!("    {:<15} ({:.0}, {:.0}) {:.2}", COCO_KEYPOINTS.get(k).copied().unwrap_or("keypoint"), p.x, p.y, p.visibility);
+            println!(
+                "    {:<15} ({:.0}, {:.0}) {:.2}",
+                COCO_KEYPOINTS.get(k).copied().unwrap_or("keypoint"),
+                p.x,
+                p.y,
+                p.visibility
+            );
         }
         if let Some(e) = embeddings.get(i) {
-            println!("    embedding: {}", e.as_ref().map_or("not finite (dropped)".to_string(), |v| format!("{} dimensions", v.len())));
+            println!(
+                "    embedding: {}",
+                e.as_ref().map_or("not finite (dropped)".to_string(), |v| format!("{} dimensions", v.len()))
+            );
         }
     }
-    let stages: Vec<String> = t.by_stage().iter().filter(|(_, d)| !d.is_zero()).map(|(s, d)| format!("{s} {:.1} ms", ms(*d))).collect();
+    let stages: Vec<String> =
+        t.by_stage().iter().filter(|(_, d)| !d.is_zero()).map(|(s, d)| format!("{s} {:.1} ms", ms(*d))).collect();
     println!("  time: {}", stages.join(", "));
     Ok(())
 }

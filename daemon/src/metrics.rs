@@ -190,7 +190,11 @@ impl Metrics {
         );
         r.register("peers_missed", "Peers a step went on without after the wait", m.peers_missed.clone());
         r.register("snapshot_writes", "Gallery snapshot writes, by result", m.snapshot_writes.clone());
-        r.register("frames_dropped", "Camera frames refused or dropped before the gallery (bad_embedding: person crops), by reason", m.frames_dropped.clone());
+        r.register(
+            "frames_dropped",
+            "Camera frames refused or dropped before the gallery (bad_embedding: person crops), by reason",
+            m.frames_dropped.clone(),
+        );
         r.register("detections", "People detected in camera frames", m.detections.clone());
         r.register_with_unit(
             "perception_stage",

@@ -253,8 +253,7 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     let zerr = |what: &str, e: zenoh::Error| anyhow::anyhow!("zenoh: {what}: {e}");
 
     // Producers: subscribers decode off the loop and forward on the bounded channel.
-    let mut subscribed =
-        vec![(keys::BEACON_ALL.to_string(), "beacon"), (keys::exchange_to(me), "exchange")];
+    let mut subscribed = vec![(keys::BEACON_ALL.to_string(), "beacon"), (keys::exchange_to(me), "exchange")];
     if !free_running {
         subscribed.push((keys::step(me), "step"));
     }
@@ -423,6 +422,7 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     Ok(())
 }
 
+#[allow(clippy::disallowed_methods)] // the decode stage's wall-clock time, reported in the metrics
 /// Start a camera source: the source feeding the frame queue, the pose follower, and the
 /// perception thread that turns queued frames into [`Event::Perceived`].
 async fn start_camera(
@@ -920,7 +920,8 @@ impl Daemon {
     async fn put_exchange(&self, to: u32, msg: &Message, kind: &'static str) {
         let bytes = wire::encode(msg);
         let n = bytes.len();
-        let res = self.session.put(keys::exchange(to, self.me), bytes).congestion_control(CongestionControl::Block).await;
+        let res =
+            self.session.put(keys::exchange(to, self.me), bytes).congestion_control(CongestionControl::Block).await;
         match res {
             Ok(()) => self.metrics.message("out", kind, "ok", n),
             Err(e) => {

@@ -12,7 +12,11 @@ use swarm_reid_daemon::perception::{Detector, Embedder, PerceptionConfig, Timing
 fn cache() -> PathBuf {
     let c = model_cache(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".."));
     for f in ["libonnxruntime.so", "person-detector.onnx", "embedder-random.onnx", "photos/parkour.jpg"] {
-        assert!(c.join(f).is_file(), "{} missing: run models/fetch.py minimal (scripts/test.sh does)", c.join(f).display());
+        assert!(
+            c.join(f).is_file(),
+            "{} missing: run models/fetch.py minimal (scripts/test.sh does)",
+            c.join(f).display()
+        );
     }
     c
 }
@@ -89,7 +93,8 @@ fn batched_embeddings_equal_one_by_one_and_are_unit_length() {
         assert!(diff < 1e-5, "crop {i}: batched and single differ by {diff}");
     }
     // Different crops give different vectors (the random net is still a function of the pixels).
-    let d01: f32 = batched[0].as_ref().unwrap().iter().zip(batched[1].as_ref().unwrap()).map(|(a, b)| (a - b).abs()).sum();
+    let d01: f32 =
+        batched[0].as_ref().unwrap().iter().zip(batched[1].as_ref().unwrap()).map(|(a, b)| (a - b).abs()).sum();
     assert!(d01 > 1e-3);
 }
 
@@ -147,7 +152,8 @@ fn detect_prints_the_people_and_draws_them() {
     let c = cache();
     let out_png = std::env::temp_dir().join(format!("swarm-reid-detect-{}.png", std::process::id()));
     let image = c.join("photos/parkour.jpg");
-    let out = detect_cli(&["detect", "--json", "--image", image.to_str().unwrap(), "--draw", out_png.to_str().unwrap()]);
+    let out =
+        detect_cli(&["detect", "--json", "--image", image.to_str().unwrap(), "--draw", out_png.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(doc["people"].as_array().unwrap().len(), 3, "{doc}");
@@ -169,13 +175,25 @@ fn detect_prints_the_people_and_draws_them() {
 fn a_missing_onnx_runtime_is_one_clear_error() {
     let c = cache();
     let image = c.join("photos/parkour.jpg");
-    let out = detect_cli(&["--set", "perception.onnx_runtime=\"/nonexistent/libonnxruntime.so\"", "detect", "--image", image.to_str().unwrap()]);
+    let out = detect_cli(&[
+        "--set",
+        "perception.onnx_runtime=\"/nonexistent/libonnxruntime.so\"",
+        "detect",
+        "--image",
+        image.to_str().unwrap(),
+    ]);
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("ONNX Runtime library /nonexistent/libonnxruntime.so: no such file"), "{err}");
     assert!(err.contains("models/fetch.py"), "{err}");
     // Not a library: dlopen's own complaint, with the path.
-    let out = detect_cli(&["--set", &format!("perception.onnx_runtime=\"{}\"", image.display()), "detect", "--image", image.to_str().unwrap()]);
+    let out = detect_cli(&[
+        "--set",
+        &format!("perception.onnx_runtime=\"{}\"", image.display()),
+        "detect",
+        "--image",
+        image.to_str().unwrap(),
+    ]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.code() == Some(1) && err.contains("cannot load"), "{err}");
 }

@@ -257,7 +257,10 @@ pub(crate) mod tests {
         for little in [true, false] {
             let rgb = image_msg(little, 2, 2, "rgb8", 6, &[1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]);
             let img = decode_image(&rgb).unwrap();
-            assert_eq!((img.stamp_ns, img.frame_id.as_str(), img.encoding.as_str()), (1_765_000_000_000_000_500, "camera_optical", "rgb8"));
+            assert_eq!(
+                (img.stamp_ns, img.frame_id.as_str(), img.encoding.as_str()),
+                (1_765_000_000_000_000_500, "camera_optical", "rgb8")
+            );
             assert_eq!((img.rgb.width, img.rgb.height), (2, 2));
             assert_eq!(img.rgb.data, vec![1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]);
         }
@@ -314,7 +317,13 @@ pub(crate) mod tests {
 
     #[test]
     fn keys_follow_rmw_zenoh() {
-        assert_eq!(rmw_zenoh_key(0, "/camera/image_raw", IMAGE_TYPE), "0/camera/image_raw/sensor_msgs::msg::dds_::Image_/*");
-        assert_eq!(rmw_zenoh_key(7, "robot1/pose", POSE_STAMPED_TYPE), "7/robot1/pose/geometry_msgs::msg::dds_::PoseStamped_/*");
+        assert_eq!(
+            rmw_zenoh_key(0, "/camera/image_raw", IMAGE_TYPE),
+            "0/camera/image_raw/sensor_msgs::msg::dds_::Image_/*"
+        );
+        assert_eq!(
+            rmw_zenoh_key(7, "robot1/pose", POSE_STAMPED_TYPE),
+            "7/robot1/pose/geometry_msgs::msg::dds_::PoseStamped_/*"
+        );
     }
 }

@@ -89,11 +89,7 @@ impl SourceConfig {
         c.check(self.kind != SourceKind::Images || self.folder.is_some(), "folder", "kind = \"images\" needs a folder");
         c.check(!self.topic.trim_matches('/').is_empty() || self.key.is_some(), "topic", "empty topic");
         #[cfg(not(feature = "v4l2"))]
-        c.check(
-            self.kind != SourceKind::V4l2,
-            "kind",
-            "this build has no V4L2 support (build with --features v4l2)",
-        );
+        c.check(self.kind != SourceKind::V4l2, "kind", "this build has no V4L2 support (build with --features v4l2)");
     }
 
     /// The zenoh key expression of the image topic.
@@ -302,6 +298,24 @@ pub async fn run_folder(cfg: SourceConfig, queue: Arc<FrameQueue>, metrics: Arc<
     }
 }
 
+/// YUYV 4:2:2 (BT.601, studio range) to RGB.
+pub fn yuyv_to_rgb(data: &[u8], width: usize, height: usize) -> Result<Rgb, &'static str> {
+    if !width.is_multiple_of(2) || data.len() < width * height * 2 {
+        return Err("short_data");
+    }
+    let mut out = Vec::with_capacity(width * height * 3);
+    let px = |y: u8, u: u8, v: u8| {
+        let (c, d, e) = (f32::from(y) - 16.0, f32::from(u) - 128.0, f32::from(v) - 128.0);
+        let clamp = |x: f32| x.round().clamp(0.0, 255.0) as u8;
+        [clamp(1.164 * c + 1.596 * e), clamp(1.164 * c - 0.392 * d - 0.813 * e), clamp(1.164 * c + 2.017 * d)]
+    };
+    for q in data[..width * height * 2].chunks_exact(4) {
+        out.extend(px(q[0], q[1], q[3]));
+        out.extend(px(q[2], q[1], q[3]));
+    }
+    Rgb::new(width, height, out).map_err(|e| e.reason())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -339,6 +353,14 @@ mod tests {
         assert!(decode_pose(PoseFormat::Json, br#"{"x_m": 1}"#).is_err());
         assert!(decode_pose(PoseFormat::Json, b"garbage").is_err());
         assert!(decode_pose(PoseFormat::Ros2PoseStamped, b"\x00\x01\x00\x00").is_err());
+    }
+
+    #[test]
+    fn yuyv_black_and_white_convert() {
+        let img = yuyv_to_rgb(&[16, 128, 235, 128], 2, 1).unwrap();
+        assert_eq!(img.data, vec![0, 0, 0, 255, 255, 255]);
+        assert!(yuyv_to_rgb(&[0; 3], 2, 1).is_err());
+        assert!(yuyv_to_rgb(&[0; 6], 3, 1).is_err(), "odd width");
     }
 
     #[test]

@@ -193,13 +193,12 @@ pub fn decode(data: &[f32], shape: &OutputShape, lb: &Letterbox, p: &DecodeParam
                 best
             }
         };
-        // `!(>=)` also drops NaN scores.
-        if !(score >= p.score_threshold) {
+        if score.is_nan() || score < p.score_threshold {
             continue;
         }
         let input_box = BoxXyxy::from_center(at(0, a), at(1, a), at(2, a), at(3, a));
         let bbox = lb.box_to_image(&input_box).clamp(lb.src_w, lb.src_h);
-        if !(bbox.height() >= p.min_height_px) || bbox.width() <= 0.0 {
+        if bbox.height().is_nan() || bbox.height() < p.min_height_px || bbox.width() <= 0.0 {
             continue;
         }
         let keypoints = match shape.layout {

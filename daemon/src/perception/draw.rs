@@ -61,7 +61,12 @@ pub fn overlay(img: &mut Rgb, dets: &[Detection], keypoint_threshold: f32) {
     let t = ((img.width.max(img.height) / 400) as i64).max(1) + 1;
     for d in dets {
         let b = d.bbox;
-        for (p, q) in [((b.x1, b.y1), (b.x2, b.y1)), ((b.x2, b.y1), (b.x2, b.y2)), ((b.x2, b.y2), (b.x1, b.y2)), ((b.x1, b.y2), (b.x1, b.y1))] {
+        for (p, q) in [
+            ((b.x1, b.y1), (b.x2, b.y1)),
+            ((b.x2, b.y1), (b.x2, b.y2)),
+            ((b.x2, b.y2), (b.x1, b.y2)),
+            ((b.x1, b.y2), (b.x1, b.y1)),
+        ] {
             line(img, p, q, t, BOX);
         }
         if d.keypoints.len() == 17 {
@@ -96,7 +101,12 @@ mod tests {
         let mut img = Rgb::new(100, 100, vec![0; 30_000]).unwrap();
         let mut kps = vec![Keypoint { x: 50.0, y: 50.0, visibility: 0.1 }; 17];
         kps[0] = Keypoint { x: 30.0, y: 40.0, visibility: 0.9 };
-        let d = Detection { bbox: BoxXyxy { x1: 10.0, y1: 10.0, x2: 90.0, y2: 95.0 }, score: 0.9, class: 0, keypoints: kps };
+        let d = Detection {
+            bbox: BoxXyxy { x1: 10.0, y1: 10.0, x2: 90.0, y2: 95.0 },
+            score: 0.9,
+            class: 0,
+            keypoints: kps,
+        };
         overlay(&mut img, &[d], 0.5);
         let at = |x: usize, y: usize| &img.data[(y * 100 + x) * 3..(y * 100 + x) * 3 + 3];
         assert_eq!(at(50, 10), BOX);

@@ -110,7 +110,12 @@ impl BoxXyxy {
     /// Clamped to a `width` x `height` image.
     pub fn clamp(&self, width: usize, height: usize) -> BoxXyxy {
         let (w, h) = (width as f32, height as f32);
-        BoxXyxy { x1: self.x1.clamp(0.0, w), y1: self.y1.clamp(0.0, h), x2: self.x2.clamp(0.0, w), y2: self.y2.clamp(0.0, h) }
+        BoxXyxy {
+            x1: self.x1.clamp(0.0, w),
+            y1: self.y1.clamp(0.0, h),
+            x2: self.x2.clamp(0.0, w),
+            y2: self.y2.clamp(0.0, h),
+        }
     }
 }
 
@@ -180,7 +185,8 @@ impl Letterbox {
         out.fill(PAD_GREY);
         let norm = Normalize { scale: [1.0 / 255.0; 3], bias: [0.0; 3] };
         let src = Rect { x: 0.0, y: 0.0, w: img.width as f32, h: img.height as f32 };
-        let dst = Place { plane_w: self.dst_w, plane_h: self.dst_h, x: self.left, y: self.top, w: self.new_w, h: self.new_h };
+        let dst =
+            Place { plane_w: self.dst_w, plane_h: self.dst_h, x: self.left, y: self.top, w: self.new_w, h: self.new_h };
         resample(img, src, dst, norm, out);
     }
 }
@@ -309,7 +315,10 @@ mod tests {
                 let (ix, iy) = lb.to_input(x, y);
                 assert!((-1e-3..=640.001).contains(&ix) && (-1e-3..=640.001).contains(&iy), "{w}x{h}: {ix},{iy}");
                 let (bx, by) = lb.to_image(ix, iy);
-                assert!((bx - x).abs() < 1e-3 * w as f32 && (by - y).abs() < 1e-3 * h as f32, "{w}x{h}: {x},{y} -> {bx},{by}");
+                assert!(
+                    (bx - x).abs() < 1e-3 * w as f32 && (by - y).abs() < 1e-3 * h as f32,
+                    "{w}x{h}: {x},{y} -> {bx},{by}"
+                );
             }
         }
     }
@@ -339,7 +348,13 @@ mod tests {
         let img = gradient(8, 4);
         let mut t = vec![0f32; 3 * 32];
         let norm = Normalize { scale: [1.0; 3], bias: [0.0; 3] };
-        resample(&img, Rect { x: 0.0, y: 0.0, w: 8.0, h: 4.0 }, Place { plane_w: 8, plane_h: 4, x: 0, y: 0, w: 8, h: 4 }, norm, &mut t);
+        resample(
+            &img,
+            Rect { x: 0.0, y: 0.0, w: 8.0, h: 4.0 },
+            Place { plane_w: 8, plane_h: 4, x: 0, y: 0, w: 8, h: 4 },
+            norm,
+            &mut t,
+        );
         for y in 0..4 {
             for x in 0..8 {
                 let p = img.px(x, y);
@@ -365,7 +380,10 @@ mod tests {
         let b = BoxXyxy { x1: 5.0, y1: 0.0, x2: 15.0, y2: 10.0 };
         assert!((a.iou(&b) - 50.0 / 150.0).abs() < 1e-6);
         assert_eq!(a.iou(&BoxXyxy { x1: 20.0, y1: 20.0, x2: 30.0, y2: 30.0 }), 0.0);
-        assert_eq!(BoxXyxy { x1: -3.0, y1: 2.0, x2: 99.0, y2: 5.0 }.clamp(10, 4), BoxXyxy { x1: 0.0, y1: 2.0, x2: 10.0, y2: 4.0 });
+        assert_eq!(
+            BoxXyxy { x1: -3.0, y1: 2.0, x2: 99.0, y2: 5.0 }.clamp(10, 4),
+            BoxXyxy { x1: 0.0, y1: 2.0, x2: 10.0, y2: 4.0 }
+        );
     }
 
     #[test]

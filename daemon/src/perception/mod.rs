@@ -105,7 +105,7 @@ impl PerceptionConfig {
         c.range("threads", self.threads as f64, 1.0, 256.0);
         let d = &self.detector;
         c.range("detector.input_size", d.input_size as f64, 32.0, 4096.0);
-        c.check(d.input_size % 32 == 0, "detector.input_size", "must be a multiple of 32 (the YOLO stride)");
+        c.check(d.input_size.is_multiple_of(32), "detector.input_size", "must be a multiple of 32 (the YOLO stride)");
         c.range("detector.score_threshold", d.score_threshold.into(), 0.0, 1.0);
         c.range("detector.iou_threshold", d.iou_threshold.into(), 0.0, 1.0);
         c.range("detector.max_detections", d.max_detections as f64, 1.0, 10_000.0);
@@ -221,7 +221,12 @@ impl Detector {
             session,
             input_w,
             input_h,
-            shape: OutputShape { layout: detect::Layout::Detect { classes: 1 }, channels: 5, anchors: 0, anchors_first: false },
+            shape: OutputShape {
+                layout: detect::Layout::Detect { classes: 1 },
+                channels: 5,
+                anchors: 0,
+                anchors_first: false,
+            },
             params,
             input: vec![0f32; 3 * input_w * input_h],
         };
@@ -263,6 +268,7 @@ impl Detector {
     }
 
     /// The people in `img`.
+    #[allow(clippy::disallowed_methods)] // wall-clock stage timings, reported in the metrics
     pub fn detect(&mut self, img: &Rgb, t: &mut Timings) -> Result<Vec<Detection>, RunError> {
         let start = Instant::now();
         let lb = Letterbox::new(img.width, img.height, self.input_w, self.input_h);
@@ -365,6 +371,7 @@ impl Embedder {
     }
 
     /// [`Embedder::embed`] with another batch size (at most the configured one).
+    #[allow(clippy::disallowed_methods)] // wall-clock stage timings, reported in the metrics
     pub fn embed_in_batches(
         &mut self,
         img: &Rgb,
@@ -393,7 +400,7 @@ impl Embedder {
             if shape != [n as i64, self.dim as i64] {
                 return Err(RunError { stage: "embedder", reason: format!("output {shape:?} for {n} crops") });
             }
-            out.extend(data.chunks_exact(self.dim).take(chunk.len()).map(|v| normalized(v)));
+            out.extend(data.chunks_exact(self.dim).take(chunk.len()).map(normalized));
             t.embedder += ran.elapsed();
         }
         Ok(out)

@@ -15,9 +15,7 @@ use std::sync::OnceLock;
 /// What can go wrong before the first frame: each names the file and what to do.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
-    #[error(
-        "ONNX Runtime library {path}: {reason} (models/fetch.py provides one; or set perception.onnx_runtime)"
-    )]
+    #[error("ONNX Runtime library {path}: {reason} (models/fetch.py provides one; or set perception.onnx_runtime)")]
     Runtime { path: PathBuf, reason: String },
     #[error("model {path}: {reason}")]
     Model { path: PathBuf, reason: String },
@@ -66,14 +64,12 @@ pub fn open(env: &Environment, model: &Path, s: SessionSettings) -> Result<Sessi
     if !model.is_file() {
         return Err(err("no such file (models/fetch.py provides the default models)".into()));
     }
-    let builder = Session::builder(env).map_err(|e| err(e.to_string()))?;
-    let builder = builder
-        .with_optimization_level(GraphOptimizationLevel::Level3)
-        .and_then(|b| b.with_intra_threads(s.threads))
-        .and_then(|b| b.with_inter_threads(1))
-        .and_then(|b| b.with_intra_op_spinning(s.spin))
-        .map_err(|e| err(e.to_string()))?;
-    let mut builder = builder;
+    let e = |x: ort::Error<_>| err(x.to_string());
+    let b = Session::builder(env).map_err(|x| err(x.to_string()))?;
+    let b = b.with_optimization_level(GraphOptimizationLevel::Level3).map_err(e)?;
+    let b = b.with_intra_threads(s.threads).map_err(e)?;
+    let b = b.with_inter_threads(1).map_err(e)?;
+    let mut builder = b.with_intra_op_spinning(s.spin).map_err(e)?;
     builder.commit_from_file(model).map_err(|e| err(format!("not a model ONNX Runtime can load: {e}")))
 }
 

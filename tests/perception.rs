@@ -1,0 +1,245 @@
+//! A daemon on camera input, free-running on the wall clock with the minimal model set: fed an
+//! image folder it builds a gallery and shows it in its metrics; fed `sensor_msgs/Image` over
+//! zenoh (the `rmw_zenoh` key) it takes rgb8/bgr8/mono8 and refuses and counts the rest.
+//!
+//! The embedder of the minimal set has random weights: identical crops give identical vectors,
+//! which is what these tests rely on; its embeddings say nothing about who is who.
+
+#![allow(clippy::unwrap_used)] // a test: a failed unwrap is a failed test
+#![allow(clippy::disallowed_methods)] // waits bounded in wall time
+
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+use swarm_reid_daemon::perception::model_cache;
+use swarm_reid_e2e::{daemon, http_get, metric, promtool_check, scratch};
+
+fn cache() -> PathBuf {
+    let c = model_cache(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".."));
+    for f in ["libonnxruntime.so", "person-detector.onnx", "embedder-random.onnx", "photos/guggenheim-bilbao.jpg"] {
+        assert!(
+            c.join(f).is_file(),
+            "{} missing: run models/fetch.py minimal (scripts/test.sh does)",
+            c.join(f).display()
+        );
+    }
+    c
+}
+
+/// A camera daemon's config: the minimal set's detector (settings of models/README.md), the
+/// random embedder (128-d), a gallery that promotes a class after 3 samples.
+fn config(dir: &Path, source: &str) -> PathBuf {
+    let c = cache();
+    let text = format!(
+        r#"robot_id = 3
+dim = 128
+metrics_listen = "127.0.0.1:0"
+log = "warn"
+
+[source]
+{source}
+
+[pose]
+x_m = 1.5
+y_m = -2.0
+
+[gallery]
+min_classes = 1
+min_class_size = 3
+
+[perception]
+onnx_runtime = "{ort}"
+
+[perception.detector]
+model = "{det}"
+person_classes = [0, 1]
+score_threshold = 0.3
+iou_threshold = 0.4
+
+[perception.embedder]
+model = "{emb}"
+"#,
+        ort = c.join("libonnxruntime.so").display(),
+        det = c.join("person-detector.onnx").display(),
+        emb = c.join("embedder-random.onnx").display(),
+    );
+    let p = dir.join("camera.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// Start the daemon; its ready line.
+fn start(config: &Path, extra: &[&str]) -> (std::process::Child, serde_json::Value) {
+    let mut child = Command::new(daemon())
+        .arg("--config")
+        .arg(config)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let ready: serde_json::Value = serde_json::from_str(&line).unwrap_or(serde_json::Value::Null);
+    assert!(ready["ready"]["metrics_url"].is_string(), "no ready line: {line:?}");
+    (child, ready)
+}
+
+/// Poll the metrics page until `done` holds (at most `within`); the last page.
+fn wait_page(url: &str, within: Duration, done: impl Fn(&str) -> bool) -> String {
+    let t0 = Instant::now();
+    loop {
+        let page = http_get(url).unwrap();
+        if done(&page) || t0.elapsed() > within {
+            return page;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn stop(mut child: std::process::Child) {
+    let pid = rustix::process::Pid::from_raw(child.id() as i32).unwrap();
+    rustix::process::kill_process(pid, rustix::process::Signal::TERM).unwrap();
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(10) {
+        if let Some(s) = child.try_wait().unwrap() {
+            assert!(s.success(), "{s}");
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = child.kill();
+    panic!("the daemon did not stop on SIGTERM");
+}
+
+#[test]
+fn a_daemon_fed_an_image_folder_builds_a_gallery_and_shows_it_in_its_metrics() {
+    let dir = scratch("camera-folder");
+    let frames = dir.join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let photo = cache().join("photos/guggenheim-bilbao.jpg");
+    // Six frames of the same person, then one corrupt file (counted, skipped).
+    for i in 0..6 {
+        std::fs::copy(&photo, frames.join(format!("frame-{i:03}.jpg"))).unwrap();
+    }
+    std::fs::write(frames.join("frame-006.jpg"), b"\xff\xd8 not really a jpeg").unwrap();
+    let source = format!("kind = \"images\"\nfolder = \"{}\"\nrate_hz = 10.0\nqueue = 8", frames.display());
+    let (child, ready) = start(&config(&dir, &source), &["--snapshot-dir", dir.join("snap").to_str().unwrap()]);
+    let url = ready["ready"]["metrics_url"].as_str().unwrap().to_string();
+    let page = wait_page(&url, Duration::from_secs(90), |p| {
+        metric(p, "swarmreid_frames_ingested_total", "") >= 6.0
+            && metric(p, "swarmreid_frames_dropped_total", "reason=\"decode_error\"") >= 1.0
+    });
+    stop(child);
+    assert_eq!(metric(&page, "swarmreid_frames_ingested_total", ""), 6.0, "{page}");
+    assert_eq!(metric(&page, "swarmreid_frames_dropped_total", "reason=\"decode_error\""), 1.0);
+    assert_eq!(metric(&page, "swarmreid_detections_total", ""), 6.0, "one person a frame");
+    assert_eq!(metric(&page, "swarmreid_observations_ingested_total", ""), 6.0);
+    assert_eq!(metric(&page, "swarmreid_gallery_classes", ""), 1.0, "one person, one class");
+    assert!(metric(&page, "swarmreid_gallery_samples", "") >= 3.0);
+    for stage in ["decode", "letterbox", "detector", "postprocess", "crops", "embedder", "gallery"] {
+        let n = metric(&page, "swarmreid_perception_stage_seconds_count", &format!("stage=\"{stage}\""));
+        assert_eq!(n, 6.0, "stage {stage} timed on every frame");
+    }
+    promtool_check(&page).unwrap();
+    // The gallery outlives the daemon: the shutdown snapshot holds it.
+    let snap = std::fs::read(dir.join("snap").join("robot-3.snapshot")).unwrap();
+    assert!(!snap.is_empty());
+}
+
+#[test]
+fn a_daemon_reads_ros2_images_over_zenoh_and_counts_what_it_refuses() {
+    let dir = scratch("camera-ros2");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let source = "kind = \"ros2\"\nros_domain = 0\ntopic = \"/robot3/camera/image_raw\"\nqueue = 8";
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let (child, ready) = start(&config(&dir, source), &["--listen", &listen]);
+    let url = ready["ready"]["metrics_url"].as_str().unwrap().to_string();
+    // The photo, scaled down to keep messages small, as rgb8, bgr8 and mono8.
+    let photo = image_small(&cache().join("photos/guggenheim-bilbao.jpg"));
+    let (w, h) = (photo.width as u32, photo.height as u32);
+    let bgr: Vec<u8> = photo.data.chunks(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
+    let mono: Vec<u8> = photo.data.chunks(3).map(|p| ((p[0] as u32 + p[1] as u32 + p[2] as u32) / 3) as u8).collect();
+    let messages = vec![
+        image_msg(w, h, "rgb8", w * 3, &photo.data),
+        image_msg(w, h, "bgr8", w * 3, &bgr),
+        image_msg(w, h, "mono8", w, &mono),
+        image_msg(w, h, "yuv422", w * 2, &vec![0; (w * h * 2) as usize]),
+        b"\x00\x01\x00\x00 truncated".to_vec(),
+    ];
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    rt.block_on(async {
+        let mut zc = zenoh::Config::default();
+        zc.insert_json5("mode", r#""peer""#).unwrap();
+        zc.insert_json5("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#).unwrap();
+        zc.insert_json5("connect/endpoints", &format!(r#"["{listen}"]"#)).unwrap();
+        zc.insert_json5("scouting/multicast/enabled", "false").unwrap();
+        let s = zenoh::open(zc).await.unwrap();
+        // A ROS 2 publisher's key: the type hash in the last chunk.
+        let key = "0/robot3/camera/image_raw/sensor_msgs::msg::dds_::Image_/RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47";
+        let publisher = s.declare_publisher(key).await.unwrap();
+        let t0 = Instant::now();
+        while !publisher.matching_status().await.unwrap().matching() {
+            assert!(t0.elapsed() < Duration::from_secs(10), "the daemon's subscriber never matched");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        for m in messages {
+            publisher.put(m).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        s.close().await.unwrap();
+    });
+    let page = wait_page(&url, Duration::from_secs(60), |p| metric(p, "swarmreid_frames_ingested_total", "") >= 3.0);
+    stop(child);
+    assert_eq!(metric(&page, "swarmreid_frames_ingested_total", ""), 3.0, "{page}");
+    assert_eq!(metric(&page, "swarmreid_frames_dropped_total", "reason=\"unsupported_encoding\""), 1.0);
+    assert_eq!(metric(&page, "swarmreid_frames_dropped_total", "reason=\"malformed_cdr\""), 1.0);
+    assert_eq!(metric(&page, "swarmreid_frames_dropped_total", "reason=\"queue_full\""), 0.0);
+    assert!(metric(&page, "swarmreid_detections_total", "") >= 2.0, "the person in rgb8 and bgr8 at least");
+}
+
+/// The photo at a quarter of its size (nearest pixel: the tests need a person, not quality).
+fn image_small(path: &Path) -> swarm_reid_daemon::perception::frame::Rgb {
+    use swarm_reid_daemon::perception::frame::Rgb;
+    let full = Rgb::decode(&std::fs::read(path).unwrap()).unwrap();
+    let (w, h) = (full.width / 2, full.height / 2);
+    let mut data = Vec::with_capacity(w * h * 3);
+    for y in 0..h {
+        for x in 0..w {
+            let i = ((2 * y) * full.width + 2 * x) * 3;
+            data.extend_from_slice(&full.data[i..i + 3]);
+        }
+    }
+    Rgb::new(w, h, data).unwrap()
+}
+
+/// `sensor_msgs/msg/Image` in little-endian CDR, as a ROS 2 publisher writes it.
+fn image_msg(w: u32, h: u32, encoding: &str, step: u32, data: &[u8]) -> Vec<u8> {
+    let mut b = vec![0u8, 1, 0, 0];
+    let align = |b: &mut Vec<u8>, n: usize| {
+        while !(b.len() - 4).is_multiple_of(n) {
+            b.push(0);
+        }
+    };
+    let u32_ = |b: &mut Vec<u8>, v: u32| {
+        align(b, 4);
+        b.extend(v.to_le_bytes());
+    };
+    let string = |b: &mut Vec<u8>, s: &str| {
+        u32_(b, s.len() as u32 + 1);
+        b.extend(s.as_bytes());
+        b.push(0);
+    };
+    u32_(&mut b, 1_765_000_000);
+    u32_(&mut b, 0);
+    string(&mut b, "camera");
+    u32_(&mut b, h);
+    u32_(&mut b, w);
+    string(&mut b, encoding);
+    b.push(0);
+    u32_(&mut b, step);
+    u32_(&mut b, data.len() as u32);
+    b.extend(data);
+    b
+}
