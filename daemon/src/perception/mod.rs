@@ -355,6 +355,16 @@ impl Embedder {
         self.batch
     }
 
+    /// Bare inference on the first `n` crops the input buffer holds (the benchmark's reference).
+    pub fn run_bare(&mut self, n: usize) -> Result<usize, RunError> {
+        let n = n.clamp(1, self.batch);
+        let len = n * 3 * self.height * self.width;
+        let tensor = TensorRef::from_array_view(([n, 3, self.height, self.width], &self.input[..len]))
+            .map_err(run_err("embedder"))?;
+        let outputs = self.session.run(ort::inputs![tensor]).map_err(run_err("embedder"))?;
+        Ok(outputs.len())
+    }
+
     fn run(&mut self, n: usize) -> Result<(Vec<i64>, Vec<f32>), RunError> {
         let len = n * 3 * self.height * self.width;
         let tensor = TensorRef::from_array_view(([n, 3, self.height, self.width], &self.input[..len]))
