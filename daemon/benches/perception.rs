@@ -7,7 +7,8 @@
 //!
 //! Targets (issue 5): the detector in the pipeline within 10% of bare ONNX Runtime; OSNet x0_25
 //! at batch 16 at most 1.2 ms a crop; all pre- and post-processing at most 10% of model time.
-//! `PERCEPTION_BENCH_ITERS` (default 40) sets the timed iterations.
+//! `PERCEPTION_BENCH_ITERS` (default 40) sets the timed iterations; `PERCEPTION_BENCH_SPIN=0`
+//! stops ONNX Runtime's threads spinning (on by default, as in the daemon).
 
 #![allow(clippy::unwrap_used, clippy::disallowed_methods)] // a benchmark: wall-clock timing is the point
 
@@ -36,6 +37,10 @@ fn main() {
     }
     let iters: usize = std::env::var("PERCEPTION_BENCH_ITERS").ok().and_then(|s| s.parse().ok()).unwrap_or(40);
     let mut cfg = PerceptionConfig { onnx_runtime: cache.join("libonnxruntime.so"), ..PerceptionConfig::default() };
+    // The config's default (spinning on) unless PERCEPTION_BENCH_SPIN=0|1 says otherwise.
+    if let Ok(v) = std::env::var("PERCEPTION_BENCH_SPIN") {
+        cfg.spin = v == "1";
+    }
     cfg.detector.model = cache.join("yolo11n-pose.onnx");
     cfg.embedder.model = cache.join("osnet_x0_25.onnx");
     let dim = 512;
@@ -111,7 +116,10 @@ fn main() {
     );
     let (bare_det, bare16, pipe16, g, total) =
         (median(bare_det), median(bare_emb16), median(pipe_emb16), median(gallery), median(totals));
-    println!("perception on parkour.jpg (1280x852, 3 people), {iters} iterations, medians, threads {}", cfg.threads);
+    println!(
+        "perception on parkour.jpg (1280x852, 3 people), {iters} iterations, medians, threads {}, spin {}",
+        cfg.threads, cfg.spin
+    );
     println!("  YOLO11n-pose 640 px; OSNet x0_25 256x128 (RANDOM weights: speed only)");
     println!("stage        ms");
     for (name, d) in [

@@ -247,6 +247,11 @@ fn taps(src_start: f32, src_len: f32, src_max: usize, n: usize) -> Vec<(usize, u
 
 /// Bilinear resampling of `src` (a rectangle of `img`) into `dst` of `out` (three planes of
 /// `plane_w x plane_h`), normalised.
+///
+/// Separable: each source row that is needed is interpolated horizontally once into a float
+/// row (the last two are kept: output rows walk down the source), then each output row is one
+/// vertical blend of two of them. Bilinear in one pass would redo the horizontal blend for
+/// every output row that reads the same source rows (all of them, when a crop is enlarged).
 pub fn resample(img: &Rgb, src: Rect, dst: Place, norm: Normalize, out: &mut [f32]) {
     let plane = dst.plane_w * dst.plane_h;
     assert!(out.len() >= 3 * plane, "resample: tensor too small");
@@ -254,26 +259,46 @@ pub fn resample(img: &Rgb, src: Rect, dst: Place, norm: Normalize, out: &mut [f3
     let xs = taps(src.x, src.w, img.width, dst.w);
     let ys = taps(src.y, src.h, img.height, dst.h);
     let row_bytes = img.width * 3;
+    // Horizontal pass of source row `y` into `row` (interleaved RGB floats, dst.w pixels).
+    let horizontal = |y: usize, row: &mut [f32]| {
+        let line = &img.data[y * row_bytes..(y + 1) * row_bytes];
+        for (o, &(x0, x1, wx)) in row.chunks_exact_mut(3).zip(&xs) {
+            let (a, b) = (&line[x0 * 3..x0 * 3 + 3], &line[x1 * 3..x1 * 3 + 3]);
+            for c in 0..3 {
+                o[c] = f32::from(a[c]) + (f32::from(b[c]) - f32::from(a[c])) * wx;
+            }
+        }
+    };
+    let mut rows = [vec![0f32; dst.w * 3], vec![0f32; dst.w * 3]];
+    let mut have = [usize::MAX, usize::MAX];
     let (r_plane, rest) = out.split_at_mut(plane);
     let (g_plane, b_plane) = rest.split_at_mut(plane);
     for (j, &(y0, y1, wy)) in ys.iter().enumerate() {
-        let row0 = &img.data[y0 * row_bytes..(y0 + 1) * row_bytes];
-        let row1 = &img.data[y1 * row_bytes..(y1 + 1) * row_bytes];
+        if have[0] != y0 {
+            if have[1] == y0 {
+                // The window moved down by one row: the lower row becomes the upper.
+                rows.swap(0, 1);
+                have.swap(0, 1);
+            } else {
+                horizontal(y0, &mut rows[0]);
+                have[0] = y0;
+            }
+        }
+        if have[1] != y1 {
+            horizontal(y1, &mut rows[1]);
+            have[1] = y1;
+        }
         let base = (dst.y + j) * dst.plane_w + dst.x;
         let r_out = &mut r_plane[base..base + dst.w];
         let g_out = &mut g_plane[base..base + dst.w];
         let b_out = &mut b_plane[base..base + dst.w];
-        for (i, &(x0, x1, wx)) in xs.iter().enumerate() {
-            let (a, b) = (x0 * 3, x1 * 3);
-            let mut px = [0f32; 3];
-            for (c, v) in px.iter_mut().enumerate() {
-                let top = row0[a + c] as f32 + (row0[b + c] as f32 - row0[a + c] as f32) * wx;
-                let bot = row1[a + c] as f32 + (row1[b + c] as f32 - row1[a + c] as f32) * wx;
-                *v = (top + (bot - top) * wy) * norm.scale[c] + norm.bias[c];
-            }
-            r_out[i] = px[0];
-            g_out[i] = px[1];
-            b_out[i] = px[2];
+        let (top, bot) = (&rows[0], &rows[1]);
+        for i in 0..dst.w {
+            let k = i * 3;
+            let v = |c: usize| (top[k + c] + (bot[k + c] - top[k + c]) * wy) * norm.scale[c] + norm.bias[c];
+            r_out[i] = v(0);
+            g_out[i] = v(1);
+            b_out[i] = v(2);
         }
     }
 }
@@ -362,6 +387,44 @@ mod tests {
                     assert_eq!(t[c * 32 + y * 8 + x], p[c] as f32);
                 }
             }
+        }
+    }
+
+    /// The one-pass bilinear formula, pixel by pixel: what the separable pass must equal.
+    fn reference(img: &Rgb, src: Rect, w: usize, h: usize) -> Vec<f32> {
+        let (xs, ys) = (taps(src.x, src.w, img.width, w), taps(src.y, src.h, img.height, h));
+        let mut out = vec![0f32; 3 * w * h];
+        for (j, &(y0, y1, wy)) in ys.iter().enumerate() {
+            for (i, &(x0, x1, wx)) in xs.iter().enumerate() {
+                for c in 0..3 {
+                    let p = |x: usize, y: usize| f32::from(img.px(x, y)[c]);
+                    let top = p(x0, y0) + (p(x1, y0) - p(x0, y0)) * wx;
+                    let bot = p(x0, y1) + (p(x1, y1) - p(x0, y1)) * wx;
+                    out[c * w * h + j * w + i] = top + (bot - top) * wy;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_separable_resample_equals_one_pass_bilinear() {
+        let mut data = Vec::new();
+        for i in 0..(37 * 23 * 3) {
+            data.push(((i * 7919) % 251) as u8);
+        }
+        let img = Rgb::new(37, 23, data).unwrap();
+        let norm = Normalize { scale: [1.0; 3], bias: [0.0; 3] };
+        for (src, w, h) in [
+            (Rect { x: 0.0, y: 0.0, w: 37.0, h: 23.0 }, 11, 7), // down
+            (Rect { x: 3.5, y: 2.0, w: 9.0, h: 15.0 }, 32, 64), // up (a crop)
+            (Rect { x: 30.0, y: 20.0, w: 7.0, h: 3.0 }, 5, 9),  // at the far edges
+        ] {
+            let mut t = vec![0f32; 3 * w * h];
+            resample(&img, src, Place { plane_w: w, plane_h: h, x: 0, y: 0, w, h }, norm, &mut t);
+            let want = reference(&img, src, w, h);
+            let diff = t.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(diff < 1e-3, "{src:?} -> {w}x{h}: differs by {diff}");
         }
     }
 

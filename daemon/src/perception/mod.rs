@@ -27,9 +27,12 @@ pub use onnx::ModelError;
 pub struct PerceptionConfig {
     /// The ONNX Runtime shared library (1.31 or later).
     pub onnx_runtime: PathBuf,
-    /// ONNX Runtime intra-op threads per session.
+    /// ONNX Runtime's intra-op threads, one pool for both models (per process).
     pub threads: usize,
-    /// Let ONNX Runtime's threads spin between runs (lower latency, a busy core).
+    /// Let those threads spin while waiting for work (ONNX Runtime's default): measured here,
+    /// YOLO11n-pose 45 vs 50-64 ms and OSNet x0_25 at batch 16 17.4 vs 23-30 ms without (the
+    /// perception benchmark); the price is CPU burnt between runs. Off on a robot whose cores
+    /// are busy elsewhere.
     pub spin: bool,
     pub detector: DetectorConfig,
     pub embedder: EmbedderConfig,
@@ -71,7 +74,7 @@ impl Default for PerceptionConfig {
         PerceptionConfig {
             onnx_runtime: "models/cache/libonnxruntime.so".into(),
             threads: 2,
-            spin: false,
+            spin: true,
             detector: DetectorConfig::default(),
             embedder: EmbedderConfig::default(),
         }
@@ -118,8 +121,8 @@ impl PerceptionConfig {
         c.range("embedder.batch", e.batch as f64, 1.0, 1024.0);
     }
 
-    fn settings(&self) -> onnx::SessionSettings {
-        onnx::SessionSettings { threads: self.threads, spin: self.spin }
+    fn settings(&self) -> onnx::PoolSettings {
+        onnx::PoolSettings { threads: self.threads, spin: self.spin }
     }
 }
 
@@ -194,9 +197,9 @@ fn dim_or(d: i64, dynamic: usize) -> usize {
 
 impl Detector {
     pub fn open(cfg: &PerceptionConfig) -> Result<Detector, ModelError> {
-        let env = onnx::environment(&cfg.onnx_runtime)?;
+        let env = onnx::environment(&cfg.onnx_runtime, cfg.settings())?;
         let path = &cfg.detector.model;
-        let session = onnx::open(&env, path, cfg.settings())?;
+        let session = onnx::open(&env, path)?;
         let bad = |reason: String| ModelError::Model { path: path.clone(), reason };
         let input = onnx::float_tensor(&session, path, false)?;
         let [b, c, h, w] = input[..] else {
@@ -315,9 +318,9 @@ impl std::fmt::Debug for Embedder {
 impl Embedder {
     /// `dim`: the gallery's embedding dimension, which the model's output must have.
     pub fn open(cfg: &PerceptionConfig, dim: usize) -> Result<Embedder, ModelError> {
-        let env = onnx::environment(&cfg.onnx_runtime)?;
+        let env = onnx::environment(&cfg.onnx_runtime, cfg.settings())?;
         let path = &cfg.embedder.model;
-        let session = onnx::open(&env, path, cfg.settings())?;
+        let session = onnx::open(&env, path)?;
         let bad = |reason: String| ModelError::Model { path: path.clone(), reason };
         let input = onnx::float_tensor(&session, path, false)?;
         let [b, c, h, w] = input[..] else {

@@ -3,7 +3,10 @@
 //! (models/fetch.py takes the PyPI wheel's), and a robot without perception needs none.
 //!
 //! One ort environment per process, made on first use and shared by every session; a second
-//! request for another library path is an error, not a silent second load.
+//! request for another library path is an error, not a silent second load. The environment
+//! owns one intra-op thread pool that the detector and the embedder share: two sessions with
+//! pools of their own would have 4 threads fight for 2 cores (measured: OSNet x0_25 at batch 16
+//! took 43 ms between YOLO runs with spinning per-session pools, 23.5 ms alone).
 
 use ort::environment::Environment;
 use ort::session::Session;
@@ -23,8 +26,9 @@ pub enum ModelError {
 
 static ENV: OnceLock<Result<(PathBuf, Environment), String>> = OnceLock::new();
 
-/// The process's ort environment, loading `library` on first use.
-pub fn environment(library: &Path) -> Result<Environment, ModelError> {
+/// The process's ort environment, loading `library` on first use with `pool` as the shared
+/// thread pool (the first caller's settings hold for the process).
+pub fn environment(library: &Path, pool: PoolSettings) -> Result<Environment, ModelError> {
     let err = |reason: String| ModelError::Runtime { path: library.to_path_buf(), reason };
     let made = ENV.get_or_init(|| {
         if !library.is_file() {
@@ -33,7 +37,17 @@ pub fn environment(library: &Path) -> Result<Environment, ModelError> {
         // Resolved once so that a relative path names one file for the whole process.
         let path = library.canonicalize().map_err(|e| e.to_string())?;
         let builder = ort::init_from(&path).map_err(|e| format!("cannot load: {e}"))?;
-        let env = builder.with_name("swarm-reid").with_telemetry(false).build().map_err(|e| e.to_string())?;
+        let threads = ort::environment::GlobalThreadPoolOptions::default()
+            .with_intra_threads(pool.threads)
+            .and_then(|o| o.with_inter_threads(1))
+            .and_then(|o| o.with_spin_control(pool.spin))
+            .map_err(|e| e.to_string())?;
+        let env = builder
+            .with_name("swarm-reid")
+            .with_telemetry(false)
+            .with_global_thread_pool(threads)
+            .build()
+            .map_err(|e| e.to_string())?;
         Ok((path, env))
     });
     match made {
@@ -48,9 +62,9 @@ pub fn environment(library: &Path) -> Result<Environment, ModelError> {
     }
 }
 
-/// Session settings shared by the detector and the embedder.
+/// The shared thread pool's settings.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct SessionSettings {
+pub struct PoolSettings {
     /// Intra-op threads (the whole machine has 2 cores).
     pub threads: usize,
     /// Let ONNX Runtime's workers spin between runs: lower latency, but they burn a core that
@@ -58,18 +72,15 @@ pub struct SessionSettings {
     pub spin: bool,
 }
 
-/// A session on `model`.
-pub fn open(env: &Environment, model: &Path, s: SessionSettings) -> Result<Session, ModelError> {
+/// A session on `model`, on the environment's thread pool.
+pub fn open(env: &Environment, model: &Path) -> Result<Session, ModelError> {
     let err = |reason: String| ModelError::Model { path: model.to_path_buf(), reason };
     if !model.is_file() {
         return Err(err("no such file (models/fetch.py provides the default models)".into()));
     }
     let e = |x: ort::Error<_>| err(x.to_string());
     let b = Session::builder(env).map_err(|x| err(x.to_string()))?;
-    let b = b.with_optimization_level(GraphOptimizationLevel::Level3).map_err(e)?;
-    let b = b.with_intra_threads(s.threads).map_err(e)?;
-    let b = b.with_inter_threads(1).map_err(e)?;
-    let mut builder = b.with_intra_op_spinning(s.spin).map_err(e)?;
+    let mut builder = b.with_optimization_level(GraphOptimizationLevel::Level3).map_err(e)?;
     builder.commit_from_file(model).map_err(|e| err(format!("not a model ONNX Runtime can load: {e}")))
 }
 
