@@ -308,6 +308,33 @@ mod tests {
         assert!(cfg.snapshot_dir.is_some());
         let k8s = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/k8s/robot.toml");
         DaemonConfig::load(&Layers { file: Some(k8s), ..Layers::default() }).unwrap();
+        let camera = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/robot-camera.toml");
+        let cam = DaemonConfig::load(&Layers { file: Some(camera), ..Layers::default() }).unwrap();
+        assert_eq!(cam.source.kind, crate::ingest::SourceKind::Ros2);
+        assert_eq!(cam.source.image_key(), "0/camera/image_raw/sensor_msgs::msg::dds_::Image_/*");
+        assert!(cam.pose.key.is_some());
+    }
+
+    #[test]
+    fn camera_settings_out_of_range_are_reported() {
+        let err = DaemonConfig::load(&layers(&[
+            ("source.kind", "\"images\""),
+            ("source.rate_hz", "0"),
+            ("perception.detector.input_size", "100"),
+            ("perception.detector.score_threshold", "1.5"),
+            ("perception.embedder.batch", "0"),
+        ]))
+        .unwrap_err();
+        let text = err.to_string();
+        for needle in [
+            "source.folder",
+            "source.rate_hz",
+            "perception.detector.input_size",
+            "perception.detector.score_threshold",
+            "perception.embedder.batch",
+        ] {
+            assert!(text.contains(needle), "{needle} missing from:\n{text}");
+        }
     }
 
     #[test]
