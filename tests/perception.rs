@@ -30,9 +30,13 @@ fn cache() -> PathBuf {
 /// A camera daemon's config: the minimal set's detector (settings of models/README.md), the
 /// random embedder (128-d), a gallery that promotes a class after 3 samples.
 fn config(dir: &Path, source: &str) -> PathBuf {
+    config_of(dir, 3, source, "")
+}
+
+fn config_of(dir: &Path, robot: u32, source: &str, extra: &str) -> PathBuf {
     let c = cache();
     let text = format!(
-        r#"robot_id = 3
+        r#"robot_id = {robot}
 dim = 128
 metrics_listen = "127.0.0.1:0"
 log = "warn"
@@ -59,12 +63,14 @@ iou_threshold = 0.4
 
 [perception.embedder]
 model = "{emb}"
+
+{extra}
 "#,
         ort = c.join("libonnxruntime.so").display(),
         det = c.join("person-detector.onnx").display(),
         emb = c.join("embedder-random.onnx").display(),
     );
-    let p = dir.join("camera.toml");
+    let p = dir.join(format!("camera-{robot}.toml"));
     std::fs::write(&p, text).unwrap();
     p
 }
@@ -197,6 +203,62 @@ fn a_daemon_reads_ros2_images_over_zenoh_and_counts_what_it_refuses() {
     assert_eq!(metric(&page, "swarmreid_frames_dropped_total", "reason=\"malformed_cdr\""), 1.0);
     assert_eq!(metric(&page, "swarmreid_frames_dropped_total", "reason=\"queue_full\""), 0.0);
     assert!(metric(&page, "swarmreid_detections_total", "") >= 2.0, "the person in rgb8 and bgr8 at least");
+}
+
+#[test]
+fn two_camera_daemons_meet_and_exchange_on_the_wall_clock() {
+    let dir = scratch("camera-pair");
+    let photo = cache().join("photos/guggenheim-bilbao.jpg");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let mut started = Vec::new();
+    for robot in [3u32, 4] {
+        let frames = dir.join(format!("frames-{robot}"));
+        std::fs::create_dir_all(&frames).unwrap();
+        for i in 0..5 {
+            std::fs::copy(&photo, frames.join(format!("{i}.jpg"))).unwrap();
+        }
+        let source = format!(
+            "kind = \"images\"\nfolder = \"{}\"\nrate_hz = 10.0\nqueue = 8\nbeacon_every_secs = 0.2",
+            frames.display()
+        );
+        let node = "[node]\nexchange_period_secs = 0.5\npeer_timeout_secs = 3.0";
+        let cfg = config_of(&dir, robot, &source, node);
+        // Robot 3 listens on a known port, robot 4 dials it.
+        let zenoh = if robot == 3 {
+            vec!["--listen".to_string(), format!("tcp/127.0.0.1:{port}")]
+        } else {
+            vec!["--connect".to_string(), format!("tcp/127.0.0.1:{port}")]
+        };
+        let args: Vec<&str> = zenoh.iter().map(String::as_str).collect();
+        started.push(start(&cfg, &args));
+    }
+    let urls: Vec<String> =
+        started.iter().map(|(_, r)| r["ready"]["metrics_url"].as_str().unwrap().to_string()).collect();
+    let pages: Vec<String> = urls
+        .iter()
+        .map(|u| {
+            wait_page(u, Duration::from_secs(60), |p| {
+                metric(p, "swarmreid_frames_ingested_total", "") >= 5.0
+                    && metric(p, "swarmreid_merged_samples_total", "") >= 1.0
+            })
+        })
+        .collect();
+    for (child, _) in started {
+        stop(child);
+    }
+    for (robot, page) in [3, 4].iter().zip(&pages) {
+        assert!(metric(page, "swarmreid_meetings_total", "") >= 1.0, "robot {robot} met no one:\n{page}");
+        assert!(
+            metric(page, "swarmreid_exchange_messages_total", "kind=\"offer\",result=\"ok\"") >= 1.0,
+            "robot {robot}"
+        );
+        assert!(metric(page, "swarmreid_merged_samples_total", "") >= 1.0, "robot {robot} merged nothing");
+        assert_eq!(
+            metric(page, "swarmreid_gallery_classes", ""),
+            1.0,
+            "robot {robot}: the same person seen and heard of"
+        );
+    }
 }
 
 /// The photo at a quarter of its size (nearest pixel: the tests need a person, not quality).
