@@ -14,8 +14,9 @@ COPY sim-harness/Cargo.toml sim-harness/
 COPY tests/Cargo.toml tests/
 RUN for c in core proto daemon sim-harness; do mkdir -p $c/src && echo 'fn main() {}' > $c/src/main.rs \
       && touch $c/src/lib.rs; done \
-    && mkdir -p core/benches && echo 'fn main() {}' > core/benches/core.rs \
-    && touch tests/support.rs tests/sockets.rs tests/faults.rs tests/security.rs
+    && mkdir -p core/benches daemon/benches && echo 'fn main() {}' > core/benches/core.rs \
+    && echo 'fn main() {}' > daemon/benches/perception.rs \
+    && touch tests/support.rs tests/sockets.rs tests/faults.rs tests/security.rs tests/deploy.rs tests/perception.rs
 RUN --mount=type=cache,target=/usr/local/cargo/registry \
     cargo build --release --locked -p swarm-reid-daemon -p swarm-reid-sim || true
 
@@ -40,7 +41,9 @@ RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates
 COPY --from=build /src/target/release/swarm-reid-daemon /src/target/release/swarm-sim /usr/local/bin/
 COPY --from=onnxruntime /libonnxruntime.so /usr/local/lib/libonnxruntime.so
 COPY deploy/robot.toml /etc/swarm-reid/robot.toml
-ENV ORT_DYLIB_PATH=/usr/local/lib/libonnxruntime.so \
+# Camera sources need models too: mount a models/fetch.py cache and point
+# SWARM_REID_PERCEPTION__DETECTOR__MODEL / __EMBEDDER__MODEL at it (deploy/robot-camera.toml).
+ENV SWARM_REID_PERCEPTION__ONNX_RUNTIME=/usr/local/lib/libonnxruntime.so \
     SWARM_REID_SNAPSHOT_DIR=/var/lib/swarm-reid \
     SWARM_REID_METRICS_LISTEN=0.0.0.0:9464
 USER swarm

@@ -158,9 +158,12 @@ fn a_daemon_fed_an_image_folder_builds_a_gallery_and_shows_it_in_its_metrics() {
 fn a_daemon_reads_ros2_images_over_zenoh_and_counts_what_it_refuses() {
     let dir = scratch("camera-ros2");
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let source = "kind = \"ros2\"\nros_domain = 0\ntopic = \"/robot3/camera/image_raw\"\nqueue = 8";
+    let source =
+        "kind = \"ros2\"\nros_domain = 0\ntopic = \"/robot3/camera/image_raw\"\nqueue = 8\nbeacon_every_secs = 0.1";
     let listen = format!("tcp/127.0.0.1:{port}");
-    let (child, ready) = start(&config(&dir, source), &["--listen", &listen]);
+    // The pose follows a JSON key (the fixed x = 1.5 holds until its first message).
+    let pose = ["--set", "pose.key=\"robot3/pose\"", "--set", "pose.format=\"json\""];
+    let (child, ready) = start(&config(&dir, source), &[&["--listen", &listen][..], &pose[..]].concat());
     let url = ready["ready"]["metrics_url"].as_str().unwrap().to_string();
     // The photo, scaled down to keep messages small, as rgb8, bgr8 and mono8.
     let photo = image_small(&cache().join("photos/guggenheim-bilbao.jpg"));
@@ -194,6 +197,16 @@ fn a_daemon_reads_ros2_images_over_zenoh_and_counts_what_it_refuses() {
             publisher.put(m).await.unwrap();
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
+        // The beacons carry the fixed pose, then the one published on the pose key; a bad pose
+        // is refused (counted) and the last good one stays.
+        let beacons = s.declare_subscriber(swarm_reid_proto::keys::beacon(3)).await.unwrap();
+        assert_eq!(next_x(&beacons).await, 1.5);
+        s.put("robot3/pose", r#"{"x_m": 7.0, "y_m": 1.0, "heading_rad": 0.25}"#).await.unwrap();
+        s.put("robot3/pose", "not a pose").await.unwrap();
+        let t0 = Instant::now();
+        while next_x(&beacons).await != 7.0 {
+            assert!(t0.elapsed() < Duration::from_secs(10), "the pose from the key never reached a beacon");
+        }
         s.close().await.unwrap();
     });
     let page = wait_page(&url, Duration::from_secs(60), |p| metric(p, "swarmreid_frames_ingested_total", "") >= 3.0);
@@ -203,6 +216,7 @@ fn a_daemon_reads_ros2_images_over_zenoh_and_counts_what_it_refuses() {
     assert_eq!(metric(&page, "swarmreid_frames_dropped_total", "reason=\"malformed_cdr\""), 1.0);
     assert_eq!(metric(&page, "swarmreid_frames_dropped_total", "reason=\"queue_full\""), 0.0);
     assert!(metric(&page, "swarmreid_detections_total", "") >= 2.0, "the person in rgb8 and bgr8 at least");
+    assert_eq!(metric(&page, "swarmreid_exchange_messages_total", "kind=\"pose\",result=\"malformed\""), 1.0);
 }
 
 #[test]
@@ -258,6 +272,17 @@ fn two_camera_daemons_meet_and_exchange_on_the_wall_clock() {
             1.0,
             "robot {robot}: the same person seen and heard of"
         );
+    }
+}
+
+type Beacons = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+/// The x of the next beacon on `beacons` (within 5 s).
+async fn next_x(beacons: &Beacons) -> f64 {
+    let sample = tokio::time::timeout(Duration::from_secs(5), beacons.recv_async()).await.unwrap().unwrap();
+    match swarm_reid_proto::decode(&sample.payload().to_bytes()).unwrap() {
+        swarm_reid_proto::Message::Beacon(b) => b.pose.x_m,
+        other => panic!("{other:?} on the beacon key"),
     }
 }
 

@@ -197,3 +197,23 @@ fn a_missing_onnx_runtime_is_one_clear_error() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.code() == Some(1) && err.contains("cannot load"), "{err}");
 }
+
+#[test]
+fn a_camera_daemon_with_a_wrong_model_does_not_start() {
+    let c = cache();
+    let q = |p: PathBuf| format!("\"{}\"", p.display());
+    let out = Command::new(env!("CARGO_BIN_EXE_swarm-reid-daemon"))
+        .args(["--set", "source.kind=\"images\"", "--set", &format!("source.folder={}", q(c.join("photos")))])
+        .args(["--set", &format!("perception.onnx_runtime={}", q(c.join("libonnxruntime.so")))])
+        .args(["--set", &format!("perception.detector.model={}", q(c.join("person-detector.onnx")))])
+        .args(["--set", "perception.detector.person_classes=[0, 1]"])
+        // The embedder gives 128 dimensions; the gallery expects the default 512.
+        .args(["--set", &format!("perception.embedder.model={}", q(c.join("embedder-random.onnx")))])
+        .args(["--metrics-listen", "127.0.0.1:0"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("perception") && err.contains("embedder-random.onnx") && err.contains("512"), "{err}");
+    assert!(out.stdout.is_empty(), "no ready line: {}", String::from_utf8_lossy(&out.stdout));
+}
