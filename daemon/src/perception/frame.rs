@@ -56,9 +56,18 @@ impl Rgb {
         Ok(Rgb { width, height, data })
     }
 
-    /// A JPEG or PNG file's bytes.
+    /// A JPEG or PNG file's bytes. The decoder is limited to [`MAX_SIDE`] a side and 512 MiB:
+    /// a hostile file cannot make it allocate more.
     pub fn decode(bytes: &[u8]) -> Result<Rgb, FrameError> {
-        let img = image::load_from_memory(bytes).map_err(|e| FrameError::Decode(e.to_string()))?;
+        let err = |e: &dyn std::fmt::Display| FrameError::Decode(e.to_string());
+        let mut reader =
+            image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().map_err(|e| err(&e))?;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(MAX_SIDE as u32);
+        limits.max_image_height = Some(MAX_SIDE as u32);
+        limits.max_alloc = Some(512 << 20);
+        reader.limits(limits);
+        let img = reader.decode().map_err(|e| err(&e))?;
         let rgb = img.into_rgb8();
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
         Rgb::new(w, h, rgb.into_raw())
@@ -454,5 +463,11 @@ mod tests {
         assert_eq!(Rgb::new(0, 3, vec![]).unwrap_err().reason(), "bad_size");
         assert_eq!(Rgb::new(2, 2, vec![0; 11]).unwrap_err().reason(), "short_data");
         assert_eq!(Rgb::decode(b"not an image").unwrap_err().reason(), "decode_error");
+        // A PNG header claiming 100000 x 100000 pixels: refused before any allocation.
+        let mut png = b"\x89PNG\r\n\x1a\n\x00\x00\x00\x0dIHDR".to_vec();
+        png.extend(100_000u32.to_be_bytes());
+        png.extend(100_000u32.to_be_bytes());
+        png.extend([8, 2, 0, 0, 0, 0, 0, 0, 0]);
+        assert_eq!(Rgb::decode(&png).unwrap_err().reason(), "decode_error");
     }
 }

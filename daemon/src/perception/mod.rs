@@ -233,7 +233,7 @@ impl Detector {
             params,
             input: vec![0f32; 3 * input_w * input_h],
         };
-        // One run on a grey image: proves the model runs, and gives the real output shape
+        // One run on a black image: proves the model runs, and gives the real output shape
         // (an export with dynamic axes leaves the anchor count open).
         let out_shape = det.run_raw().map_err(|e| bad(e.to_string()))?.0;
         det.shape = detect::parse_layout(&out_shape, d.layout, task.as_deref(), kpt.as_deref()).map_err(bad)?;
