@@ -220,6 +220,31 @@ fn a_daemon_reads_ros2_images_over_zenoh_and_counts_what_it_refuses() {
 }
 
 #[test]
+fn under_load_the_frame_queue_drops_the_oldest_frames_and_counts_them() {
+    let dir = scratch("camera-load");
+    let frames = dir.join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let photo = cache().join("photos/guggenheim-bilbao.jpg");
+    for i in 0..20 {
+        std::fs::copy(&photo, frames.join(format!("{i:02}.jpg"))).unwrap();
+    }
+    // 200 frames a second into a queue of 2, against a detector that takes tens of ms a frame.
+    let source = format!("kind = \"images\"\nfolder = \"{}\"\nrate_hz = 200.0\nqueue = 2", frames.display());
+    let (child, ready) = start(&config(&dir, &source), &[]);
+    let url = ready["ready"]["metrics_url"].as_str().unwrap().to_string();
+    let accounted = |p: &str| {
+        metric(p, "swarmreid_frames_ingested_total", "")
+            + metric(p, "swarmreid_frames_dropped_total", "reason=\"queue_full\"")
+    };
+    let page = wait_page(&url, Duration::from_secs(60), |p| accounted(p) >= 20.0);
+    stop(child);
+    assert_eq!(accounted(&page), 20.0, "every frame processed or counted as dropped:\n{page}");
+    let dropped = metric(&page, "swarmreid_frames_dropped_total", "reason=\"queue_full\"");
+    assert!(dropped >= 5.0, "only {dropped} of 20 frames dropped at 200 Hz");
+    assert!(metric(&page, "swarmreid_frames_ingested_total", "") >= 2.0);
+}
+
+#[test]
 fn two_camera_daemons_meet_and_exchange_on_the_wall_clock() {
     let dir = scratch("camera-pair");
     let photo = cache().join("photos/guggenheim-bilbao.jpg");
