@@ -1,5 +1,6 @@
 //! `swarm-reid-daemon`: one robot's daemon. It drives the core's sans-IO [`swarm_reid_core::Node`]
-//! over zenoh: the world's steps (or, later, camera frames) in, beacons and offers to peers
+//! over zenoh: the world's steps in (lockstep), or camera frames through the perception
+//! (free-running on the wall clock: [`ingest`], [`perception`]); beacons and offers to peers
 //! through a simulated radio gate, a gallery snapshot queryable, Prometheus metrics over HTTP,
 //! snapshots on disk, and a designed shutdown.
 //!

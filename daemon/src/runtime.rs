@@ -1,10 +1,10 @@
-//! The daemon: one owner loop over a closed [`Event`] enum that drives the core's [`Node`].
+//! The daemon: one owner loop over a closed `Event` enum that drives the core's [`Node`].
 //!
 //! Producers (one task per zenoh subscriber, the queryable, the liveliness watcher) decode what
 //! arrives, count and drop what is bad, and send the rest on one bounded channel; the loop owns
 //! the node and everything it decides (dora's daemon, STYLE.md section 3). The loop never waits
 //! on anything only it can serve: a lockstep step that waits for its peers is a state
-//! ([`StepState`]) the loop returns to on every event, with a deadline.
+//! (`Current`) the loop returns to on every event, with a deadline.
 //!
 //! ## The lockstep step (the world is the time master)
 //! 1. `Step(t)` from the world: pose and observations. Publish `Beacon(t)`.
@@ -21,6 +21,15 @@
 //! both give the same galleries; every message carries its step, so arrival order across keys
 //! and peers does not matter. Step 0 is a probe: beacons only, no node, repeated by the world
 //! until every robot hears every other.
+//!
+//! ## Free-running (a camera source)
+//! No world: the daemon's clock is the wall clock (continuing a resumed snapshot's time). A
+//! source fills a drop-oldest frame queue; the perception thread turns each frame into people
+//! (`Event::Perceived`), which the loop feeds to `Node::on_step` as one step. Every
+//! `source.beacon_every_secs` the loop beacons its pose and runs `Node::on_step` without
+//! observations, which sends the offers that are due (`exchange_period_secs`) and ends the
+//! meetings of silent peers. Beacons and offers from peers apply as they arrive, through the
+//! same radio gate.
 
 use crate::config::DaemonConfig;
 use crate::ingest::{self, FrameQueue, Pixels, RawFrame, SourceKind};
