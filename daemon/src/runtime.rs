@@ -698,7 +698,8 @@ impl Daemon {
         free.frames_done += 1;
         let pose = free.pose;
         self.metrics.frames.inc();
-        // Unique across restarts: the clock goes on from the snapshot's time.
+        // Unique across restarts (the clock goes on from the snapshot's time) and within a
+        // frame (at most MAX_DETECTIONS people).
         let observations: Vec<swarm_reid_core::Observation> = f
             .people
             .into_iter()
@@ -706,7 +707,7 @@ impl Daemon {
             .map(|(i, p)| swarm_reid_core::Observation {
                 embedding: p.embedding,
                 meta: swarm_reid_core::SampleMeta {
-                    id: swarm_reid_core::ObservationId(now.0 * 64 + (i as u64 % 64)),
+                    id: swarm_reid_core::ObservationId(now.0 * crate::perception::MAX_DETECTIONS as u64 + i as u64),
                     origin: RobotId(self.me),
                     joints_visible: p.joints_visible,
                     observed_at: now,

@@ -21,6 +21,10 @@ use swarm_reid_core::config::Checker;
 
 pub use onnx::ModelError;
 
+/// The most people one frame may give (`detector.max_detections`): observation ids are made
+/// unique per frame with it.
+pub const MAX_DETECTIONS: usize = 1024;
+
 /// `[perception]`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -111,7 +115,7 @@ impl PerceptionConfig {
         c.check(d.input_size.is_multiple_of(32), "detector.input_size", "must be a multiple of 32 (the YOLO stride)");
         c.range("detector.score_threshold", d.score_threshold.into(), 0.0, 1.0);
         c.range("detector.iou_threshold", d.iou_threshold.into(), 0.0, 1.0);
-        c.range("detector.max_detections", d.max_detections as f64, 1.0, 10_000.0);
+        c.range("detector.max_detections", d.max_detections as f64, 1.0, MAX_DETECTIONS as f64);
         c.range("detector.min_height_px", d.min_height_px.into(), 0.0, 16_384.0);
         c.range("detector.keypoint_threshold", d.keypoint_threshold.into(), 0.0, 1.0);
         c.check(!d.person_classes.is_empty(), "detector.person_classes", "needs at least one class");
