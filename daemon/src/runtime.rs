@@ -246,6 +246,15 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
             .context("the model loader stopped")?;
         let p = opened.context("perception")?;
         tracing::info!(detector = ?p.detector, embedder = ?p.embedder, "perception ready");
+        if let crate::perception::detect::Layout::Pose { keypoints } = p.detector.shape().layout
+            && keypoints != usize::from(cfg.gallery.joints_total)
+        {
+            tracing::warn!(
+                keypoints,
+                joints_total = cfg.gallery.joints_total,
+                "the detector's keypoints are not gallery.joints_total: visible-joint fractions will be off"
+            );
+        }
         Some(p)
     } else {
         None
