@@ -76,7 +76,9 @@ pub struct PoolSettings {
 pub fn open(env: &Environment, model: &Path) -> Result<Session, ModelError> {
     let err = |reason: String| ModelError::Model { path: model.to_path_buf(), reason };
     if !model.is_file() {
-        return Err(err("no such file (models/fetch.py provides the default models)".into()));
+        return Err(err(
+            "no such file (`python3 models/fetch.py full` provides the default models, `minimal` the test set)".into(),
+        ));
     }
     let e = |x: ort::Error<_>| err(x.to_string());
     let b = Session::builder(env).map_err(|x| err(x.to_string()))?;
