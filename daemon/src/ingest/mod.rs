@@ -222,14 +222,6 @@ impl FrameQueue {
         self.state.lock().unwrap_or_else(PoisonError::into_inner).1 = true;
         self.ready.notify_all();
     }
-
-    pub fn len(&self) -> usize {
-        self.state.lock().unwrap_or_else(PoisonError::into_inner).0.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
 }
 
 /// Push, counting a drop.

@@ -191,7 +191,18 @@ impl Letterbox {
     pub fn fill(&self, img: &Rgb, out: &mut [f32]) {
         assert_eq!(out.len(), 3 * self.dst_w * self.dst_h, "letterbox: tensor of the wrong size");
         assert_eq!((img.width, img.height), (self.src_w, self.src_h), "letterbox: image of another size");
-        out.fill(PAD_GREY);
+        // Grey only where the image does not go: the bands above and below it, and left and
+        // right of it on its rows (the resampling writes the rest).
+        let (w, plane) = (self.dst_w, self.dst_w * self.dst_h);
+        let (top, bottom) = (self.top * w, (self.top + self.new_h) * w);
+        for p in out.chunks_exact_mut(plane) {
+            p[..top].fill(PAD_GREY);
+            p[bottom..].fill(PAD_GREY);
+            for row in p[top..bottom].chunks_exact_mut(w) {
+                row[..self.left].fill(PAD_GREY);
+                row[self.left + self.new_w..].fill(PAD_GREY);
+            }
+        }
         let norm = Normalize { scale: [1.0 / 255.0; 3], bias: [0.0; 3] };
         let src = Rect { x: 0.0, y: 0.0, w: img.width as f32, h: img.height as f32 };
         let dst =
@@ -375,6 +386,19 @@ mod tests {
         // Red increases left to right along a row inside the image.
         let row = &t[(8 + 5) * 32..(8 + 6) * 32];
         assert!(row.windows(2).all(|p| p[1] >= p[0]), "{row:?}");
+        // A tall image: grey left and right of it on every row, never inside.
+        let tall = gradient(16, 64);
+        let lb = Letterbox::new(16, 64, 32, 32);
+        assert_eq!((lb.left, lb.new_w), (12, 8));
+        let mut t = vec![0f32; 3 * 32 * 32];
+        lb.fill(&tall, &mut t);
+        for c in 0..3 {
+            for y in [0, 17, 31] {
+                assert_eq!(t[c * 1024 + y * 32 + 11], PAD_GREY);
+                assert_eq!(t[c * 1024 + y * 32 + 20], PAD_GREY);
+            }
+        }
+        assert!((t[2 * 1024 + 17 * 32 + 15] - 77.0 / 255.0).abs() < 1e-6, "inside the image");
     }
 
     #[test]

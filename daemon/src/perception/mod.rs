@@ -143,8 +143,6 @@ pub struct Timings {
 }
 
 impl Timings {
-    pub const STAGES: [&'static str; 6] = ["decode", "letterbox", "detector", "postprocess", "crops", "embedder"];
-
     pub fn by_stage(&self) -> [(&'static str, Duration); 6] {
         [
             ("decode", self.decode),
@@ -199,20 +197,46 @@ fn dim_or(d: i64, dynamic: usize) -> usize {
     if d > 0 { d as usize } else { dynamic }
 }
 
+/// A session on an image model: one float `[batch, 3, height, width]` input (`expect` names
+/// the batch for the error) and one float output. The input's and the output's shapes.
+fn open_image_model(
+    cfg: &PerceptionConfig,
+    path: &Path,
+    expect: &str,
+) -> Result<(Session, [i64; 4], Vec<i64>), ModelError> {
+    let env = onnx::environment(&cfg.onnx_runtime, cfg.settings())?;
+    let session = onnx::open(&env, path)?;
+    let input = onnx::float_tensor(&session, path, false)?;
+    let output = onnx::float_tensor(&session, path, true)?;
+    match input[..] {
+        [b, 3, h, w] => Ok((session, [b, 3, h, w], output)),
+        _ => Err(ModelError::Model {
+            path: path.to_path_buf(),
+            reason: format!("input {input:?}: expected [{expect}, 3, height, width]"),
+        }),
+    }
+}
+
+/// One run of `session` on `input` (of `shape`, planar RGB).
+fn infer<'s>(
+    session: &'s mut Session,
+    shape: [usize; 4],
+    input: &[f32],
+    stage: &'static str,
+) -> Result<ort::session::SessionOutputs<'s>, RunError> {
+    let tensor = TensorRef::from_array_view((shape, input)).map_err(run_err(stage))?;
+    session.run(ort::inputs![tensor]).map_err(run_err(stage))
+}
+
 impl Detector {
     pub fn open(cfg: &PerceptionConfig) -> Result<Detector, ModelError> {
-        let env = onnx::environment(&cfg.onnx_runtime, cfg.settings())?;
         let path = &cfg.detector.model;
-        let session = onnx::open(&env, path)?;
         let bad = |reason: String| ModelError::Model { path: path.clone(), reason };
-        let input = onnx::float_tensor(&session, path, false)?;
-        let [b, c, h, w] = input[..] else {
-            return Err(bad(format!("input {input:?}: expected [1, 3, height, width]")));
-        };
-        if c != 3 || !(b == 1 || b == -1) {
+        let (session, input, _) = open_image_model(cfg, path, "1")?;
+        let [b, _, h, w] = input;
+        if !(b == 1 || b == -1) {
             return Err(bad(format!("input {input:?}: expected [1, 3, height, width] (one RGB image)")));
         }
-        onnx::float_tensor(&session, path, true)?;
         let d = &cfg.detector;
         let (input_w, input_h) = (dim_or(w, d.input_size), dim_or(h, d.input_size));
         let params = DecodeParams {
@@ -239,7 +263,7 @@ impl Detector {
         };
         // One run on a black image: proves the model runs, and gives the real output shape
         // (an export with dynamic axes leaves the anchor count open).
-        let out_shape = det.run_raw().map_err(|e| bad(e.to_string()))?.0;
+        let out_shape = det.run_shape().map_err(|e| bad(e.to_string()))?;
         det.shape = detect::parse_layout(&out_shape, d.layout, task.as_deref(), kpt.as_deref()).map_err(bad)?;
         if let detect::Layout::Detect { classes } = det.shape.layout
             && let Some(&c) = d.person_classes.iter().find(|&&c| c >= classes)
@@ -257,21 +281,19 @@ impl Detector {
         (self.input_w, self.input_h)
     }
 
-    /// The model on the current input buffer: output shape and values.
-    fn run_raw(&mut self) -> Result<(Vec<i64>, Vec<f32>), RunError> {
-        let tensor = TensorRef::from_array_view(([1usize, 3, self.input_h, self.input_w], &self.input[..]))
-            .map_err(run_err("detector"))?;
-        let outputs = self.session.run(ort::inputs![tensor]).map_err(run_err("detector"))?;
-        let (shape, data) = outputs[0].try_extract_tensor::<f32>().map_err(run_err("detector"))?;
-        Ok((shape.to_vec(), data.to_vec()))
+    fn infer(&mut self) -> Result<ort::session::SessionOutputs<'_>, RunError> {
+        infer(&mut self.session, [1, 3, self.input_h, self.input_w], &self.input, "detector")
+    }
+
+    /// The output's shape on the current input buffer.
+    fn run_shape(&mut self) -> Result<Vec<i64>, RunError> {
+        let outputs = self.infer()?;
+        Ok(outputs[0].try_extract_tensor::<f32>().map_err(run_err("detector"))?.0.to_vec())
     }
 
     /// Bare inference on whatever the input buffer holds (the benchmark's reference).
     pub fn run_bare(&mut self) -> Result<usize, RunError> {
-        let tensor = TensorRef::from_array_view(([1usize, 3, self.input_h, self.input_w], &self.input[..]))
-            .map_err(run_err("detector"))?;
-        let outputs = self.session.run(ort::inputs![tensor]).map_err(run_err("detector"))?;
-        Ok(outputs.len())
+        Ok(self.infer()?.len())
     }
 
     /// The people in `img`.
@@ -282,16 +304,15 @@ impl Detector {
         lb.fill(img, &mut self.input);
         let ran = Instant::now();
         t.letterbox += ran - start;
-        let tensor = TensorRef::from_array_view(([1usize, 3, self.input_h, self.input_w], &self.input[..]))
-            .map_err(run_err("detector"))?;
-        let outputs = self.session.run(ort::inputs![tensor]).map_err(run_err("detector"))?;
+        let (expected, layout, params) = (self.shape.channels * self.shape.anchors, self.shape, &self.params);
+        let outputs = infer(&mut self.session, [1, 3, self.input_h, self.input_w], &self.input, "detector")?;
         let (shape, data) = outputs[0].try_extract_tensor::<f32>().map_err(run_err("detector"))?;
         let decoded = Instant::now();
         t.detector += decoded - ran;
-        if shape.num_elements() != self.shape.channels * self.shape.anchors {
+        if shape.num_elements() != expected {
             return Err(RunError { stage: "detector", reason: format!("output {shape} changed since start-up") });
         }
-        let dets = detect::decode(data, &self.shape, &lb, &self.params);
+        let dets = detect::decode(data, &layout, &lb, params);
         t.postprocess += decoded.elapsed();
         Ok(dets)
     }
@@ -322,18 +343,9 @@ impl std::fmt::Debug for Embedder {
 impl Embedder {
     /// `dim`: the gallery's embedding dimension, which the model's output must have.
     pub fn open(cfg: &PerceptionConfig, dim: usize) -> Result<Embedder, ModelError> {
-        let env = onnx::environment(&cfg.onnx_runtime, cfg.settings())?;
         let path = &cfg.embedder.model;
-        let session = onnx::open(&env, path)?;
         let bad = |reason: String| ModelError::Model { path: path.clone(), reason };
-        let input = onnx::float_tensor(&session, path, false)?;
-        let [b, c, h, w] = input[..] else {
-            return Err(bad(format!("input {input:?}: expected [N, 3, height, width]")));
-        };
-        if c != 3 {
-            return Err(bad(format!("input {input:?}: expected 3 channels")));
-        }
-        let output = onnx::float_tensor(&session, path, true)?;
+        let (session, [b, _, h, w], output) = open_image_model(cfg, path, "N")?;
         if output.len() != 2 {
             return Err(bad(format!("output {output:?}: expected [N, D] (one embedding per crop)")));
         }
@@ -347,7 +359,7 @@ impl Embedder {
             Embedder { session, height, width, batch, fixed_batch, dim, input: vec![0f32; batch * 3 * height * width] };
         // One run: proves the model runs and gives D when the model leaves it open.
         let n = if fixed_batch { batch } else { 1 };
-        let (shape, _) = emb.run(n).map_err(|e| bad(e.to_string()))?;
+        let shape = emb.run_shape(n).map_err(|e| bad(e.to_string()))?;
         if shape.len() != 2 || shape[0] as usize != n || shape[1] as usize != dim {
             return Err(bad(format!("output {shape:?} for {n} crops: expected [{n}, {dim}] (the gallery's dim)")));
         }
@@ -362,23 +374,21 @@ impl Embedder {
         self.batch
     }
 
+    /// The model on the first `n` crops of the input buffer.
+    fn infer(&mut self, n: usize) -> Result<ort::session::SessionOutputs<'_>, RunError> {
+        let len = n * 3 * self.height * self.width;
+        infer(&mut self.session, [n, 3, self.height, self.width], &self.input[..len], "embedder")
+    }
+
+    fn run_shape(&mut self, n: usize) -> Result<Vec<i64>, RunError> {
+        let outputs = self.infer(n)?;
+        Ok(outputs[0].try_extract_tensor::<f32>().map_err(run_err("embedder"))?.0.to_vec())
+    }
+
     /// Bare inference on the first `n` crops the input buffer holds (the benchmark's reference).
     pub fn run_bare(&mut self, n: usize) -> Result<usize, RunError> {
         let n = n.clamp(1, self.batch);
-        let len = n * 3 * self.height * self.width;
-        let tensor = TensorRef::from_array_view(([n, 3, self.height, self.width], &self.input[..len]))
-            .map_err(run_err("embedder"))?;
-        let outputs = self.session.run(ort::inputs![tensor]).map_err(run_err("embedder"))?;
-        Ok(outputs.len())
-    }
-
-    fn run(&mut self, n: usize) -> Result<(Vec<i64>, Vec<f32>), RunError> {
-        let len = n * 3 * self.height * self.width;
-        let tensor = TensorRef::from_array_view(([n, 3, self.height, self.width], &self.input[..len]))
-            .map_err(run_err("embedder"))?;
-        let outputs = self.session.run(ort::inputs![tensor]).map_err(run_err("embedder"))?;
-        let (shape, data) = outputs[0].try_extract_tensor::<f32>().map_err(run_err("embedder"))?;
-        Ok((shape.to_vec(), data.to_vec()))
+        Ok(self.infer(n)?.len())
     }
 
     /// One L2-normalised embedding per box, in order; `None` for a crop whose embedding is not
@@ -413,11 +423,13 @@ impl Embedder {
             };
             let ran = Instant::now();
             t.crops += ran - start;
-            let (shape, data) = self.run(n)?;
-            if shape != [n as i64, self.dim as i64] {
-                return Err(RunError { stage: "embedder", reason: format!("output {shape:?} for {n} crops") });
+            let dim = self.dim;
+            let outputs = self.infer(n)?;
+            let (shape, data) = outputs[0].try_extract_tensor::<f32>().map_err(run_err("embedder"))?;
+            if shape[..] != [n as i64, dim as i64] {
+                return Err(RunError { stage: "embedder", reason: format!("output {shape} for {n} crops") });
             }
-            out.extend(data.chunks_exact(self.dim).take(chunk.len()).map(normalized));
+            out.extend(data.chunks_exact(dim).take(chunk.len()).map(normalized));
             t.embedder += ran.elapsed();
         }
         Ok(out)
