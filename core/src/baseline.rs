@@ -81,7 +81,7 @@ impl BaselineGallery {
         }
         let mut sims = vec![0.0f32; self.clusters.len()];
         kernels::dots_rows(&self.centroids, x, &mut sims);
-        let best = crate::class::argmax(&sims);
+        let best = kernels::argmax(&sims);
         (1.0 - sims[best] < self.cfg.theta).then_some(best)
     }
 

@@ -65,12 +65,39 @@ impl Checker {
     }
 }
 
+/// Which behaviour of the gallery a config asks for.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Profile {
+    /// The reference's decisions, plus this project's bounds (time-outs, buffer capacities) and
+    /// its bootstrapping gates (README, "Choices and deviations").
+    #[default]
+    Default,
+    /// The reference implementation of Casao et al. decision by decision (checked against its
+    /// trace in `sim-harness/tests/data/oracle/`): joint weights `round(j / 18, 2)`, no
+    /// initialisation time-out, unbounded unknown pool and candidates, and DBSCAN noise taken as
+    /// a cluster when it has `min_class_size` rows, as the reference's `np.unique` over labels
+    /// does. The fields that only bound or steer the default profile must keep their defaults.
+    Reference,
+}
+
+impl Profile {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Profile::Default => "default",
+            Profile::Reference => "reference",
+        }
+    }
+}
+
 /// Which member the optimisation drops from a class over budget.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum EvictionRule {
-    /// The reference implementation: argmin of `gamma * H_loo(x) / ln N + (1 - gamma) * D_i(x)`,
-    /// `H_loo(x)` the summed entropy of the other members after removing `x`.
+    /// The reference implementation: argmin of `gamma * H_loo(x) + (1 - gamma) * ln N * D_i(x)`,
+    /// `H_loo(x)` the summed entropy of the other members after removing `x` (the reference
+    /// writes it in bits with `log2 N`: the same order). With one class both terms vanish and
+    /// the oldest member goes.
     #[default]
     Reference,
     /// The paper's Eq. 9 read literally: argmax of `gamma * H(x) * ln(1/N) - (1 - gamma) * D_i(x)`,
@@ -82,6 +109,8 @@ pub enum EvictionRule {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct GalleryConfig {
+    /// `default` or `reference` (see [`Profile`]).
+    pub profile: Profile,
     /// J, the skeleton's joint count (17 COCO keypoints).
     pub joints_total: u8,
     /// Samples below this visible-joint fraction may be classified but never enter a candidate
@@ -134,6 +163,7 @@ pub struct GalleryConfig {
 impl Default for GalleryConfig {
     fn default() -> Self {
         GalleryConfig {
+            profile: Profile::Default,
             joints_total: 17,
             min_joint_fraction: 0.5,
             eps_init: 0.1,
@@ -187,11 +217,45 @@ impl GalleryConfig {
         c.at_least("memory_per_class", self.memory_per_class, 2);
         c.range("gamma", f64::from(self.gamma), 0.0, 1.0);
         c.at_least("max_members_unoptimized", self.max_members_unoptimized, 1);
+        if self.profile == Profile::Reference {
+            // These only bound or steer the default profile: a value other than the default
+            // would be silently ignored, so it is an error.
+            let d = GalleryConfig::default();
+            let only_default = [
+                ("init_timeout_secs", self.init_timeout_secs != d.init_timeout_secs),
+                ("unknown_capacity", self.unknown_capacity != d.unknown_capacity),
+                ("accept_max_distance", self.accept_max_distance != d.accept_max_distance),
+            ];
+            for (field, set) in only_default {
+                c.check(!set, field, "has no effect with profile = \"reference\" (leave it at its default)");
+            }
+        }
     }
 
-    /// Smallest visible-joint count that passes the person filter's quality bar.
+    /// The visible-joint fraction of a sample: `j / J`, or under the reference profile its
+    /// `round(j / 18, 2)` of an 18-joint (OpenPose) skeleton.
+    pub(crate) fn joint_fraction(&self, joints: u8) -> f32 {
+        match self.profile {
+            Profile::Default => f32::from(joints) / f32::from(self.joints_total),
+            // 100 j / 18 is never a half, so rounding the f64 agrees with Python's round().
+            Profile::Reference => ((f64::from(joints) * 100.0 / 18.0).round() / 100.0) as f32,
+        }
+    }
+
+    /// Whether a sample's joints pass the person filter's quality bar (candidates and the
+    /// unknown buffer).
     pub(crate) fn good_joints(&self, joints: u8) -> bool {
-        f32::from(joints) >= self.min_joint_fraction * f32::from(self.joints_total)
+        self.joint_fraction(joints) >= self.min_joint_fraction
+    }
+
+    /// The initialisation time-out, if this profile has one.
+    pub(crate) fn init_timeout(&self) -> Option<f64> {
+        (self.profile == Profile::Default).then_some(self.init_timeout_secs)
+    }
+
+    /// Samples the unknown buffer (and the candidates) may hold, if bounded.
+    pub(crate) fn pending_capacity(&self) -> Option<usize> {
+        (self.profile == Profile::Default).then_some(self.unknown_capacity)
     }
 }
 
@@ -287,6 +351,37 @@ mod tests {
         GalleryConfig::default().validate().unwrap();
         BaselineConfig::default().validate().unwrap();
         ExchangeConfig::default().validate().unwrap();
+    }
+
+    #[test]
+    fn the_reference_joint_fractions_are_its_table() {
+        let cfg = GalleryConfig { profile: Profile::Reference, ..GalleryConfig::default() };
+        let table = [
+            0.0, 0.06, 0.11, 0.17, 0.22, 0.28, 0.33, 0.39, 0.44, 0.50, 0.56, 0.61, 0.67, 0.72, 0.78, 0.83, 0.89, 0.94,
+        ];
+        for (j, &want) in table.iter().enumerate() {
+            assert_eq!(cfg.joint_fraction(j as u8), want as f32, "j = {j}");
+        }
+        // Both profiles gate at 9 joints (0.5 of 18 after rounding, 8.5 of 17).
+        let default = GalleryConfig::default();
+        for j in 0..=17u8 {
+            assert_eq!(cfg.good_joints(j), j >= 9);
+            assert_eq!(default.good_joints(j), j >= 9);
+        }
+    }
+
+    #[test]
+    fn the_reference_profile_refuses_the_default_profiles_bounds() {
+        let cfg = GalleryConfig {
+            profile: Profile::Reference,
+            init_timeout_secs: 60.0,
+            unknown_capacity: 10,
+            ..GalleryConfig::default()
+        };
+        let err = cfg.validate().unwrap_err();
+        assert_eq!(err.0.len(), 2, "{err}");
+        assert!(err.to_string().contains("gallery.init_timeout_secs: has no effect"), "{err}");
+        GalleryConfig { profile: Profile::Reference, ..GalleryConfig::default() }.validate().unwrap();
     }
 
     #[test]

@@ -112,6 +112,17 @@ fn shape(a: &[f32], b: &[f32], dim: usize, out: &[f32]) -> (usize, usize) {
     (na, nb)
 }
 
+/// Index of the largest value (the first on ties); 0 for an empty slice.
+pub fn argmax(v: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &x) in v.iter().enumerate() {
+        if x > v[best] {
+            best = i;
+        }
+    }
+    best
+}
+
 /// L2-normalise in place (f64 accumulation). Returns false, leaving `v` untouched, if its norm is
 /// zero or not finite.
 pub fn normalize(v: &mut [f32]) -> bool {

@@ -12,7 +12,6 @@
 //! ([`Decision::Rejected`], [`MergeReport::samples_rejected`]), never a panic.
 
 pub mod baseline;
-mod class;
 pub mod config;
 pub mod dbscan;
 pub mod engine;
@@ -25,10 +24,9 @@ pub mod offer;
 pub mod radio;
 pub mod sample;
 pub mod synth;
-mod unknown;
 
 pub use baseline::BaselineGallery;
-pub use config::{BaselineConfig, ConfigErrors, EvictionRule, ExchangeConfig, GalleryConfig};
+pub use config::{BaselineConfig, ConfigErrors, EvictionRule, ExchangeConfig, GalleryConfig, Profile};
 pub use engine::{
     ClassView, Decision, Engine, GallerySnapshot, GalleryState, Method, RestoreError, SnapshotClass, Stats,
 };

@@ -3,6 +3,8 @@
 #![allow(clippy::explicit_counter_loop)] // ids counted by hand read clearer here
 
 use super::*;
+use crate::kernels;
+use crate::offer::{ClassSummary, Embedding, SharedSample};
 use crate::sample::RejectReason;
 
 pub(crate) fn meta(id: u64, origin: u32, joints: u8) -> SampleMeta {
@@ -171,11 +173,12 @@ fn invalid_samples_are_rejected_and_counted() {
     assert_eq!(d, Decision::Candidate);
 }
 
-/// One class only: the entropy term vanishes, so the member with the smallest distance to its
-/// nearest neighbour goes. Members at 0, 30, 33 and 90 degrees: the 30/33 pair is closest
-/// (1 - cos 3 deg); the rule takes the first of the tie in storage order, the 30-degree member.
+/// One class only: the entropy term and the diversity term's weight (ln 1) vanish, every
+/// score is 0, and the reference takes the first: the oldest member. Members at 0, 30, 33 and
+/// 90 degrees arrive in that order; the 0-degree one goes, though the 30/33 pair is the most
+/// redundant.
 #[test]
-fn eviction_with_one_class_drops_the_most_redundant_member() {
+fn eviction_with_one_class_drops_the_oldest_member() {
     let mut g = gallery(GalleryConfig { memory_per_class: 3, ..small_cfg() });
     let i = g.new_class(ClassKey { origin: RobotId(1), counter: 0 }, ClassKey { origin: RobotId(1), counter: 0 });
     let mut data = Vec::new();
@@ -184,11 +187,10 @@ fn eviction_with_one_class_drops_the_most_redundant_member() {
         data.extend(at(4, 0, 1, deg));
         metas.push(meta(k as u64, 1, 17));
     }
-    g.extend_class(i, &data, &metas, None, SimTime(1));
-    let kept: Vec<u64> = g.snapshot().classes[0].members.iter().map(|m| m.id.0).collect();
-    let mut kept_sorted = kept.clone();
-    kept_sorted.sort();
-    assert_eq!(kept_sorted, vec![0, 2, 3], "kept {kept:?}");
+    g.extend_class(i, &data, &metas, None, SimTime(1), false);
+    let mut kept: Vec<u64> = g.snapshot().classes[0].members.iter().map(|m| m.id.0).collect();
+    kept.sort();
+    assert_eq!(kept, vec![1, 2, 3]);
     assert_eq!(g.stats().evictions, 1);
 }
 
@@ -225,7 +227,7 @@ fn oracle_victim(g: &SwarmReidGallery, i: usize) -> usize {
             .filter(|&j| j != x)
             .map(|j| 1.0 - dotf(class.member(x), class.member(j)))
             .fold(f64::INFINITY, f64::min);
-        let score = gamma * h / ln_n + (1.0 - gamma) * div;
+        let score = gamma * h + (1.0 - gamma) * ln_n * div;
         if score < best.0 {
             best = (score, x);
         }
@@ -256,7 +258,7 @@ fn eviction_matches_the_literal_rule() {
             data.extend(v);
             metas.push(meta(u64::from(c) * 100 + m, 1, 9 + (m as u8)));
         }
-        g.extend_class(i, &data, &metas, None, SimTime(0));
+        g.extend_class(i, &data, &metas, None, SimTime(0), false);
     }
     for i in 0..3 {
         assert_eq!(g.eviction_victim(i), oracle_victim(&g, i), "class {i}");
@@ -389,8 +391,10 @@ fn brute_placement(g: &SwarmReidGallery, data: &[f32]) -> Placement {
         }
     }
     let mut cands: Vec<usize> = (0..n_classes).filter(|&k| votes[k] > 0).collect();
-    cands.sort_by(|&a, &b| votes[b].cmp(&votes[a]).then(a.cmp(&b)));
+    // Most votes first, ties to the later class; then evaluated in gallery order.
+    cands.sort_by(|&a, &b| votes[b].cmp(&votes[a]).then(b.cmp(&a)));
     cands.truncate(g.cfg.merge_candidates);
+    cands.sort();
     let mut best: Option<(f32, usize)> = None;
     for k in cands {
         let c = &g.classes[k];
@@ -424,7 +428,7 @@ fn pruned_placement_equals_brute_force() {
         let i = g.new_class(key, key);
         let data: Vec<f32> = (0..10).flat_map(|_| noisy(&mut rng, centre, 0.35)).collect();
         let metas: Vec<SampleMeta> = (0..10).map(|m| meta(c as u64 * 100 + m, 1, 17)).collect();
-        g.extend_class(i, &data, &metas, None, SimTime(0));
+        g.extend_class(i, &data, &metas, None, SimTime(0), false);
     }
     let mut placed = [0, 0];
     for trial in 0..200 {
@@ -433,7 +437,7 @@ fn pruned_placement_equals_brute_force() {
         let spread = 0.1 + 0.5 * rng.next_f64() as f32;
         let data: Vec<f32> = (0..5).flat_map(|_| noisy(&mut rng, &centre, spread)).collect();
         let expect = brute_placement(&g, &data);
-        assert_eq!(g.place_cluster(&data), expect, "trial {trial}");
+        assert_eq!(g.place_cluster(&data).0, expect, "trial {trial}");
         placed[usize::from(expect == Placement::New)] += 1;
     }
     assert!(placed[0] > 10 && placed[1] > 10, "both outcomes exercised: {placed:?}");

@@ -1,0 +1,420 @@
+//! Storage of one gallery class, and of an initialisation candidate: the members as one
+//! contiguous row-major `f32` block with their weights, provenance and insertion stamps; the
+//! weighted sum (f64, so adds and removes do not drift) and the unit centroid; with the
+//! optimisation, the members' Gram matrix with each row's nearest other member (so `D(C)` and
+//! every `D_i(x)` are read, not recomputed), and the cache of the members' similarities to the
+//! other classes' centroids that the eviction rule reads.
+//!
+//! Members are removed with `swap_remove`, so parallel arrays stay aligned and nothing shifts.
+//! The reference keeps its members in Python lists (append, pop) and some of its choices take
+//! the first of a tie in list order; the insertion stamp is that order.
+
+use crate::ids::ClassKey;
+use crate::kernels;
+use crate::offer::Freshness;
+use crate::sample::SampleMeta;
+
+#[derive(Clone, Debug)]
+pub(crate) struct Class {
+    pub key: ClassKey,
+    /// Min-register over the keys of every class merged into this one (itself included).
+    pub swarm_id: ClassKey,
+    /// Gallery-unique stamp of the current centroid; changes whenever the centroid does.
+    pub version: u64,
+    /// When it last changed, and from where (the gallery records it).
+    pub(crate) fresh: Freshness,
+    dim: usize,
+    data: Vec<f32>,
+    weights: Vec<f32>,
+    metas: Vec<SampleMeta>,
+    /// Arrival stamps (the gallery's sequence numbers): their order is the reference's list
+    /// order.
+    stamps: Vec<u64>,
+    wsum: Vec<f64>,
+    centroid: Vec<f32>,
+    /// Kept only when the optimisation is on.
+    gram: Option<Gram>,
+    /// The eviction rule's view of the other classes (filled by the gallery).
+    pub(crate) cache: OtherCache,
+    /// `(version, min_m dot(x_m, centroid))`: the class's angular radius, for pruning Eq. 5.
+    pub(crate) radius: (u64, f32),
+}
+
+impl Class {
+    pub fn new(key: ClassKey, swarm_id: ClassKey, dim: usize, track_gram: bool) -> Class {
+        Class {
+            key,
+            swarm_id,
+            version: 0,
+            fresh: Freshness::default(),
+            dim,
+            data: Vec::new(),
+            weights: Vec::new(),
+            metas: Vec::new(),
+            stamps: Vec::new(),
+            wsum: vec![0.0; dim],
+            centroid: vec![0.0; dim],
+            gram: track_gram.then(Gram::default),
+            cache: OtherCache::default(),
+            radius: (u64::MAX, 0.0),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.metas.len()
+    }
+
+    pub fn centroid(&self) -> &[f32] {
+        &self.centroid
+    }
+
+    pub fn data(&self) -> &[f32] {
+        &self.data
+    }
+
+    pub fn member(&self, m: usize) -> &[f32] {
+        &self.data[m * self.dim..(m + 1) * self.dim]
+    }
+
+    pub fn metas(&self) -> &[SampleMeta] {
+        &self.metas
+    }
+
+    pub fn weight(&self, m: usize) -> f32 {
+        self.weights[m]
+    }
+
+    pub fn weights(&self) -> &[f32] {
+        &self.weights
+    }
+
+    pub fn stamp(&self, m: usize) -> u64 {
+        self.stamps[m]
+    }
+
+    /// Member indices in insertion order (the reference's list order).
+    pub fn in_order(&self) -> Vec<usize> {
+        let mut idx: Vec<usize> = (0..self.len()).collect();
+        idx.sort_by_key(|&m| self.stamps[m]);
+        idx
+    }
+
+    /// The member inserted first.
+    pub fn oldest(&self) -> usize {
+        (0..self.len()).min_by_key(|&m| self.stamps[m]).unwrap_or(0)
+    }
+
+    /// `out[m] = dot(x_m, x)` for every member.
+    pub fn member_dots(&self, x: &[f32], out: &mut Vec<f32>) {
+        out.clear();
+        out.resize(self.len(), 0.0);
+        kernels::dots_rows(&self.data, x, out);
+    }
+
+    /// Add a member with arrival stamp `stamp` (increasing). `dots` are its dot products with
+    /// the current members (computed if `None` and a Gram matrix is kept). The centroid is
+    /// recomputed; the caller stamps the version.
+    pub fn push(&mut self, x: &[f32], meta: SampleMeta, weight: f32, dots: Option<&[f32]>, stamp: u64) {
+        debug_assert_eq!(x.len(), self.dim);
+        if self.gram.is_some() {
+            let owned;
+            let dots = match dots {
+                Some(d) => d,
+                None => {
+                    let mut d = Vec::new();
+                    self.member_dots(x, &mut d);
+                    owned = d;
+                    &owned
+                }
+            };
+            let self_dot = kernels::dot(x, x);
+            if let Some(gram) = self.gram.as_mut() {
+                gram.push(dots, self_dot);
+            }
+        }
+        self.data.extend_from_slice(x);
+        self.weights.push(weight);
+        self.metas.push(meta);
+        self.stamps.push(stamp);
+        self.cache.push_row();
+        for (s, &v) in self.wsum.iter_mut().zip(x) {
+            *s += f64::from(weight) * f64::from(v);
+        }
+        self.refresh_centroid();
+    }
+
+    /// Remove member `m` (swap-remove: the last member takes its place); returns its
+    /// provenance.
+    pub fn remove(&mut self, m: usize) -> SampleMeta {
+        let w = f64::from(self.weights[m]);
+        let last = self.len() - 1;
+        for (s, &v) in self.wsum.iter_mut().zip(&self.data[m * self.dim..(m + 1) * self.dim]) {
+            *s -= w * f64::from(v);
+        }
+        if m != last {
+            let (head, tail) = self.data.split_at_mut(last * self.dim);
+            head[m * self.dim..(m + 1) * self.dim].copy_from_slice(&tail[..self.dim]);
+        }
+        self.data.truncate(last * self.dim);
+        self.weights.swap_remove(m);
+        self.stamps.swap_remove(m);
+        self.cache.swap_remove_row(m);
+        if let Some(gram) = self.gram.as_mut() {
+            gram.swap_remove(m);
+        }
+        let meta = self.metas.swap_remove(m);
+        if self.is_empty_sum() {
+            // All members gone (or cancelled out): recompute from what is left.
+            self.wsum.iter_mut().for_each(|s| *s = 0.0);
+            for j in 0..self.len() {
+                let wj = f64::from(self.weights[j]);
+                for (s, &v) in self.wsum.iter_mut().zip(&self.data[j * self.dim..(j + 1) * self.dim]) {
+                    *s += wj * f64::from(v);
+                }
+            }
+        }
+        self.refresh_centroid();
+        meta
+    }
+
+    fn is_empty_sum(&self) -> bool {
+        self.len() == 0 || self.wsum.iter().map(|s| s * s).sum::<f64>() < 1e-12
+    }
+
+    fn refresh_centroid(&mut self) {
+        let norm = self.wsum.iter().map(|s| s * s).sum::<f64>().sqrt();
+        if norm > 1e-12 && norm.is_finite() {
+            for (c, s) in self.centroid.iter_mut().zip(&self.wsum) {
+                *c = (s / norm) as f32;
+            }
+        } else if self.len() > 0 {
+            self.centroid.copy_from_slice(&self.data[..self.dim]);
+        }
+    }
+
+    /// `dot(x_a, x_b)` from the Gram matrix (or computed without one).
+    pub fn sim(&self, a: usize, b: usize) -> f32 {
+        match self.gram.as_ref() {
+            Some(g) => g.get(a, b),
+            None => kernels::dot(self.member(a), self.member(b)),
+        }
+    }
+
+    /// The Gram matrix as `(n x stride block, stride)`; empty without one.
+    pub fn gram_block(&self) -> (&[f32], usize) {
+        match self.gram.as_ref() {
+            Some(g) => (&g.g, g.stride),
+            None => (&[], 0),
+        }
+    }
+
+    /// `D(C)`: the smallest non-zero distance between two members, as the reference takes it
+    /// (exact duplicates do not count); `None` below two members or without a Gram matrix.
+    pub fn diversity(&self) -> Option<f32> {
+        let gram = self.gram.as_ref()?;
+        if self.len() < 2 {
+            return None;
+        }
+        let closest = gram.nearest.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        Some(if closest.is_finite() { 1.0 - closest } else { f32::INFINITY })
+    }
+
+    /// `D_i(x_m)`: member m's distance to its nearest other member (zero distances left out,
+    /// as in `D(C)`); 2.0, the largest cosine distance, when it has none.
+    pub fn member_diversity(&self, m: usize) -> f32 {
+        let best = match self.gram.as_ref() {
+            Some(gram) => gram.nearest[m],
+            None => {
+                let x = self.member(m);
+                (0..self.len())
+                    .filter(|&j| j != m)
+                    .map(|j| kernels::dot(self.member(j), x))
+                    .filter(|&s| s < 1.0)
+                    .fold(f32::NEG_INFINITY, f32::max)
+            }
+        };
+        if best.is_finite() { 1.0 - best } else { 2.0 }
+    }
+
+    /// Up to `k` members chosen greedily for diversity: first the member nearest the centroid,
+    /// then repeatedly the member farthest from all chosen (farthest-point sampling).
+    pub fn diverse_members(&self, k: usize) -> Vec<usize> {
+        let n = self.len();
+        if n == 0 || k == 0 {
+            return Vec::new();
+        }
+        let mut to_centroid = Vec::new();
+        self.member_dots(&self.centroid, &mut to_centroid);
+        let first = kernels::argmax(&to_centroid);
+        let mut chosen = vec![first];
+        // nearest[m]: best similarity of m to any chosen member.
+        let mut nearest: Vec<f32> = (0..n).map(|m| self.sim(m, first)).collect();
+        while chosen.len() < k.min(n) {
+            let mut pick = None;
+            let mut lowest = f32::INFINITY;
+            for (m, &s) in nearest.iter().enumerate() {
+                if !chosen.contains(&m) && s < lowest {
+                    lowest = s;
+                    pick = Some(m);
+                }
+            }
+            let Some(p) = pick else { break };
+            chosen.push(p);
+            for (m, s) in nearest.iter_mut().enumerate() {
+                *s = s.max(self.sim(m, p));
+            }
+        }
+        chosen
+    }
+}
+
+/// The members' Gram matrix, `n x stride` row-major (the stride grows by doubling), and per row
+/// the largest similarity to another member at a distance above zero.
+#[derive(Clone, Debug, Default)]
+struct Gram {
+    stride: usize,
+    n: usize,
+    g: Vec<f32>,
+    nearest: Vec<f32>,
+}
+
+impl Gram {
+    fn get(&self, a: usize, b: usize) -> f32 {
+        self.g[a * self.stride + b]
+    }
+
+    fn push(&mut self, dots: &[f32], self_dot: f32) {
+        debug_assert_eq!(dots.len(), self.n);
+        let n = self.n;
+        if n + 1 > self.stride {
+            let stride = (2 * self.stride).max(64).max(n + 1);
+            let mut g = vec![0.0f32; stride * stride];
+            for r in 0..n {
+                g[r * stride..r * stride + n].copy_from_slice(&self.g[r * self.stride..r * self.stride + n]);
+            }
+            self.g = g;
+            self.stride = stride;
+        }
+        let s = self.stride;
+        let mut near = f32::NEG_INFINITY;
+        for (r, &d) in dots.iter().enumerate() {
+            self.g[r * s + n] = d;
+            if d < 1.0 {
+                near = near.max(d);
+                if d > self.nearest[r] {
+                    self.nearest[r] = d;
+                }
+            }
+        }
+        self.g[n * s..n * s + n].copy_from_slice(dots);
+        self.g[n * s + n] = self_dot;
+        self.nearest.push(near);
+        self.n = n + 1;
+    }
+
+    fn swap_remove(&mut self, m: usize) {
+        let n = self.n;
+        let last = n - 1;
+        let s = self.stride;
+        // Rows whose nearest member is m must look again once it is gone.
+        let mut rescan: Vec<usize> =
+            (0..n).filter(|&r| r != m && self.nearest[r] == self.g[r * s + m] && self.nearest[r].is_finite()).collect();
+        if m != last {
+            for r in 0..n {
+                self.g[r * s + m] = self.g[r * s + last];
+            }
+            self.g.copy_within(last * s..last * s + n, m * s);
+            self.g[m * s + m] = self.g[last * s + last];
+            for r in &mut rescan {
+                if *r == last {
+                    *r = m;
+                }
+            }
+        }
+        self.nearest.swap_remove(m);
+        self.n = last;
+        for r in rescan {
+            let row = &self.g[r * s..r * s + last];
+            self.nearest[r] = row
+                .iter()
+                .enumerate()
+                .filter(|&(j, &d)| j != r && d < 1.0)
+                .map(|(_, &d)| d)
+                .fold(f32::NEG_INFINITY, f32::max);
+        }
+    }
+}
+
+/// The members' similarities to the other classes' centroids, and `exp((s - 1) / nu)` of each
+/// (the unnormalised class probability, shifted so it cannot overflow), `n x stride`
+/// row-major. Column `k` is valid for the version of class k's centroid in `col_version`; a
+/// row pushed without a seed is invalid until the next refresh.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct OtherCache {
+    pub stride: usize,
+    pub sims: Vec<f32>,
+    pub exps: Vec<f64>,
+    pub col_version: Vec<u64>,
+    pub row_valid: Vec<bool>,
+}
+
+impl OtherCache {
+    fn push_row(&mut self) {
+        self.sims.resize(self.sims.len() + self.stride, 0.0);
+        self.exps.resize(self.exps.len() + self.stride, 0.0);
+        self.row_valid.push(false);
+    }
+
+    fn swap_remove_row(&mut self, m: usize) {
+        let n = self.row_valid.len();
+        let last = n - 1;
+        let s = self.stride;
+        if m != last && s > 0 {
+            self.sims.copy_within(last * s..n * s, m * s);
+            self.exps.copy_within(last * s..n * s, m * s);
+        }
+        self.sims.truncate(last * s);
+        self.exps.truncate(last * s);
+        self.row_valid.swap_remove(m);
+    }
+
+    /// Make room for `classes` columns (new columns are stale).
+    pub fn reserve_columns(&mut self, classes: usize) {
+        if classes <= self.stride {
+            return;
+        }
+        let n = self.row_valid.len();
+        let stride = (2 * self.stride).max(classes).max(16);
+        let mut sims = vec![0.0f32; n * stride];
+        let mut exps = vec![0.0f64; n * stride];
+        for r in 0..n {
+            sims[r * stride..r * stride + self.stride].copy_from_slice(&self.sims[r * self.stride..(r + 1) * self.stride]);
+            exps[r * stride..r * stride + self.stride].copy_from_slice(&self.exps[r * self.stride..(r + 1) * self.stride]);
+        }
+        self.sims = sims;
+        self.exps = exps;
+        self.col_version.resize(stride, u64::MAX);
+        self.stride = stride;
+    }
+
+    /// Seed the newest row with its similarities to every centroid as they are now (the
+    /// classification computed them): valid for every column whose version is current, and the
+    /// stale ones are recomputed for all rows at the next refresh anyway.
+    pub fn seed_last(&mut self, sims: &[f32], own: usize, inv_nu: f64) {
+        self.reserve_columns(sims.len());
+        let s = self.stride;
+        let r = self.row_valid.len() - 1;
+        for (k, &v) in sims.iter().enumerate() {
+            self.sims[r * s + k] = v;
+            self.exps[r * s + k] = if k == own { 0.0 } else { shifted_exp(v, inv_nu) };
+        }
+        self.row_valid[r] = true;
+    }
+}
+
+/// `exp((s - 1) / nu)`: a class's unnormalised probability, shifted by the largest possible
+/// logit `1 / nu` so it stays in (0, 1]. Softmax and entropy do not change under the shift.
+#[inline]
+pub(crate) fn shifted_exp(s: f32, inv_nu: f64) -> f64 {
+    ((f64::from(s) - 1.0) * inv_nu).exp()
+}

@@ -1,0 +1,327 @@
+//! The eviction rule of the optimisation (paper III-B, Eq. 9, as the reference implements it):
+//! when a class is over its memory budget, remove the member `x` that minimises
+//! `gamma * H_loo(x) + (1 - gamma) * ln N * D_i(x)`, where `H_loo(x)` sums the entropy of every
+//! other member's class probabilities after `x` is removed and the centroid recomputed, and
+//! `D_i(x)` is `x`'s distance to its nearest other member. Ties go to the earliest member.
+//!
+//! Computed literally this is `n^2` exponentials and logarithms per eviction (51 x 50 of each
+//! at the default budget). Three things make it cheap without changing a decision:
+//! - each member's similarities to the other centroids, and their exponentials, are cached per
+//!   centroid version ([`OtherCache`]), so only columns whose centroid moved are recomputed;
+//! - the leave-one-out centroid is closed-form: with `W = sum r_j x_j`, `a_m = x_m . W` and
+//!   `|W|^2 = sum r_m a_m`, removing `x` gives `x_m . c_x = (a_m - r_x g_mx) / |W - r_x x_x|`;
+//! - a screen: each member's entropy, as a function of its own logit `u`, is expanded to first
+//!   order around its logit with the whole class (`n` exponentials in all), with a rigorous
+//!   bound on the remainder from `|H''(u)| <= p(1 - p)(1 + |u - mean of the other logits|)`
+//!   over the range the removals move `u` in. That gives every candidate's score within an
+//!   interval in `O(n^2)` multiply-adds; only the candidates whose interval reaches below the
+//!   best upper end are scored exactly. The exact scores are the closed form, so the member
+//!   chosen is the one the closed form chooses over all candidates (property-tested, and
+//!   tested against the reference's literal computation).
+
+use super::SwarmReidGallery;
+use super::class::{Class, OtherCache, shifted_exp};
+use crate::config::EvictionRule;
+use crate::kernels;
+
+/// The rule's inputs for one class: its Gram matrix (`n x stride`), weights, members'
+/// diversities and insertion stamps, and per member the other classes' summed probability
+/// mass `zo = sum_k exp(u_k)` and `yo = sum_k exp(u_k) u_k` (logits shifted by `-1 / nu`).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct EvictionInput<'a> {
+    pub n: usize,
+    pub gram: &'a [f32],
+    pub stride: usize,
+    pub weights: &'a [f32],
+    pub div: &'a [f32],
+    pub stamps: &'a [u64],
+    pub zo: &'a [f64],
+    pub yo: &'a [f64],
+    pub n_classes: usize,
+    pub gamma: f64,
+    pub inv_nu: f64,
+}
+
+impl EvictionInput<'_> {
+    fn g(&self, a: usize, b: usize) -> f64 {
+        f64::from(self.gram[a * self.stride + b])
+    }
+
+    fn oldest(&self) -> usize {
+        (0..self.n).min_by_key(|&m| self.stamps[m]).unwrap_or(0)
+    }
+
+    /// `a_m = x_m . W`, and `|W - r_x x_x|` for every `x`.
+    fn closed_form(&self) -> (Vec<f64>, f64, Vec<f64>) {
+        let n = self.n;
+        let r = |m: usize| f64::from(self.weights[m]);
+        let a: Vec<f64> = (0..n)
+            .map(|m| {
+                let row = &self.gram[m * self.stride..m * self.stride + n];
+                row.iter().zip(self.weights).map(|(&g, &w)| f64::from(g) * f64::from(w)).sum()
+            })
+            .collect();
+        let w2: f64 = (0..n).map(|m| r(m) * a[m]).sum();
+        let norms = (0..n).map(|x| (w2 - 2.0 * r(x) * a[x] + r(x) * r(x) * self.g(x, x)).max(1e-24).sqrt()).collect();
+        (a, w2, norms)
+    }
+
+    fn diversity_term(&self, x: usize) -> f64 {
+        (1.0 - self.gamma) * (self.n_classes as f64).ln() * f64::from(self.div[x])
+    }
+
+    /// The exact score of removing `x`.
+    fn score(&self, a: &[f64], norms: &[f64], x: usize) -> f64 {
+        let rx = f64::from(self.weights[x]);
+        let mut h = 0.0;
+        for m in (0..self.n).filter(|&m| m != x) {
+            let s = (a[m] - rx * self.g(m, x)) / norms[x];
+            h += entropy(self.zo[m], self.yo[m], (s - 1.0) * self.inv_nu);
+        }
+        self.gamma * h + self.diversity_term(x)
+    }
+
+    /// The rule evaluated exactly for every member.
+    pub fn victim_exact(&self) -> usize {
+        if self.n_classes <= 1 {
+            return self.oldest();
+        }
+        let (a, _, norms) = self.closed_form();
+        self.argmin((0..self.n).map(|x| (x, self.score(&a, &norms, x))))
+    }
+
+    /// The rule with the screen: the same member as [`Self::victim_exact`].
+    pub fn victim(&self) -> usize {
+        self.victim_screened().0
+    }
+
+    /// The member, and how many candidates were scored exactly.
+    pub fn victim_screened(&self) -> (usize, usize) {
+        let n = self.n;
+        if self.n_classes <= 1 {
+            return (self.oldest(), 0);
+        }
+        if n <= 2 {
+            return (self.victim_exact(), n);
+        }
+        let (a, w2, norms) = self.closed_form();
+        let n0 = w2.max(1e-24).sqrt();
+        let nu = self.inv_nu;
+        // Each member's entropy, its derivative in its own logit, and the data of the bound.
+        let mut h0 = vec![0.0f64; n];
+        let mut dh = vec![0.0f64; n];
+        let mut centre = vec![0.0f64; n];
+        for m in 0..n {
+            let c = (a[m] / n0 - 1.0) * nu;
+            centre[m] = c;
+            if self.zo[m] > 0.0 {
+                let e = c.exp();
+                let z = self.zo[m] + e;
+                let mean = (self.yo[m] + e * c) / z;
+                h0[m] = z.ln() - mean;
+                dh[m] = -(e / z) * (c - mean);
+            }
+        }
+        let kappa: Vec<f64> = norms.iter().map(|&nx| 1.0 / nx - 1.0 / n0).collect();
+        let rho: Vec<f64> = (0..n).map(|x| f64::from(self.weights[x]) / norms[x]).collect();
+        // Pass 1: how far any removal moves each member's logit.
+        let mut reach = vec![0.0f64; n];
+        for x in 0..n {
+            let row = &self.gram[x * self.stride..x * self.stride + n];
+            for (m, (&g, w)) in row.iter().zip(reach.iter_mut()).enumerate() {
+                if m != x {
+                    let d = (a[m] * kappa[x] - rho[x] * f64::from(g)) * nu;
+                    *w = w.max(d.abs());
+                }
+            }
+        }
+        let bound: Vec<f64> = (0..n)
+            .map(|m| {
+                if self.zo[m] <= 0.0 {
+                    return 0.0;
+                }
+                let (lo, hi) = (centre[m] - reach[m], centre[m] + reach[m]);
+                let l = self.zo[m].ln();
+                let t = if l < lo { lo - l } else if l > hi { l - hi } else { 0.0 };
+                let q = 1.0 / (2.0 + t.exp() + (-t).exp());
+                let mean_other = self.yo[m] / self.zo[m];
+                q * (1.0 + (lo - mean_other).abs().max((hi - mean_other).abs()))
+            })
+            .collect();
+        // Pass 2: every candidate's first-order score and remainder bound.
+        let total: f64 = h0.iter().sum();
+        let mut lower = vec![0.0f64; n];
+        let mut upper = vec![0.0f64; n];
+        for x in 0..n {
+            let row = &self.gram[x * self.stride..x * self.stride + n];
+            let (mut lin, mut rem) = (0.0, 0.0);
+            for (m, &g) in row.iter().enumerate() {
+                if m != x {
+                    let d = (a[m] * kappa[x] - rho[x] * f64::from(g)) * nu;
+                    lin += dh[m] * d;
+                    rem += bound[m] * d * d;
+                }
+            }
+            let approx = self.gamma * (total - h0[x] + lin) + self.diversity_term(x);
+            let err = self.gamma * 0.5 * rem;
+            lower[x] = approx - err;
+            upper[x] = approx + err;
+        }
+        // Rounding in both computations is far below this.
+        let slack = 1e-9 * (1.0 + self.gamma * total.abs());
+        let best_upper = upper.iter().copied().fold(f64::INFINITY, f64::min);
+        let survivors: Vec<usize> = (0..n).filter(|&x| lower[x] <= best_upper + slack).collect();
+        let scored = survivors.len();
+        (self.argmin(survivors.into_iter().map(|x| (x, self.score(&a, &norms, x)))), scored)
+    }
+
+    /// The paper's Eq. 9 read literally: argmax of `gamma H(x) ln(1/N) - (1 - gamma) D_i(x)`,
+    /// `H(x)` the entropy of `x`'s own class probabilities (no leave-one-out).
+    pub fn victim_eq9(&self) -> usize {
+        let (a, w2, _) = self.closed_form();
+        let norm = w2.max(1e-24).sqrt();
+        let ln_inv_n = -(self.n_classes as f64).ln();
+        let mut best = (f64::NEG_INFINITY, u64::MAX, 0);
+        for x in 0..self.n {
+            let h = if self.n_classes > 1 { entropy(self.zo[x], self.yo[x], (a[x] / norm - 1.0) * self.inv_nu) } else { 0.0 };
+            let score = self.gamma * h * ln_inv_n - (1.0 - self.gamma) * f64::from(self.div[x]);
+            if score > best.0 || (score == best.0 && self.stamps[x] < best.1) {
+                best = (score, self.stamps[x], x);
+            }
+        }
+        best.2
+    }
+
+    /// The lowest score; among equal scores the earliest member (the reference's first
+    /// minimum in list order).
+    fn argmin(&self, scores: impl Iterator<Item = (usize, f64)>) -> usize {
+        let mut best = (f64::INFINITY, u64::MAX, self.oldest());
+        for (x, s) in scores {
+            if s < best.0 || (s == best.0 && self.stamps[x] < best.1) {
+                best = (s, self.stamps[x], x);
+            }
+        }
+        best.2
+    }
+}
+
+/// Entropy (nats) of the class probabilities of a member with own logit `u` and the other
+/// classes' mass `zo = sum e^{u_k}`, `yo = sum e^{u_k} u_k`: `ln Z - (yo + u e^u) / Z`.
+#[inline]
+fn entropy(zo: f64, yo: f64, u: f64) -> f64 {
+    if zo <= 0.0 {
+        return 0.0; // one class: p = 1
+    }
+    let e = u.exp();
+    let z = zo + e;
+    z.ln() - (yo + e * u) / z
+}
+
+impl SwarmReidGallery {
+    /// Bring class i's cache of member-to-other-centroid similarities up to date: rows pushed
+    /// without a seed get every column, and columns whose centroid moved since are recomputed
+    /// for all members, each in one product.
+    pub(super) fn refresh_other_cache(&mut self, i: usize) {
+        let n_classes = self.classes.len();
+        let d = self.dim;
+        let inv_nu = 1.0 / f64::from(self.cfg.nu);
+        let versions: Vec<u64> = self.classes.iter().map(|c| c.version).collect();
+        let class = &mut self.classes[i];
+        class.cache.reserve_columns(n_classes);
+        let n = class.len();
+        let invalid: Vec<usize> = (0..n).filter(|&m| !class.cache.row_valid[m]).collect();
+        if !invalid.is_empty() {
+            let rows: Vec<f32> = invalid.iter().flat_map(|&m| class.member(m).iter().copied()).collect();
+            let mut sims = vec![0.0f32; invalid.len() * n_classes];
+            kernels::gemm_nt(&rows, &self.centroids, d, &mut sims);
+            let cache = &mut class.cache;
+            for (&m, row) in invalid.iter().zip(sims.chunks_exact(n_classes)) {
+                write_row(cache, m, row.iter().copied().enumerate(), i, inv_nu);
+                cache.row_valid[m] = true;
+            }
+        }
+        let stale: Vec<usize> =
+            (0..n_classes).filter(|&k| k != i && class.cache.col_version[k] != versions[k]).collect();
+        if !stale.is_empty() && n > 0 {
+            let mut block = Vec::with_capacity(stale.len() * d);
+            for &k in &stale {
+                block.extend_from_slice(&self.centroids[k * d..(k + 1) * d]);
+            }
+            let mut sims = vec![0.0f32; n * stale.len()];
+            kernels::gemm_nt(class.data(), &block, d, &mut sims);
+            let cache = &mut class.cache;
+            for (m, row) in sims.chunks_exact(stale.len()).enumerate() {
+                write_row(cache, m, stale.iter().copied().zip(row.iter().copied()), i, inv_nu);
+            }
+        }
+        for k in stale {
+            class.cache.col_version[k] = versions[k];
+        }
+    }
+
+    /// The member of class i the eviction rule removes.
+    pub(super) fn eviction_victim(&mut self, i: usize) -> usize {
+        let n_classes = self.classes.len();
+        if n_classes > 1 {
+            self.refresh_other_cache(i);
+        }
+        let class = &self.classes[i];
+        let (zo, yo) = other_mass(class, i, n_classes, 1.0 / f64::from(self.cfg.nu));
+        let div: Vec<f32> = (0..class.len()).map(|m| class.member_diversity(m)).collect();
+        let stamps: Vec<u64> = (0..class.len()).map(|m| class.stamp(m)).collect();
+        let (gram, stride) = class.gram_block();
+        let input = EvictionInput {
+            n: class.len(),
+            gram,
+            stride,
+            weights: class.weights(),
+            div: &div,
+            stamps: &stamps,
+            zo: &zo,
+            yo: &yo,
+            n_classes,
+            gamma: f64::from(self.cfg.gamma),
+            inv_nu: 1.0 / f64::from(self.cfg.nu),
+        };
+        match self.cfg.eviction {
+            EvictionRule::Reference => input.victim(),
+            EvictionRule::PaperEq9 => input.victim_eq9(),
+        }
+    }
+}
+
+fn write_row(cache: &mut OtherCache, m: usize, entries: impl Iterator<Item = (usize, f32)>, own: usize, inv_nu: f64) {
+    let s = cache.stride;
+    for (k, v) in entries {
+        if k != own {
+            cache.sims[m * s + k] = v;
+            cache.exps[m * s + k] = shifted_exp(v, inv_nu);
+        }
+    }
+}
+
+/// Per member, the other classes' `zo = sum_k e^{u_k}` and `yo = sum_k e^{u_k} u_k`.
+fn other_mass(class: &Class, own: usize, n_classes: usize, inv_nu: f64) -> (Vec<f64>, Vec<f64>) {
+    let cache = &class.cache;
+    let s = cache.stride;
+    let n = class.len();
+    let mut zo = vec![0.0f64; n];
+    let mut yo = vec![0.0f64; n];
+    if n_classes <= 1 {
+        return (zo, yo);
+    }
+    for m in 0..n {
+        let (mut z, mut y) = (0.0, 0.0);
+        let sims = &cache.sims[m * s..m * s + n_classes];
+        let exps = &cache.exps[m * s..m * s + n_classes];
+        for (k, (&v, &e)) in sims.iter().zip(exps).enumerate() {
+            if k != own {
+                z += e;
+                y += e * ((f64::from(v) - 1.0) * inv_nu);
+            }
+        }
+        zo[m] = z;
+        yo[m] = y;
+    }
+    (zo, yo)
+}

@@ -1,0 +1,462 @@
+//! Stage 3, the unknown data manager (paper III-B): the buffer of samples no class accepted, with
+//! its DBSCAN neighbourhood graph kept up to date as samples come and go; every `cluster_every`
+//! new unknowns DBSCAN over the whole buffer; noise deleted, small clusters left waiting, and
+//! each cluster of `min_class_size` placed by Eq. 5: merged into the nearest of its candidate
+//! classes, or a new class.
+//!
+//! The buffer stores its live vectors densely (a leaving sample's row takes the last row), so a
+//! new sample's neighbour search is one product over live rows only, and a batch of new samples
+//! (an offer's unknowns, initialisation's leftovers) is one matrix product. Recomputing a Gram
+//! matrix for each DBSCAN run would cost ~2 GMAC at 2,000 x 512; the kept eps-graph is exactly
+//! the one that matrix would give, so the clusters are the same (tested against DBSCAN from
+//! scratch).
+
+use super::trace::{ClusterTrace, ClusteringTrace, Placed};
+use super::{Placement, SwarmReidGallery};
+use crate::config::Profile;
+use crate::dbscan::{self, Labels};
+use crate::ids::{ObservationId, SimTime};
+use crate::kernels;
+use crate::sample::SampleMeta;
+use std::collections::VecDeque;
+
+#[derive(Clone, Debug)]
+struct Slot {
+    meta: SampleMeta,
+    seq: u64,
+    /// Row of the dense block.
+    pos: u32,
+    /// Live slots within eps.
+    neighbours: Vec<u32>,
+}
+
+#[derive(Clone, Debug)]
+pub(crate) struct UnknownBuffer {
+    dim: usize,
+    min_sim: f32,
+    capacity: Option<usize>,
+    /// `len x dim`, row-major, live rows only (in no particular order).
+    data: Vec<f32>,
+    /// Dense row -> slot.
+    slot_at: Vec<u32>,
+    slots: Vec<Option<Slot>>,
+    free: Vec<u32>,
+    /// Live slots, oldest first: the order DBSCAN and offers see.
+    order: VecDeque<u32>,
+    scratch: Vec<f32>,
+}
+
+impl UnknownBuffer {
+    pub fn new(dim: usize, eps: f32, capacity: Option<usize>) -> UnknownBuffer {
+        UnknownBuffer {
+            dim,
+            min_sim: 1.0 - eps,
+            capacity: capacity.map(|c| c.max(1)),
+            data: Vec::new(),
+            slot_at: Vec::new(),
+            slots: Vec::new(),
+            free: Vec::new(),
+            order: VecDeque::new(),
+            scratch: Vec::new(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.order.len()
+    }
+
+    /// Add samples (unit rows of `rows`, in arrival order). Returns how many samples were
+    /// dropped, oldest first, to stay within the capacity: the same set and graph as adding
+    /// them one by one.
+    pub fn push_batch(&mut self, rows: &[f32], metas: &[SampleMeta], seqs: &[u64]) -> usize {
+        let d = self.dim;
+        let mut skip = 0;
+        let mut dropped = 0;
+        if let Some(cap) = self.capacity {
+            let over = (self.len() + metas.len()).saturating_sub(cap);
+            let old = over.min(self.len());
+            for _ in 0..old {
+                if let Some(s) = self.order.pop_front() {
+                    self.release(s);
+                }
+            }
+            skip = over - old;
+            dropped = over;
+        }
+        let rows = &rows[skip * d..];
+        let (metas, seqs) = (&metas[skip..], &seqs[skip..]);
+        let b = metas.len();
+        if b == 0 {
+            return dropped;
+        }
+        let live = self.slot_at.len();
+        // New rows against the live ones, and against each other, in two products.
+        self.scratch.clear();
+        self.scratch.resize(b * live + b * b, 0.0);
+        let (old, new) = self.scratch.split_at_mut(b * live);
+        if b == 1 {
+            kernels::dots_rows(&self.data, rows, old);
+        } else {
+            kernels::gemm_nt(rows, &self.data, d, old);
+            kernels::gemm_nt(rows, rows, d, new);
+        }
+        let mut ids = Vec::with_capacity(b);
+        for (i, meta) in metas.iter().enumerate() {
+            let slot = match self.free.pop() {
+                Some(s) => s,
+                None => {
+                    self.slots.push(None);
+                    (self.slots.len() - 1) as u32
+                }
+            };
+            let mut neighbours = Vec::new();
+            for (pos, &sim) in old[i * live..(i + 1) * live].iter().enumerate() {
+                if sim >= self.min_sim {
+                    let other = self.slot_at[pos];
+                    neighbours.push(other);
+                    if let Some(o) = self.slots[other as usize].as_mut() {
+                        o.neighbours.push(slot);
+                    }
+                }
+            }
+            for (j, &earlier) in ids.iter().enumerate() {
+                if new[i * b + j] >= self.min_sim {
+                    neighbours.push(earlier);
+                    if let Some(o) = self.slots[earlier as usize].as_mut() {
+                        o.neighbours.push(slot);
+                    }
+                }
+            }
+            let pos = self.slot_at.len() as u32;
+            self.slot_at.push(slot);
+            self.data.extend_from_slice(&rows[i * d..(i + 1) * d]);
+            self.slots[slot as usize] = Some(Slot { meta: *meta, seq: seqs[i], pos, neighbours });
+            self.order.push_back(slot);
+            ids.push(slot);
+        }
+        dropped
+    }
+
+    fn release(&mut self, slot: u32) {
+        let Some(s) = self.slots[slot as usize].take() else { return };
+        for n in s.neighbours {
+            if let Some(o) = self.slots[n as usize].as_mut() {
+                o.neighbours.retain(|&m| m != slot);
+            }
+        }
+        // The last dense row takes the freed one.
+        let d = self.dim;
+        let pos = s.pos as usize;
+        let last = self.slot_at.len() - 1;
+        if pos != last {
+            self.data.copy_within(last * d..(last + 1) * d, pos * d);
+            let moved = self.slot_at[last];
+            self.slot_at[pos] = moved;
+            if let Some(m) = self.slots[moved as usize].as_mut() {
+                m.pos = pos as u32;
+            }
+        }
+        self.slot_at.pop();
+        self.data.truncate(last * d);
+        self.free.push(slot);
+    }
+
+    /// The live samples, oldest first: (vector, provenance, sequence number).
+    pub fn iter(&self) -> impl Iterator<Item = (&[f32], &SampleMeta, u64)> {
+        self.order.iter().filter_map(|&s| {
+            let slot = self.slots[s as usize].as_ref()?;
+            let p = slot.pos as usize;
+            Some((&self.data[p * self.dim..(p + 1) * self.dim], &slot.meta, slot.seq))
+        })
+    }
+
+    /// DBSCAN over the buffer; labels index the samples in [`Self::iter`] order.
+    pub fn dbscan(&self, min_samples: usize) -> Labels {
+        let mut position = vec![usize::MAX; self.slots.len()];
+        for (i, &s) in self.order.iter().enumerate() {
+            position[s as usize] = i;
+        }
+        let graph: Vec<Vec<usize>> = self
+            .order
+            .iter()
+            .map(|&s| {
+                let mut nb: Vec<usize> = self.slots[s as usize]
+                    .as_ref()
+                    .map(|slot| slot.neighbours.iter().map(|&n| position[n as usize]).collect())
+                    .unwrap_or_default();
+                nb.sort_unstable();
+                nb
+            })
+            .collect();
+        dbscan::dbscan_graph(&graph, min_samples)
+    }
+
+    /// Keep the samples whose flag (in [`Self::iter`] order) is true.
+    pub fn retain(&mut self, keep: &[bool]) {
+        let order: Vec<u32> = self.order.iter().copied().collect();
+        self.order.clear();
+        for (i, s) in order.into_iter().enumerate() {
+            if keep.get(i).copied().unwrap_or(true) {
+                self.order.push_back(s);
+            } else {
+                self.release(s);
+            }
+        }
+    }
+}
+
+/// Eq. 5's view of one cluster: its candidate classes (gallery indices, in gallery order) and
+/// their votes, the minimum distance to each, and where it goes.
+pub(super) struct PlacementInfo {
+    pub candidates: Vec<usize>,
+    pub votes: Vec<(usize, u32)>,
+    pub min_dist: Vec<f32>,
+    pub tie: bool,
+}
+
+impl SwarmReidGallery {
+    /// Add an unknown sample; it counts toward the next clustering.
+    pub(super) fn buffer_unknown(&mut self, rows: &[f32], metas: &[SampleMeta]) {
+        self.push_unknowns(rows, metas);
+        self.since_cluster += metas.len();
+    }
+
+    /// Seed the buffer without counting toward the clustering schedule (initialisation's
+    /// leftovers: the reference's counter starts at 0 after them).
+    pub(super) fn seed_unknowns(&mut self, rows: &[f32], metas: &[SampleMeta]) {
+        self.push_unknowns(rows, metas);
+    }
+
+    fn push_unknowns(&mut self, rows: &[f32], metas: &[SampleMeta]) {
+        let seqs: Vec<u64> = metas.iter().map(|_| self.bump_seq()).collect();
+        let dropped = self.unknowns.push_batch(rows, metas, &seqs);
+        self.stats.unknown_overflow += dropped as u64;
+    }
+
+    pub(super) fn maybe_cluster(&mut self, now: SimTime, trigger: ObservationId) {
+        if self.since_cluster >= self.cfg.cluster_every {
+            self.run_unknown_manager(now, trigger);
+        }
+    }
+
+    /// DBSCAN over the whole buffer; noise is deleted, large clusters become or join classes,
+    /// small clusters wait.
+    fn run_unknown_manager(&mut self, now: SimTime, trigger: ObservationId) {
+        self.since_cluster = 0;
+        self.stats.clustering_runs += 1;
+        let d = self.dim;
+        let labels = self.unknowns.dbscan(self.cfg.dbscan_min_samples);
+        let entries: Vec<(&[f32], &SampleMeta, u64)> = self.unknowns.iter().collect();
+        let mut keep: Vec<bool> = labels.labels.iter().map(Option::is_some).collect();
+        let noise: Vec<usize> = (0..keep.len()).filter(|&i| !keep[i]).collect();
+        self.stats.noise_deleted += noise.len() as u64;
+        let mut groups: Vec<(Option<usize>, Vec<usize>)> = Vec::new();
+        // The reference counts the labels with np.unique, noise (-1, first) included: noise of
+        // min_class_size rows is a cluster there.
+        if self.cfg.profile == Profile::Reference && noise.len() >= self.cfg.min_class_size {
+            groups.push((None, noise.clone()));
+        }
+        groups.extend(
+            labels.clusters().into_iter().enumerate().filter(|(_, m)| m.len() >= self.cfg.min_class_size).map(|(l, m)| (Some(l), m)),
+        );
+        let mut clusters = Vec::with_capacity(groups.len());
+        for (label, members) in groups {
+            let mut rows = Vec::with_capacity(members.len() * d);
+            let mut metas = Vec::with_capacity(members.len());
+            for &m in &members {
+                rows.extend_from_slice(entries[m].0);
+                metas.push(*entries[m].1);
+                keep[m] = false;
+            }
+            clusters.push((label, rows, metas));
+        }
+        let mut trace = self.trace.is_some().then(|| ClusteringTrace {
+            trigger,
+            pool: entries.iter().map(|e| e.1.id).collect(),
+            labels: labels.labels.clone(),
+            noise: noise.iter().map(|&i| entries[i].1.id).collect(),
+            clusters: Vec::new(),
+            pool_after: 0,
+            classes_after: 0,
+        });
+        self.unknowns.retain(&keep);
+        for (label, rows, metas) in clusters {
+            let (place, info) = self.place_cluster(&rows);
+            let i = self.absorb_cluster(place, &rows, &metas, now);
+            if let Some(t) = trace.as_mut() {
+                let key = |k: usize| self.classes[k].key;
+                t.clusters.push(ClusterTrace {
+                    label,
+                    rows: metas.iter().map(|m| m.id).collect(),
+                    candidates: info.candidates.iter().map(|&k| key(k)).collect(),
+                    votes: info.votes.iter().map(|&(k, v)| (key(k), v)).collect(),
+                    min_dist: info.min_dist,
+                    tie: info.tie,
+                    placed: match place {
+                        Placement::Into(_) => Placed::Merged(key(i)),
+                        Placement::New | Placement::NewKey(_) => Placed::New(key(i)),
+                    },
+                });
+            }
+        }
+        if let (Some(mut t), Some(tr)) = (trace, self.trace.as_mut()) {
+            t.pool_after = self.unknowns.len();
+            t.classes_after = self.classes.len();
+            tr.row.clustering = Some(tr.trace.clusterings.len());
+            tr.trace.clusterings.push(t);
+        }
+    }
+
+    /// Eq. 5, restricted to the candidate classes: where a new cluster `C_w` (rows of `data`)
+    /// belongs. The candidates are the (up to) `merge_candidates` classes that occur most often
+    /// among the 3 nearest centroids of the cluster's samples (ties: the later class, as the
+    /// reference's reversed ascending sort of the counts gives them); `D` is the minimum
+    /// distance over them and all sample pairs, evaluated in gallery order (the first minimum
+    /// wins); `D < alpha_merge` merges into that class.
+    pub(super) fn place_cluster(&mut self, data: &[f32]) -> (Placement, PlacementInfo) {
+        let n_classes = self.classes.len();
+        let n = data.len() / self.dim;
+        let mut info = PlacementInfo { candidates: Vec::new(), votes: Vec::new(), min_dist: Vec::new(), tie: false };
+        if n_classes == 0 || n == 0 {
+            return (Placement::New, info);
+        }
+        let mut sims = vec![0.0f32; n * n_classes];
+        kernels::gemm_nt(data, &self.centroids, self.dim, &mut sims);
+        let mut votes = vec![0u32; n_classes];
+        let near = 3.min(n_classes);
+        let mut order: Vec<usize> = Vec::with_capacity(n_classes);
+        for row in sims.chunks_exact(n_classes) {
+            order.clear();
+            order.extend(0..n_classes);
+            order.select_nth_unstable_by(near - 1, |&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
+            for &k in &order[..near] {
+                votes[k] += 1;
+            }
+        }
+        let mut ranked: Vec<usize> = (0..n_classes).filter(|&k| votes[k] > 0).collect();
+        ranked.sort_by(|&a, &b| votes[b].cmp(&votes[a]).then(b.cmp(&a)));
+        let take = self.cfg.merge_candidates.min(ranked.len());
+        info.tie = take < ranked.len() && votes[ranked[take]] == votes[ranked[take - 1]];
+        info.votes = ranked.iter().map(|&k| (k, votes[k])).collect();
+        info.votes.sort();
+        let mut cands = ranked[..take].to_vec();
+        cands.sort_unstable();
+        // D = min over candidate classes and all sample pairs of (1 - cos). Exact pruning:
+        // angular distance is a metric, so a sample x whose angle to centroid k exceeds class
+        // k's angular radius plus acos(1 - alpha) has no member of k within alpha; only the
+        // remaining pairs are computed. Pruned pairs are all farther than alpha, so the
+        // decision (and the nearest class, when it is within alpha) is the same as without.
+        let exact = self.trace.is_some();
+        let reach = f64::from(1.0 - self.cfg.alpha_merge).clamp(-1.0, 1.0).acos() + 1e-3;
+        let mut best: Option<(f32, usize)> = None;
+        let mut pair = Vec::new();
+        for &k in &cands {
+            let radius = f64::from(self.radius(k)).clamp(-1.0, 1.0).acos();
+            let class = &self.classes[k];
+            let mut nearest = f32::NEG_INFINITY;
+            for (x, row) in data.chunks_exact(self.dim).zip(sims.chunks_exact(n_classes)) {
+                let to_centroid = f64::from(row[k]).clamp(-1.0, 1.0).acos();
+                if !exact && to_centroid - radius > reach {
+                    continue;
+                }
+                class.member_dots(x, &mut pair);
+                nearest = pair.iter().copied().fold(nearest, f32::max);
+            }
+            let dist = 1.0 - nearest;
+            info.min_dist.push(if nearest.is_finite() { dist } else { f32::NAN });
+            if nearest.is_finite() && best.is_none_or(|(b, _)| dist < b) {
+                best = Some((dist, k));
+            }
+        }
+        info.candidates = cands;
+        let place = match best {
+            Some((dist, k)) if dist < self.cfg.alpha_merge => Placement::Into(k),
+            _ => Placement::New,
+        };
+        (place, info)
+    }
+
+    /// Class k's angular radius `min_m dot(x_m, centroid_k)`, cached per centroid version.
+    fn radius(&mut self, k: usize) -> f32 {
+        let class = &mut self.classes[k];
+        if class.radius.0 != class.version {
+            let mut dots = Vec::new();
+            class.member_dots(class.centroid(), &mut dots);
+            let r = dots.iter().copied().fold(1.0f32, f32::min);
+            class.radius = (class.version, r);
+        }
+        class.radius.1
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ids::{ObservationId, RobotId, SimTime};
+    use crate::synth::SplitMix64;
+
+    fn meta(i: u64) -> SampleMeta {
+        SampleMeta {
+            id: ObservationId(i),
+            origin: RobotId(0),
+            joints_visible: 17,
+            observed_at: SimTime(i),
+            track: None,
+        }
+    }
+
+    /// The incremental graph gives the clusters that DBSCAN on the buffer's rows gives, through
+    /// arrivals one by one and in batches, evictions of the oldest and removals.
+    #[test]
+    fn incremental_graph_matches_dbscan_from_scratch() {
+        let dim = 8;
+        let mut rng = SplitMix64::new(4);
+        let centres: Vec<Vec<f32>> = (0..5).map(|_| rng.unit(dim)).collect();
+        for capacity in [Some(60), None] {
+            let mut buf = UnknownBuffer::new(dim, 0.1, capacity);
+            let mut i = 0u64;
+            while i < 400 {
+                let batch = 1 + rng.below(if i % 3 == 0 { 9 } else { 1 }) as u64;
+                let mut rows = Vec::new();
+                let mut metas = Vec::new();
+                for k in i..i + batch {
+                    let c = &centres[rng.below(5)];
+                    let mut x: Vec<f32> =
+                        c.iter().map(|v| v + 0.12 * rng.normal() as f32 / (dim as f32).sqrt()).collect();
+                    kernels::normalize(&mut x);
+                    rows.extend(x);
+                    metas.push(meta(k));
+                }
+                let seqs: Vec<u64> = (i..i + batch).collect();
+                buf.push_batch(&rows, &metas, &seqs);
+                i += batch;
+                if i % 37 < batch {
+                    let keep: Vec<bool> = (0..buf.len()).map(|k| k % 3 != 0).collect();
+                    buf.retain(&keep);
+                }
+                let rows: Vec<f32> = buf.iter().flat_map(|(r, _, _)| r.iter().copied()).collect();
+                let scratch = dbscan::dbscan(&rows, dim, 0.1, 2);
+                assert_eq!(buf.dbscan(2), scratch, "after {i} arrivals, capacity {capacity:?}");
+                // Oldest first, and the batch pushes kept arrival order.
+                let seqs: Vec<u64> = buf.iter().map(|e| e.2).collect();
+                assert!(seqs.windows(2).all(|w| w[0] < w[1]));
+            }
+            if capacity.is_some() {
+                assert_eq!(buf.len(), 60);
+            }
+        }
+    }
+
+    /// A batch larger than the capacity keeps its newest rows, as one-by-one pushes would.
+    #[test]
+    fn an_oversized_batch_keeps_its_newest_rows() {
+        let dim = 4;
+        let mut rng = SplitMix64::new(8);
+        let mut buf = UnknownBuffer::new(dim, 0.1, Some(5));
+        let rows: Vec<f32> = (0..8).flat_map(|_| rng.unit(dim)).collect();
+        let metas: Vec<SampleMeta> = (0..8).map(meta).collect();
+        let seqs: Vec<u64> = (0..8).collect();
+        assert_eq!(buf.push_batch(&rows, &metas, &seqs), 3);
+        assert_eq!(buf.iter().map(|e| e.2).collect::<Vec<_>>(), vec![3, 4, 5, 6, 7]);
+    }
+}
