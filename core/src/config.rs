@@ -356,9 +356,8 @@ mod tests {
     #[test]
     fn the_reference_joint_fractions_are_its_table() {
         let cfg = GalleryConfig { profile: Profile::Reference, ..GalleryConfig::default() };
-        let table = [
-            0.0, 0.06, 0.11, 0.17, 0.22, 0.28, 0.33, 0.39, 0.44, 0.50, 0.56, 0.61, 0.67, 0.72, 0.78, 0.83, 0.89, 0.94,
-        ];
+        let table =
+            [0.0, 0.06, 0.11, 0.17, 0.22, 0.28, 0.33, 0.39, 0.44, 0.50, 0.56, 0.61, 0.67, 0.72, 0.78, 0.83, 0.89, 0.94];
         for (j, &want) in table.iter().enumerate() {
             assert_eq!(cfg.joint_fraction(j as u8), want as f32, "j = {j}");
         }

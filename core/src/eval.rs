@@ -7,7 +7,7 @@
 //! (and counted), CMC is the cumulative first-hit indicator, AP the mean of the precision at each
 //! relevant rank. When both query and gallery cameras are given, gallery samples of the query's
 //! label seen by the query's camera are removed first, as torchreid does. The *strict* CMC@1
-//! counts skipped queries as misses.
+//! and *strict* mAP count skipped queries as misses (AP 0).
 //!
 //! Ground truth is a function the caller supplies: the core never stores it.
 
@@ -83,6 +83,8 @@ pub struct Scores {
     pub map: f64,
     /// CMC@1 with skipped queries counted as misses.
     pub strict_cmc1: f64,
+    /// mAP with skipped queries counted as AP 0.
+    pub strict_map: f64,
     pub skipped_fraction: f64,
     pub queries: usize,
     pub evaluated: usize,
@@ -181,6 +183,7 @@ pub fn evaluate(
         cmc: cmc_hits.iter().map(|&h| frac(h as f64, evaluated)).collect(),
         map: frac(ap_sum, evaluated),
         strict_cmc1: frac(strict_hits as f64, nq),
+        strict_map: frac(ap_sum, nq),
         skipped_fraction: frac((nq - evaluated) as f64, nq),
         queries: nq,
         evaluated,
@@ -253,6 +256,7 @@ mod tests {
         assert!((s.cmc_at(2) - 1.0).abs() < 1e-12);
         assert!((s.map - (5.0 / 6.0 + 0.5) / 2.0).abs() < 1e-12);
         assert!((s.strict_cmc1 - 1.0 / 3.0).abs() < 1e-12);
+        assert!((s.strict_map - (5.0 / 6.0 + 0.5) / 3.0).abs() < 1e-12);
         assert!((s.skipped_fraction - 1.0 / 3.0).abs() < 1e-12);
     }
 

@@ -26,6 +26,38 @@ pub enum Command {
     Experiment(ExperimentArgs),
     /// Print (and plot) the similarity statistics of the world's appearance model.
     Calibrate(CalibrateArgs),
+    /// Replay a stream with our gallery and compare its decisions, row by row, with a
+    /// reference implementation's decision trace.
+    Oracle(OracleArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct OracleArgs {
+    /// Folder of .npy files the reference trace was made on.
+    #[arg(long)]
+    pub stream: PathBuf,
+    /// The reference's decision trace (reference_trace.json).
+    #[arg(long)]
+    pub reference: PathBuf,
+    /// TOML file: rate_hz, [gallery] (its profile is overridden by --profile).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The gallery profile to compare.
+    #[arg(long, value_enum, default_value_t = ProfileArg::Reference)]
+    pub profile: ProfileArg,
+    /// Also write our trace here.
+    #[arg(long)]
+    pub ours: Option<PathBuf>,
+    /// Print the comparison as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `--profile` values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProfileArg {
+    Default,
+    Reference,
 }
 
 #[derive(Debug, Args)]
@@ -187,6 +219,14 @@ pub struct ReplayArgs {
     /// Also write the final gallery to this folder (final_features/classes/index.npy).
     #[arg(long)]
     pub dump: Option<PathBuf>,
+    /// Same-camera matches of the query's identity: removed (torchreid) or kept (the
+    /// reference's protocol). Applies when the stream has gallery and query cameras.
+    #[arg(long, value_enum, default_value_t = replay::SameCamera::Remove)]
+    pub same_camera: replay::SameCamera,
+    /// Write the gallery's decision for every row to this JSON file (the reference trace's
+    /// schema; `swarm-sim oracle` compares two). Swarm-ReID only.
+    #[arg(long)]
+    pub trace: Option<PathBuf>,
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -195,6 +235,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Run(args) => run_cmd(args),
         Command::Experiment(args) => experiment_cmd(args),
         Command::Calibrate(args) => calibrate_cmd(args),
+        Command::Oracle(args) => oracle_cmd(args),
     }
 }
 
@@ -472,11 +513,21 @@ fn replay_cmd(args: ReplayArgs) -> anyhow::Result<()> {
         indicatif::ProgressStyle::with_template("{spinner} replay [{bar:40}] {pos}/{len} samples ({per_sec}, {eta})")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let out = replay::replay(&s, args.method, &cfg, |done| bar.set_position(done as u64));
+    if args.trace.is_some() && args.method != Method::SwarmReid {
+        anyhow::bail!(
+            "--trace records the Swarm-ReID gallery's decisions; it has no meaning for --method {}",
+            args.method
+        );
+    }
+    let opts = replay::ReplayOptions { same_camera: args.same_camera, trace: args.trace.is_some() };
+    let out = replay::replay_with(&s, args.method, &cfg, opts, |done| bar.set_position(done as u64));
     bar.finish_and_clear();
     if let Some(dir) = &args.dump {
         replay::dump(dir, &out.snapshot)
             .with_context(|| format!("{}: cannot write the gallery dump", dir.display()))?;
+    }
+    if let (Some(path), Some(trace)) = (&args.trace, &out.trace) {
+        write_json(path, trace)?;
     }
     let mut stdout = std::io::stdout().lock();
     let r = &out.report;
@@ -490,6 +541,9 @@ fn replay_cmd(args: ReplayArgs) -> anyhow::Result<()> {
         writeln!(stdout, "CMC@1 / @5 / @10  {:.3} / {:.3} / {:.3}", r.cmc1, r.cmc5, r.cmc10)?;
         writeln!(stdout, "mAP               {:.3}", r.map)?;
         writeln!(stdout, "strict CMC@1      {:.3} (skipped {:.1}%)", r.strict_cmc1, 100.0 * r.skipped_fraction)?;
+        writeln!(stdout, "strict mAP        {:.3}", r.strict_map)?;
+        writeln!(stdout, "cameras           {}", r.camera_protocol)?;
+        writeln!(stdout, "profile           {}", r.profile)?;
         writeln!(stdout, "classes           {} for {} identities", r.classes, r.identities)?;
         writeln!(stdout, "purity            {:.3}, fragmentation {:.2}", r.purity, r.fragmentation)?;
         writeln!(stdout, "stored / pending  {} / {}", r.stored_samples, r.pending)?;
@@ -497,6 +551,56 @@ fn replay_cmd(args: ReplayArgs) -> anyhow::Result<()> {
         if rejected > 0 {
             writeln!(stdout, "rejected rows     {rejected} {:?}", r.rejected)?;
         }
+    }
+    Ok(())
+}
+
+fn write_json(path: &std::path::Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
+    let text = serde_json::to_string(value)?;
+    std::fs::write(path, text).with_context(|| format!("{}: cannot write", path.display()))
+}
+
+fn oracle_cmd(args: OracleArgs) -> anyhow::Result<()> {
+    let mut cfg = match &args.config {
+        Some(path) => ReplayConfig::load(path)?,
+        None => ReplayConfig::default(),
+    };
+    cfg.gallery.profile = match args.profile {
+        ProfileArg::Default => swarm_reid_core::Profile::Default,
+        ProfileArg::Reference => swarm_reid_core::Profile::Reference,
+    };
+    cfg.validate()?;
+    let theirs = crate::oracle::load(&args.reference)?;
+    let s = stream::load(&args.stream)?;
+    if s.len() != theirs.rows.len() {
+        anyhow::bail!(
+            "{}: {} rows, but the stream in {} has {}",
+            args.reference.display(),
+            theirs.rows.len(),
+            args.stream.display(),
+            s.len()
+        );
+    }
+    let opts = replay::ReplayOptions { same_camera: replay::SameCamera::Keep, trace: true };
+    let out = replay::replay_with(&s, Method::SwarmReid, &cfg, opts, |_| {});
+    let ours = out.trace.context("the replay recorded no trace")?;
+    if let Some(path) = &args.ours {
+        write_json(path, &ours)?;
+    }
+    let cmp = crate::oracle::compare(&ours, &theirs);
+    let mut stdout = std::io::stdout().lock();
+    if args.json {
+        serde_json::to_writer(&mut stdout, &cmp)?;
+        writeln!(stdout)?;
+    } else {
+        writeln!(
+            stdout,
+            "ours: profile {}, {}; reference: {}",
+            out.report.profile,
+            out.report.camera_protocol,
+            args.reference.display()
+        )?;
+        writeln!(stdout, "{cmp}")?;
     }
     Ok(())
 }

@@ -146,7 +146,7 @@ fn comm_name(r: &RunReport) -> String {
 pub fn csv(reports: &[RunReport]) -> String {
     let mut s = String::from(
         "method,people,robots,obstacles,behaviour,comm,radius,optimize,f16,seed,loss,cmc1,cmc5,cmc10,map,strict_cmc1,\
-         skipped_fraction,classes,identities,purity,fragmentation,queries,observations,meetings,meetings_per_sec,\
+         strict_map,skipped_fraction,classes,identities,purity,fragmentation,queries,observations,meetings,meetings_per_sec,\
          mean_meeting_secs,offers,bytes_total,bytes_per_meeting,swarm_id_agreement\n",
     );
     for r in reports {
@@ -154,7 +154,7 @@ pub fn csv(reports: &[RunReport]) -> String {
             if r.comm == Strategy::None { String::new() } else { r.radius.map_or("inf".into(), |v| v.to_string()) };
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3},{:.3},{:.6},{:.6},{},{},{},{:.6},{:.3},{},{},{:.1},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3},{:.3},{:.6},{:.6},{},{},{},{:.6},{:.3},{},{},{:.1},{}",
             r.method,
             r.people,
             r.robots,
@@ -171,6 +171,7 @@ pub fn csv(reports: &[RunReport]) -> String {
             r.cmc10,
             r.map,
             r.strict_cmc1,
+            r.strict_map,
             r.skipped_fraction,
             r.classes,
             r.identities,
@@ -195,6 +196,8 @@ struct Mean {
     n: f64,
     cmc1: f64,
     map: f64,
+    strict_cmc1: f64,
+    strict_map: f64,
     meetings: f64,
     bytes: f64,
     bytes_meeting: f64,
@@ -207,6 +210,8 @@ impl Mean {
         self.n += 1.0;
         self.cmc1 += r.cmc1;
         self.map += r.map;
+        self.strict_cmc1 += r.strict_cmc1;
+        self.strict_map += r.strict_map;
         self.meetings += r.meetings_per_sec;
         self.bytes += r.bytes_total as f64;
         self.bytes_meeting += r.bytes_per_meeting;
@@ -218,8 +223,19 @@ impl Mean {
     fn get(&self, v: f64) -> f64 {
         if self.n > 0.0 { v / self.n } else { f64::NAN }
     }
+    /// `CMC@1 / mAP (strict CMC@1 / strict mAP)`.
     fn pair(&self) -> String {
-        if self.n == 0.0 { "- / -".into() } else { format!("{:.3} / {:.3}", self.get(self.cmc1), self.get(self.map)) }
+        if self.n == 0.0 {
+            "- / -".into()
+        } else {
+            format!(
+                "{:.3} / {:.3} ({:.3} / {:.3})",
+                self.get(self.cmc1),
+                self.get(self.map),
+                self.get(self.strict_cmc1),
+                self.get(self.strict_map)
+            )
+        }
     }
 }
 
@@ -238,7 +254,8 @@ pub fn tables(reports: &[RunReport]) -> String {
     let n_seeds = reports.iter().map(|r| r.seed).collect::<std::collections::BTreeSet<_>>().len();
     let _ = writeln!(
         s,
-        "# Results\n\n{} runs, {} seed(s); every cell is CMC@1 / mAP, the mean over runs (and over the robots of each run). \
+        "# Results\n\n{} runs, {} seed(s); every cell of ours is CMC@1 / mAP (strict CMC@1 / strict mAP: queries whose person \
+         has no class in that robot's gallery count as misses), the mean over runs (and over the robots of each run). \
          Paper values from Tables II-IV of the Swarm-ReID paper.\n",
         reports.len(),
         n_seeds

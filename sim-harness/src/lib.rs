@@ -6,6 +6,7 @@
 pub mod calibrate;
 pub mod cli;
 pub mod experiment;
+pub mod oracle;
 pub mod replay;
 pub mod socket;
 pub mod stream;

@@ -12,8 +12,8 @@ use std::path::Path;
 use swarm_reid_core::config::Checker;
 use swarm_reid_core::eval;
 use swarm_reid_core::{
-    BaselineConfig, ConfigErrors, ExchangeConfig, GalleryConfig, GallerySnapshot, Observation, ObservationId,
-    RejectReason, RobotId, SampleMeta, SimTime, TrackId, kernels,
+    BaselineConfig, ConfigErrors, Engine, ExchangeConfig, GalleryConfig, GallerySnapshot, Observation, ObservationId,
+    RejectReason, RobotId, SampleMeta, SimTime, SwarmReidGallery, TrackId, kernels,
 };
 
 pub use swarm_reid_core::Method;
@@ -62,6 +62,35 @@ impl ReplayConfig {
     }
 }
 
+/// Whether gallery samples of the query's identity seen by the query's camera count when a
+/// query is ranked (only when the stream gives both cameras).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum SameCamera {
+    /// Removed first, as torchreid's `eval_market1501` does.
+    #[default]
+    Remove,
+    /// Kept, as the reference implementation's evaluation does.
+    Keep,
+}
+
+impl SameCamera {
+    pub fn protocol(self) -> &'static str {
+        match self {
+            SameCamera::Remove => "same-camera matches removed (torchreid)",
+            SameCamera::Keep => "same-camera matches kept (the reference's protocol)",
+        }
+    }
+}
+
+/// How to replay, beside the config.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ReplayOptions {
+    pub same_camera: SameCamera,
+    /// Record the gallery's decision trace (Swarm-ReID only).
+    pub trace: bool,
+}
+
 /// The figures of one replay. Timing fields aside, a pure function of (stream, method, config).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct ReplayReport {
@@ -77,7 +106,14 @@ pub struct ReplayReport {
     pub cmc: Vec<f64>,
     pub map: f64,
     pub strict_cmc1: f64,
+    /// mAP with the skipped queries counted as AP 0.
+    pub strict_map: f64,
     pub skipped_fraction: f64,
+    /// How same-camera matches were treated (see [`SameCamera`]); "no cameras" when the stream
+    /// has none.
+    pub camera_protocol: &'static str,
+    /// The gallery profile (`default` or `reference`).
+    pub profile: &'static str,
     pub classes: usize,
     pub identities: usize,
     pub purity: f64,
@@ -99,45 +135,55 @@ pub struct ReplayReport {
     pub wall_secs: f64,
 }
 
-/// A finished replay: the report and the final gallery.
+/// A finished replay: the report, the final gallery and, when asked for, the decision trace.
 #[derive(Debug)]
 pub struct ReplayOutcome {
     pub report: ReplayReport,
     pub snapshot: GallerySnapshot,
+    pub trace: Option<crate::oracle::DecisionTrace>,
 }
 
 /// Run one gallery over `stream`. `progress` is called with the number of rows done.
+pub fn replay(stream: &Stream, method: Method, cfg: &ReplayConfig, progress: impl FnMut(usize)) -> ReplayOutcome {
+    replay_with(stream, method, cfg, ReplayOptions::default(), progress)
+}
+
+/// [`replay`] with its options. A trace needs the Swarm-ReID method (the caller checks).
 #[allow(clippy::disallowed_methods)] // wall-clock timing of the run is reported, never used
-pub fn replay(stream: &Stream, method: Method, cfg: &ReplayConfig, mut progress: impl FnMut(usize)) -> ReplayOutcome {
+pub fn replay_with(
+    stream: &Stream,
+    method: Method,
+    cfg: &ReplayConfig,
+    opts: ReplayOptions,
+    mut progress: impl FnMut(usize),
+) -> ReplayOutcome {
     let started = std::time::Instant::now();
     let robot = RobotId(0);
-    let mut g = method.engine(robot, stream.dim, &cfg.gallery, &cfg.baseline, &ExchangeConfig::default());
-    let mut decisions: BTreeMap<&'static str, u64> = BTreeMap::new();
-    for i in 0..stream.len() {
-        let meta = SampleMeta {
-            id: ObservationId(i as u64),
-            origin: robot,
-            joints_visible: stream.joints[i],
-            observed_at: SimTime::from_secs_f64(i as f64 / cfg.rate_hz),
-            track: stream.tracks.as_ref().map(|t| TrackId(t[i] as u64)),
-        };
-        let d = g.observe(meta.observed_at, Observation { embedding: stream.row(i).to_vec(), meta });
-        *decisions.entry(d.outcome()).or_default() += 1;
-        if i % 4096 == 4095 {
-            progress(i + 1);
-        }
-    }
-    progress(stream.len());
+    let traced = opts.trace && method == Method::SwarmReid;
+    let xcfg = ExchangeConfig::default();
+    let (decisions, snapshot, stats, recorded) = if traced {
+        let mut g = SwarmReidGallery::new(robot, stream.dim, cfg.gallery.clone(), xcfg);
+        g.trace_on();
+        let decisions = feed(&mut g, stream, cfg, &mut progress);
+        let (classes, pool) = g.ordered_contents();
+        (decisions, g.snapshot(), g.stats().clone(), Some((g.take_trace(), classes, pool)))
+    } else {
+        let mut g = method.engine(robot, stream.dim, &cfg.gallery, &cfg.baseline, &xcfg);
+        let decisions = feed(g.as_mut(), stream, cfg, &mut progress);
+        (decisions, g.snapshot(), g.stats().clone(), None)
+    };
     let ingest_secs = started.elapsed().as_secs_f64();
-    let snapshot = g.snapshot();
     let mut labelled = eval::label_snapshot(&snapshot, |m| stream.ids[m.id.0 as usize]);
-    if let Some(cams) = &stream.cams {
+    let filter = opts.same_camera == SameCamera::Remove;
+    if let (Some(cams), true) = (&stream.cams, filter) {
         labelled.cams = Some(gallery_rows(&snapshot).iter().map(|&r| cams[r]).collect());
     }
     let (queries, labels, cams, invalid) = valid_queries(stream);
+    let cams = cams.filter(|_| filter);
+    let camera_protocol =
+        if stream.cams.is_some() && stream.query_cams.is_some() { opts.same_camera.protocol() } else { "no cameras" };
     let scores = eval::evaluate(&labelled, &queries, &labels, cams.as_deref(), cfg.max_rank);
     let quality = eval::quality(&labelled);
-    let stats = g.stats();
     let report = ReplayReport {
         method: method.as_str(),
         samples: stream.len(),
@@ -150,7 +196,10 @@ pub fn replay(stream: &Stream, method: Method, cfg: &ReplayConfig, mut progress:
         cmc: scores.cmc.clone(),
         map: scores.map,
         strict_cmc1: scores.strict_cmc1,
+        strict_map: scores.strict_map,
         skipped_fraction: scores.skipped_fraction,
+        camera_protocol,
+        profile: if method == Method::SwarmReid { cfg.gallery.profile.as_str() } else { "-" },
         classes: quality.classes,
         identities: quality.identities,
         purity: quality.purity,
@@ -165,7 +214,38 @@ pub fn replay(stream: &Stream, method: Method, cfg: &ReplayConfig, mut progress:
         samples_per_sec: if ingest_secs > 0.0 { stream.len() as f64 / ingest_secs } else { 0.0 },
         wall_secs: started.elapsed().as_secs_f64(),
     };
-    ReplayOutcome { report, snapshot }
+    let trace = recorded.map(|(t, classes, pool)| {
+        let settings = serde_json::to_value(&cfg.gallery).unwrap_or_default();
+        crate::oracle::from_core(&t, &classes, &pool, &report, settings)
+    });
+    ReplayOutcome { report, snapshot, trace }
+}
+
+/// Row `i` of the stream as observation `i` of robot 0 at `i / rate_hz`; the decisions by
+/// outcome.
+fn feed(
+    g: &mut dyn Engine,
+    stream: &Stream,
+    cfg: &ReplayConfig,
+    progress: &mut impl FnMut(usize),
+) -> BTreeMap<&'static str, u64> {
+    let mut decisions: BTreeMap<&'static str, u64> = BTreeMap::new();
+    for i in 0..stream.len() {
+        let meta = SampleMeta {
+            id: ObservationId(i as u64),
+            origin: g.robot(),
+            joints_visible: stream.joints[i],
+            observed_at: SimTime::from_secs_f64(i as f64 / cfg.rate_hz),
+            track: stream.tracks.as_ref().map(|t| TrackId(t[i] as u64)),
+        };
+        let d = g.observe(meta.observed_at, Observation { embedding: stream.row(i).to_vec(), meta });
+        *decisions.entry(d.outcome()).or_default() += 1;
+        if i % 4096 == 4095 {
+            progress(i + 1);
+        }
+    }
+    progress(stream.len());
+    decisions
 }
 
 /// Normalised query rows, their labels and cameras; rows that cannot be normalised are left out

@@ -259,6 +259,10 @@ pub struct CurvePoint {
     pub t_secs: f64,
     pub cmc1: f64,
     pub map: f64,
+    #[serde(default)]
+    pub strict_cmc1: f64,
+    #[serde(default)]
+    pub strict_map: f64,
 }
 
 /// The figures of one run. Timing fields aside, a pure function of the config.
@@ -284,6 +288,9 @@ pub struct RunReport {
     pub cmc10: f64,
     pub map: f64,
     pub strict_cmc1: f64,
+    /// mAP with the skipped queries counted as AP 0.
+    #[serde(default)]
+    pub strict_map: f64,
     pub skipped_fraction: f64,
     pub classes: f64,
     pub identities: f64,
@@ -326,6 +333,7 @@ fn score(galleries: &[LabelledGallery], queries: &[&Query]) -> (eval::Scores, Ve
         cmc: vec![0.0; 20],
         map: 0.0,
         strict_cmc1: 0.0,
+        strict_map: 0.0,
         skipped_fraction: 0.0,
         queries: labels.len(),
         evaluated: 0,
@@ -337,6 +345,7 @@ fn score(galleries: &[LabelledGallery], queries: &[&Query]) -> (eval::Scores, Ve
                 cmc: vec![0.0; 20],
                 map: 0.0,
                 strict_cmc1: 0.0,
+                strict_map: 0.0,
                 skipped_fraction: 1.0,
                 queries: labels.len(),
                 evaluated: 0,
@@ -349,6 +358,7 @@ fn score(galleries: &[LabelledGallery], queries: &[&Query]) -> (eval::Scores, Ve
         }
         mean.map += s.map;
         mean.strict_cmc1 += s.strict_cmc1;
+        mean.strict_map += s.strict_map;
         mean.skipped_fraction += s.skipped_fraction;
         mean.evaluated += s.evaluated;
         quality.push(eval::quality(g));
@@ -357,6 +367,7 @@ fn score(galleries: &[LabelledGallery], queries: &[&Query]) -> (eval::Scores, Ve
     mean.cmc.iter_mut().for_each(|v| *v /= n);
     mean.map /= n;
     mean.strict_cmc1 /= n;
+    mean.strict_map /= n;
     mean.skipped_fraction /= n;
     (mean, quality)
 }
@@ -458,7 +469,13 @@ pub fn drive(cfg: &RunConfig, world: &mut World, fleet: &mut dyn Fleet, progress
             let stride = seen.len().div_ceil(cfg.curve_queries).max(1);
             let sub: Vec<&Query> = seen.into_iter().step_by(stride).collect();
             let (s, _) = score(&galleries, &sub);
-            curve.push(CurvePoint { t_secs: now.as_secs_f64(), cmc1: s.cmc_at(1), map: s.map });
+            curve.push(CurvePoint {
+                t_secs: now.as_secs_f64(),
+                cmc1: s.cmc_at(1),
+                map: s.map,
+                strict_cmc1: s.strict_cmc1,
+                strict_map: s.strict_map,
+            });
         }
         if step % 50 == 0 {
             progress(step as f64 / steps as f64);
@@ -472,7 +489,13 @@ pub fn drive(cfg: &RunConfig, world: &mut World, fleet: &mut dyn Fleet, progress
     let snaps = fleet.snapshots();
     let galleries: Vec<_> = snaps.iter().map(|s| label(s, &truth)).collect();
     let (s, quality) = score(&galleries, &final_q);
-    curve.push(CurvePoint { t_secs: end.as_secs_f64(), cmc1: s.cmc_at(1), map: s.map });
+    curve.push(CurvePoint {
+        t_secs: end.as_secs_f64(),
+        cmc1: s.cmc_at(1),
+        map: s.map,
+        strict_cmc1: s.strict_cmc1,
+        strict_map: s.strict_map,
+    });
     let n = quality.len().max(1) as f64;
     let mean = |f: &dyn Fn(&eval::Quality) -> f64| quality.iter().map(f).sum::<f64>() / n;
     let traffic = fleet.traffic();
@@ -495,6 +518,7 @@ pub fn drive(cfg: &RunConfig, world: &mut World, fleet: &mut dyn Fleet, progress
         cmc10: s.cmc_at(10),
         map: s.map,
         strict_cmc1: s.strict_cmc1,
+        strict_map: s.strict_map,
         skipped_fraction: s.skipped_fraction,
         classes: mean(&|q| q.classes as f64),
         identities: mean(&|q| q.identities as f64),

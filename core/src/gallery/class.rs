@@ -80,6 +80,7 @@ impl Class {
         &self.metas
     }
 
+    #[cfg(test)]
     pub fn weight(&self, m: usize) -> f32 {
         self.weights[m]
     }
@@ -388,8 +389,10 @@ impl OtherCache {
         let mut sims = vec![0.0f32; n * stride];
         let mut exps = vec![0.0f64; n * stride];
         for r in 0..n {
-            sims[r * stride..r * stride + self.stride].copy_from_slice(&self.sims[r * self.stride..(r + 1) * self.stride]);
-            exps[r * stride..r * stride + self.stride].copy_from_slice(&self.exps[r * self.stride..(r + 1) * self.stride]);
+            sims[r * stride..r * stride + self.stride]
+                .copy_from_slice(&self.sims[r * self.stride..(r + 1) * self.stride]);
+            exps[r * stride..r * stride + self.stride]
+                .copy_from_slice(&self.exps[r * self.stride..(r + 1) * self.stride]);
         }
         self.sims = sims;
         self.exps = exps;

@@ -142,7 +142,13 @@ impl EvictionInput<'_> {
                 }
                 let (lo, hi) = (centre[m] - reach[m], centre[m] + reach[m]);
                 let l = self.zo[m].ln();
-                let t = if l < lo { lo - l } else if l > hi { l - hi } else { 0.0 };
+                let t = if l < lo {
+                    lo - l
+                } else if l > hi {
+                    l - hi
+                } else {
+                    0.0
+                };
                 let q = 1.0 / (2.0 + t.exp() + (-t).exp());
                 let mean_other = self.yo[m] / self.zo[m];
                 q * (1.0 + (lo - mean_other).abs().max((hi - mean_other).abs()))
@@ -183,7 +189,11 @@ impl EvictionInput<'_> {
         let ln_inv_n = -(self.n_classes as f64).ln();
         let mut best = (f64::NEG_INFINITY, u64::MAX, 0);
         for x in 0..self.n {
-            let h = if self.n_classes > 1 { entropy(self.zo[x], self.yo[x], (a[x] / norm - 1.0) * self.inv_nu) } else { 0.0 };
+            let h = if self.n_classes > 1 {
+                entropy(self.zo[x], self.yo[x], (a[x] / norm - 1.0) * self.inv_nu)
+            } else {
+                0.0
+            };
             let score = self.gamma * h * ln_inv_n - (1.0 - self.gamma) * f64::from(self.div[x]);
             if score > best.0 || (score == best.0 && self.stamps[x] < best.1) {
                 best = (score, self.stamps[x], x);
@@ -324,4 +334,185 @@ fn other_mass(class: &Class, own: usize, n_classes: usize, inv_nu: f64) -> (Vec<
         yo[m] = y;
     }
     (zo, yo)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::SplitMix64;
+    use proptest::prelude::*;
+
+    /// A random class of `n` members around one centre, `others` other centroids (some near it,
+    /// for ambiguous members), weights of 9 to 17 joints, stamps a permutation.
+    struct Case {
+        dim: usize,
+        members: Vec<Vec<f32>>,
+        weights: Vec<f32>,
+        others: Vec<Vec<f32>>,
+        stamps: Vec<u64>,
+        gamma: f64,
+        inv_nu: f64,
+    }
+
+    fn unit(mut v: Vec<f32>) -> Vec<f32> {
+        assert!(kernels::normalize(&mut v));
+        v
+    }
+
+    fn case(seed: u64, n: usize, others: usize, dim: usize, spread: f32) -> Case {
+        let mut rng = SplitMix64::new(seed);
+        let centre = rng.unit(dim);
+        let noisy = |rng: &mut SplitMix64, c: &[f32], s: f32| {
+            unit(c.iter().map(|x| x + s * rng.normal() as f32 / (dim as f32).sqrt()).collect())
+        };
+        let members = (0..n).map(|_| noisy(&mut rng, &centre, spread)).collect();
+        let others = (0..others)
+            .map(|k| if k % 3 == 0 { noisy(&mut rng, &centre, 2.0 * spread) } else { rng.unit(dim) })
+            .collect();
+        let weights = (0..n).map(|_| (9 + rng.below(9)) as f32 / 17.0).collect();
+        let mut stamps: Vec<u64> = (0..n as u64).collect();
+        for i in (1..n).rev() {
+            stamps.swap(i, rng.below(i + 1));
+        }
+        let nu = [0.05, 0.1, 0.2][rng.below(3)];
+        Case { dim, members, weights, others, stamps, gamma: 0.6, inv_nu: 1.0 / nu }
+    }
+
+    fn dot32(a: &[f32], b: &[f32]) -> f32 {
+        kernels::dot(a, b)
+    }
+
+    /// The fast path's inputs, as the gallery builds them (f32 products, cached exponentials).
+    fn run(c: &Case, check: impl FnOnce(&EvictionInput)) {
+        let n = c.members.len();
+        let gram: Vec<f32> = (0..n)
+            .flat_map(|a| (0..n).map(move |b| (a, b)))
+            .map(|(a, b)| dot32(&c.members[a], &c.members[b]))
+            .collect();
+        let div: Vec<f32> = (0..n)
+            .map(|m| {
+                let near = (0..n)
+                    .filter(|&j| j != m)
+                    .map(|j| gram[m * n + j])
+                    .filter(|&s| s < 1.0)
+                    .fold(f32::NEG_INFINITY, f32::max);
+                if near.is_finite() { 1.0 - near } else { 2.0 }
+            })
+            .collect();
+        let (mut zo, mut yo) = (vec![0.0; n], vec![0.0; n]);
+        for m in 0..n {
+            for o in &c.others {
+                let s = dot32(&c.members[m], o);
+                let e = shifted_exp(s, c.inv_nu);
+                zo[m] += e;
+                yo[m] += e * ((f64::from(s) - 1.0) * c.inv_nu);
+            }
+        }
+        let input = EvictionInput {
+            n,
+            gram: &gram,
+            stride: n,
+            weights: &c.weights,
+            div: &div,
+            stamps: &c.stamps,
+            zo: &zo,
+            yo: &yo,
+            n_classes: c.others.len() + 1,
+            gamma: c.gamma,
+            inv_nu: c.inv_nu,
+        };
+        check(&input);
+    }
+
+    /// The reference's computation, literally: for each candidate, the class without it, its
+    /// weighted centroid, every other member's softmax over the cosine distances to all
+    /// centroids, the entropy in bits summed, the diversity term weighted by log2 N; the first
+    /// minimum in list (stamp) order. Returns the victim and the gap to the runner-up.
+    fn literal(c: &Case) -> (usize, f64) {
+        let n = c.members.len();
+        let nc = c.others.len() + 1;
+        let f = |v: &[f32]| v.iter().map(|&x| f64::from(x)).collect::<Vec<f64>>();
+        let cos = |a: &[f64], b: &[f64]| {
+            let d: f64 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+            let na: f64 = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let nb: f64 = b.iter().map(|x| x * x).sum::<f64>().sqrt();
+            d / (na * nb)
+        };
+        let xs: Vec<Vec<f64>> = c.members.iter().map(|m| f(m)).collect();
+        let os: Vec<Vec<f64>> = c.others.iter().map(|o| f(o)).collect();
+        let nu = 1.0 / c.inv_nu;
+        let alpha2 = (nc as f64).log2() * (1.0 - c.gamma);
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by_key(|&m| c.stamps[m]);
+        let mut scores = Vec::new();
+        for &x in &order {
+            let mut centroid = vec![0.0f64; c.dim];
+            let mut wsum = 0.0;
+            for m in (0..n).filter(|&m| m != x) {
+                let w = f64::from(c.weights[m]);
+                wsum += w;
+                for (cj, v) in centroid.iter_mut().zip(&xs[m]) {
+                    *cj += w * v;
+                }
+            }
+            centroid.iter_mut().for_each(|v| *v /= wsum);
+            let mut h = 0.0;
+            for m in (0..n).filter(|&m| m != x) {
+                let mut d = vec![1.0 - cos(&xs[m], &centroid)];
+                d.extend(os.iter().map(|o| 1.0 - cos(&xs[m], o)));
+                let e: Vec<f64> = d.iter().map(|v| (-v / nu).exp()).collect();
+                let z: f64 = e.iter().sum();
+                h -= e.iter().map(|v| v / z).filter(|&p| p > 0.0).map(|p| p * p.log2()).sum::<f64>();
+            }
+            let div = (0..n)
+                .filter(|&j| j != x)
+                .map(|j| 1.0 - cos(&xs[x], &xs[j]))
+                .filter(|&v| v > 0.0)
+                .fold(f64::INFINITY, f64::min);
+            scores.push((x, c.gamma * h + alpha2 * div.min(2.0)));
+        }
+        let best = scores.iter().copied().fold((usize::MAX, f64::INFINITY), |b, s| if s.1 < b.1 { s } else { b });
+        let gap = scores.iter().filter(|s| s.0 != best.0).map(|s| s.1 - best.1).fold(f64::INFINITY, f64::min);
+        (best.0, gap)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 3000, ..ProptestConfig::default() })]
+
+        /// The screened rule removes the member the exact closed form removes, and that is the
+        /// member the reference's literal computation removes wherever its two best scores are
+        /// not a floating-point tie (f32 products here, f64 there).
+        #[test]
+        fn the_fast_eviction_is_the_literal_rule(
+            seed in any::<u64>(), n in 3usize..40, others in 0usize..12, dim in 4usize..24, spread in 0.1f32..1.2,
+        ) {
+            let c = case(seed, n, others, dim, spread);
+            let (want, gap) = literal(&c);
+            run(&c, |input| {
+                let exact = input.victim_exact();
+                assert_eq!(input.victim(), exact, "screened vs exact");
+                if gap > 1e-5 {
+                    assert_eq!(exact, want, "closed form vs literal (gap {gap})");
+                }
+            });
+        }
+    }
+
+    /// The screen scores few candidates exactly on a class like the gallery's (51 members, 50
+    /// classes): it is what makes the rule cheap.
+    #[test]
+    fn the_screen_leaves_few_candidates() {
+        let mut scored = Vec::new();
+        for seed in 0..20 {
+            let c = case(seed, 51, 49, 64, 0.6);
+            run(&c, |input| {
+                let (v, k) = input.victim_screened();
+                assert_eq!(v, input.victim_exact());
+                scored.push(k);
+            });
+        }
+        scored.sort_unstable();
+        eprintln!("candidates scored exactly, of 51: {scored:?}");
+        assert!(scored[scored.len() / 2] <= 3, "median candidates scored exactly: {scored:?}");
+    }
 }

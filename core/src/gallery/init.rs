@@ -234,11 +234,8 @@ impl SwarmReidGallery {
         self.seed_unknowns(&left_rows, &left_metas);
         if let Some(t) = self.trace.as_mut() {
             t.row.init_end = true;
-            let classes = self
-                .classes
-                .iter()
-                .map(|c| (c.key, c.in_order().iter().map(|&m| c.metas()[m].id).collect()))
-                .collect();
+            let classes =
+                self.classes.iter().map(|c| (c.key, c.in_order().iter().map(|&m| c.metas()[m].id).collect())).collect();
             t.trace.init = Some(InitTrace {
                 end: t.row.id,
                 classes,

@@ -148,10 +148,8 @@ impl SwarmReidGallery {
 
     /// Start recording a [`Trace`] of every decision (for the differential oracle).
     pub fn trace_on(&mut self) {
-        self.trace = Some(Box::new(Tracer {
-            trace: Trace::default(),
-            row: RowTrace::new(ObservationId(0), Stage::Init),
-        }));
+        self.trace =
+            Some(Box::new(Tracer { trace: Trace::default(), row: RowTrace::new(ObservationId(0), Stage::Init) }));
     }
 
     /// The trace recorded so far (empty if tracing is off); tracing goes on.
@@ -162,7 +160,8 @@ impl SwarmReidGallery {
     /// The classes in gallery order with their members in insertion order (the reference's
     /// list orders), and the unknown buffer oldest first.
     pub fn ordered_contents(&self) -> (Vec<(ClassKey, Vec<SampleMeta>)>, Vec<SampleMeta>) {
-        let classes = self.classes.iter().map(|c| (c.key, c.in_order().iter().map(|&m| c.metas()[m]).collect())).collect();
+        let classes =
+            self.classes.iter().map(|c| (c.key, c.in_order().iter().map(|&m| c.metas()[m]).collect())).collect();
         (classes, self.unknowns.iter().map(|e| *e.1).collect())
     }
 
@@ -174,7 +173,10 @@ impl SwarmReidGallery {
             t.row.joint_fraction = self.cfg.joint_fraction(joints);
         }
         if joints == 0 {
-            self.note_outcome(RowOutcome::Filtered(Filter::NoPerson));
+            // The reference's initial stage has one gate (`check_person`) for every row with
+            // too few joints; its incremental stage first drops rows with none.
+            let filter = if self.phase == Phase::Init { Filter::TooFewJoints } else { Filter::NoPerson };
+            self.note_outcome(RowOutcome::Filtered(filter));
             return Decision::Filtered;
         }
         match self.phase {

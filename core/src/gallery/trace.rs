@@ -49,8 +49,14 @@ pub enum RowOutcome {
     Filtered(Filter),
     /// Initial stage: joined candidate `candidate` (creation serial); `class` is the class
     /// counter it was given on reaching `min_class_size`, if it has.
-    Candidate { candidate: u64, class: Option<u32>, became_class: bool },
-    Accepted { class: ClassKey },
+    Candidate {
+        candidate: u64,
+        class: Option<u32>,
+        became_class: bool,
+    },
+    Accepted {
+        class: ClassKey,
+    },
     Unknown,
 }
 

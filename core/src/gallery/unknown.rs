@@ -257,7 +257,12 @@ impl SwarmReidGallery {
             groups.push((None, noise.clone()));
         }
         groups.extend(
-            labels.clusters().into_iter().enumerate().filter(|(_, m)| m.len() >= self.cfg.min_class_size).map(|(l, m)| (Some(l), m)),
+            labels
+                .clusters()
+                .into_iter()
+                .enumerate()
+                .filter(|(_, m)| m.len() >= self.cfg.min_class_size)
+                .map(|(l, m)| (Some(l), m)),
         );
         let mut clusters = Vec::with_capacity(groups.len());
         for (label, members) in groups {
