@@ -1,12 +1,16 @@
-//! Criterion benchmarks of the core's hot paths (issue targets in brackets):
-//! - `kernels/*`: plain slices against nalgebra for the two shapes of similarity work;
+//! Criterion benchmarks of the core's hot paths:
+//! - `kernels/*`: plain slices, the SIMD kernels and nalgebra's blocked product for the shapes
+//!   of similarity work (one vector against 50 rows, a thin 51 x 50 product as the eviction
+//!   cache makes, a 1,000 x 1,000 Gram matrix);
 //! - `gallery/observe_*`: one sample's classify + optimise against 50 classes x 50 members x
-//!   512-d [<= 20 us median], on a stream that jumps between people at random and on one that
-//!   dwells on a person for a run of frames;
-//! - `dbscan/1000x512` [<= 10 ms];
-//! - `merge/*`: a 50-class offer, first contact and repeated [<= 1 ms].
+//!   512-d, on a stream that jumps between people at random and on one that dwells on a person
+//!   for a run of frames;
+//! - `dbscan/1000x512`;
+//! - `merge/*`: a 50-class offer, first contact and repeated (the merged gallery is returned, so
+//!   its drop falls outside the timed region).
 //!
-//! Run: `cargo bench -p swarm-reid-core`.
+//! Run: `cargo bench -p swarm-reid-core`; `scripts/bench-core.sh` runs it beside the previous
+//! main's build and prints the ratios.
 
 #![allow(clippy::unwrap_used)] // a test: a failed unwrap is a failed test
 
@@ -73,8 +77,16 @@ fn bench_kernels(c: &mut Criterion) {
     group.bench_function("dots_50x512/slices", |b| {
         b.iter(|| kernels::dots_rows_slices(black_box(&rows), black_box(&x), &mut out))
     });
-    group.bench_function("dots_50x512/nalgebra", |b| {
+    group.bench_function("dots_50x512/simd", |b| {
         b.iter(|| kernels::dots_rows(black_box(&rows), black_box(&x), &mut out))
+    });
+    let members: Vec<f32> = (0..51).flat_map(|_| rng.unit(D)).collect();
+    let mut thin = vec![0.0f32; 51 * 50];
+    group.bench_function("thin_51x50x512/blocked", |b| {
+        b.iter(|| kernels::gemm_nt_blocked(black_box(&members), &rows, D, &mut thin))
+    });
+    group.bench_function("thin_51x50x512/simd", |b| {
+        b.iter(|| kernels::gemm_nt(black_box(&members), &rows, D, &mut thin))
     });
     let a: Vec<f32> = (0..1000).flat_map(|_| rng.unit(D)).collect();
     let mut gram = vec![0.0f32; 1000 * 1000];
@@ -134,13 +146,27 @@ fn bench_merge(c: &mut Criterion) {
     let (b, _, _) = full_gallery(2, 4);
     let mut group = c.benchmark_group("merge");
     group.bench_function("offer_50_classes/first_contact", |bch| {
-        bch.iter_batched(|| b.clone(), |mut b| black_box(b.merge(SimTime(2), &offer)), BatchSize::LargeInput)
+        bch.iter_batched(
+            || b.clone(),
+            |mut b| {
+                let r = b.merge(SimTime(2), &offer);
+                (b, black_box(r))
+            },
+            BatchSize::LargeInput,
+        )
     });
     let mut merged = b.clone();
     let r = merged.merge(SimTime(2), &offer);
     assert_eq!(r.classes_added, 50);
     group.bench_function("offer_50_classes/repeat", |bch| {
-        bch.iter_batched(|| merged.clone(), |mut b| black_box(b.merge(SimTime(3), &offer)), BatchSize::LargeInput)
+        bch.iter_batched(
+            || merged.clone(),
+            |mut b| {
+                let r = b.merge(SimTime(3), &offer);
+                (b, black_box(r))
+            },
+            BatchSize::LargeInput,
+        )
     });
     group.finish();
 }

@@ -136,6 +136,12 @@ pub struct GalleryConfig {
     /// class's centroid within this cosine distance. Without it, a new person whose similarity
     /// gap between the two nearest classes happens to reach `nu * ln(tau)` is absorbed.
     pub accept_max_distance: Option<f32>,
+    /// *chosen*, default profile: while the gallery has fewer than `min_classes` classes, a
+    /// sample is accepted only if the top class's centroid is within this cosine distance
+    /// (`"none"`: no bound). A young gallery's few classes otherwise absorb newcomers through
+    /// the ratio test, which has no absolute bound.
+    #[serde(with = "opt_limit")]
+    pub bootstrap_max_distance: Option<f64>,
     /// Run DBSCAN on the unknown buffer after this many new unknowns.
     pub cluster_every: usize,
     /// DBSCAN neighbourhood radius (cosine distance).
@@ -173,6 +179,7 @@ impl Default for GalleryConfig {
             nu: 0.1,
             tau: 2.0,
             accept_max_distance: None,
+            bootstrap_max_distance: None,
             cluster_every: 100,
             dbscan_eps: 0.1,
             dbscan_min_samples: 2,
@@ -208,6 +215,9 @@ impl GalleryConfig {
         if let Some(d) = self.accept_max_distance {
             c.range("accept_max_distance", f64::from(d), 0.0, 2.0);
         }
+        if let Some(d) = self.bootstrap_max_distance {
+            c.range("bootstrap_max_distance", d, 0.0, 2.0);
+        }
         c.at_least("cluster_every", self.cluster_every, 1);
         c.range("dbscan_eps", f64::from(self.dbscan_eps), 0.0, 2.0);
         c.at_least("dbscan_min_samples", self.dbscan_min_samples, 1);
@@ -225,6 +235,7 @@ impl GalleryConfig {
                 ("init_timeout_secs", self.init_timeout_secs != d.init_timeout_secs),
                 ("unknown_capacity", self.unknown_capacity != d.unknown_capacity),
                 ("accept_max_distance", self.accept_max_distance != d.accept_max_distance),
+                ("bootstrap_max_distance", self.bootstrap_max_distance != d.bootstrap_max_distance),
             ];
             for (field, set) in only_default {
                 c.check(!set, field, "has no effect with profile = \"reference\" (leave it at its default)");
@@ -251,6 +262,11 @@ impl GalleryConfig {
     /// The initialisation time-out, if this profile has one.
     pub(crate) fn init_timeout(&self) -> Option<f64> {
         (self.profile == Profile::Default).then_some(self.init_timeout_secs)
+    }
+
+    /// The bootstrapping gate's distance, while the gallery has `classes` classes.
+    pub(crate) fn bootstrap_gate(&self, classes: usize) -> Option<f64> {
+        if self.profile == Profile::Default && classes < self.min_classes { self.bootstrap_max_distance } else { None }
     }
 
     /// Samples the unknown buffer (and the candidates) may hold, if bounded.

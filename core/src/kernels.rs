@@ -2,29 +2,186 @@
 //!
 //! Every vector the core stores is unit norm, so a cosine similarity is a dot product and a
 //! cosine distance is `1 - dot`. Two shapes of work exist:
-//! - one vector against a few rows (classify, the diversity gate): [`dots_rows`], through
-//!   nalgebra's `gemv_tr`, a few per cent faster than a loop of [`dot`] (plain slices, 16
-//!   independent accumulators that the compiler vectorises);
-//! - many rows against many rows (DBSCAN's neighbourhoods, the eviction cache, evaluation):
-//!   [`gemm_nt`], through `nalgebra`'s `gemm`, which hands dynamically sized `f32` products to
+//! - one vector against a few rows (classify, the diversity gate, neighbour searches, the
+//!   eviction cache's columns): [`dot`], [`dots_rows`], and [`gemm_nt`] when one side is thin,
+//!   through explicit SIMD: four fused multiply-add accumulators in the widest vector unit the
+//!   CPU has (AVX-512, AVX2+FMA, or the SSE2 baseline), chosen at run time by `pulp`, so one
+//!   portable binary runs at the machine's speed. The compiler alone cannot do it: without
+//!   `-C target-cpu` it may only use SSE2, and Rust never reassociates or contracts float
+//!   arithmetic, so a plain loop is one latency-bound chain of separate multiplies and adds.
+//!   `pulp` (the SIMD layer of the `faer` linear algebra stack) gives this with no `unsafe` here;
+//!   hand-written `std::arch` would need it;
+//! - many rows against many rows (DBSCAN's neighbourhoods, evaluation, offers' placement):
+//!   [`gemm_nt`] through `nalgebra`'s `gemm`, which hands dynamically sized `f32` products to
 //!   `matrixmultiply` (cache-blocked, with run-time AVX/FMA dispatch).
 //!
-//! `benches/core.rs` measures both choices for both shapes (`kernels/*`); the README records the
-//! figures. Results are bit-for-bit repeatable on one machine; across machines with different
-//! vector units the last bits of `gemm_nt` may differ (its summation order follows the kernel
-//! that `matrixmultiply` picks at run time).
+//! `benches/core.rs` measures the choices for both shapes (`kernels/*`); the README records the
+//! figures. Results are bit-for-bit repeatable on one machine; machines with different vector
+//! units sum in different orders, so the last bits (and decisions at exact ties) may differ.
 
-use nalgebra::{DMatrixView, DMatrixViewMut, DVectorView, DVectorViewMut};
+use nalgebra::{DMatrixView, DMatrixViewMut};
+use pulp::{Arch, Simd, WithSimd};
+use std::sync::LazyLock;
 
 const LANES: usize = 16;
-/// Products with a side this small skip `nalgebra` (see [`gemm_nt`]).
+/// A product with a side at most this wide runs one SIMD pass per row of the other side (no
+/// packing); wider ones go to `matrixmultiply`. Below `SMALL` rows nalgebra's own loops would
+/// take it (see [`gemm_nt`]).
+const THIN: usize = 96;
 const SMALL: usize = 8;
+
+/// The vector unit, detected once.
+static ARCH: LazyLock<Arch> = LazyLock::new(Arch::new);
+
+/// Every dot product the kernels compute is summed the same way, whichever kernel computes it:
+/// one vector accumulator over the vector-width chunks in order, the lanes reduced, then the
+/// tail elements added one by one with fused multiply-adds. So `dot(a, b)`, an entry of
+/// [`dots_rows`] and an entry of [`gemm_nt`]'s thin path are the same bits. Independent pairs
+/// are interleaved (4 rows, or 4 x 4 pairs) so the accumulators' latency overlaps.
+#[inline(always)]
+fn finish<S: Simd>(simd: S, acc: S::f32s, a_tail: &[f32], b_tail: &[f32]) -> f32 {
+    let mut total = simd.reduce_sum_f32s(acc);
+    for (p, q) in a_tail.iter().zip(b_tail) {
+        total = p.mul_add(*q, total);
+    }
+    total
+}
+
+/// Dot products of `x` with every row of `rows`.
+struct Dots<'a> {
+    rows: &'a [f32],
+    x: &'a [f32],
+    out: &'a mut [f32],
+}
+
+impl WithSimd for Dots<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        let d = self.x.len();
+        if d == 0 {
+            self.out.fill(0.0);
+            return;
+        }
+        let (xh, xt) = S::as_simd_f32s(self.x);
+        let zero = simd.splat_f32s(0.0);
+        let mut rows = self.rows.chunks_exact(d);
+        let mut outs = self.out.chunks_mut(4);
+        for o in &mut outs {
+            if o.len() < 4 {
+                for (v, r) in o.iter_mut().zip(&mut rows) {
+                    let (rh, rt) = S::as_simd_f32s(r);
+                    let mut acc = zero;
+                    for (p, q) in rh.iter().zip(xh) {
+                        acc = simd.mul_add_f32s(*p, *q, acc);
+                    }
+                    *v = finish(simd, acc, rt, xt);
+                }
+                break;
+            }
+            let r: [&[f32]; 4] = std::array::from_fn(|_| rows.next().unwrap_or(&[]));
+            let split: [(&[S::f32s], &[f32]); 4] = std::array::from_fn(|i| S::as_simd_f32s(r[i]));
+            let mut acc = [zero; 4];
+            for (k, q) in xh.iter().enumerate() {
+                for i in 0..4 {
+                    acc[i] = simd.mul_add_f32s(split[i].0[k], *q, acc[i]);
+                }
+            }
+            for i in 0..4 {
+                o[i] = finish(simd, acc[i], split[i].1, xt);
+            }
+        }
+    }
+}
+
+/// `out = a b^T` for a thin product, 4 x 4 pairs at a time (each `b` row is read once per 4
+/// `a` rows instead of once per row).
+struct Thin<'a> {
+    a: &'a [f32],
+    b: &'a [f32],
+    dim: usize,
+    out: &'a mut [f32],
+}
+
+impl WithSimd for Thin<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        let d = self.dim;
+        let nb = self.b.len() / d;
+        let zero = simd.splat_f32s(0.0);
+        let b_rows: Vec<(&[S::f32s], &[f32])> = self.b.chunks_exact(d).map(S::as_simd_f32s).collect();
+        for (a4, out4) in self.a.chunks(4 * d).zip(self.out.chunks_mut(4 * nb)) {
+            if a4.len() < 4 * d {
+                for (ai, row_out) in a4.chunks_exact(d).zip(out4.chunks_exact_mut(nb)) {
+                    simd.vectorize(Dots { rows: self.b, x: ai, out: row_out });
+                }
+                continue;
+            }
+            let a: [(&[S::f32s], &[f32]); 4] = std::array::from_fn(|i| S::as_simd_f32s(&a4[i * d..(i + 1) * d]));
+            let mut j = 0;
+            while j + 4 <= nb {
+                let b = [b_rows[j], b_rows[j + 1], b_rows[j + 2], b_rows[j + 3]];
+                let mut acc = [[zero; 4]; 4];
+                for k in 0..a[0].0.len() {
+                    let bk = [b[0].0[k], b[1].0[k], b[2].0[k], b[3].0[k]];
+                    for (r, row) in acc.iter_mut().enumerate() {
+                        let ak = a[r].0[k];
+                        for c in 0..4 {
+                            row[c] = simd.mul_add_f32s(ak, bk[c], row[c]);
+                        }
+                    }
+                }
+                for (r, row) in acc.iter().enumerate() {
+                    for c in 0..4 {
+                        out4[r * nb + j + c] = finish(simd, row[c], a[r].1, b[c].1);
+                    }
+                }
+                j += 4;
+            }
+            for (jj, bj) in b_rows.iter().enumerate().skip(j) {
+                let mut acc = [zero; 4];
+                for (k, q) in bj.0.iter().enumerate() {
+                    for r in 0..4 {
+                        acc[r] = simd.mul_add_f32s(a[r].0[k], *q, acc[r]);
+                    }
+                }
+                for r in 0..4 {
+                    out4[r * nb + jj] = finish(simd, acc[r], a[r].1, bj.1);
+                }
+            }
+        }
+    }
+}
 
 /// Dot product of two equal-length slices.
 #[inline]
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     debug_assert_eq!(a.len(), b.len());
-    // Fixed-size chunks: the compiler sees 16 independent lanes without bounds checks.
+    let mut out = [0.0f32];
+    ARCH.dispatch(Dots { rows: a, x: b, out: &mut out });
+    out[0]
+}
+
+/// `out[i] = dot(row_i, x)` for the `out.len()` rows of `rows` (row-major, `x.len()` columns).
+#[inline]
+pub fn dots_rows(rows: &[f32], x: &[f32], out: &mut [f32]) {
+    debug_assert_eq!(rows.len(), x.len() * out.len());
+    ARCH.dispatch(Dots { rows, x, out });
+}
+
+/// [`dots_rows`] as a plain loop (16 independent lanes, no SIMD of our own); public for the
+/// benchmark's comparison.
+pub fn dots_rows_slices(rows: &[f32], x: &[f32], out: &mut [f32]) {
+    let dim = x.len();
+    for (o, row) in out.iter_mut().zip(rows.chunks_exact(dim.max(1))) {
+        *o = dot_slices(row, x);
+    }
+}
+
+fn dot_slices(a: &[f32], b: &[f32]) -> f32 {
     let (ca, ra) = a.as_chunks::<LANES>();
     let (cb, rb) = b.as_chunks::<LANES>();
     let mut acc = [0.0f32; LANES];
@@ -34,7 +191,6 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
         }
     }
     let tail: f32 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
-    // Pairwise reduction in a fixed order: deterministic and vector-friendly.
     let mut width = LANES / 2;
     while width > 0 {
         for i in 0..width {
@@ -45,31 +201,6 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc[0] + tail
 }
 
-/// `out[i] = dot(row_i, x)` for the `out.len()` rows of `rows` (row-major, `x.len()` columns).
-/// Through nalgebra's `gemv_tr` (measured a few per cent faster than a loop of [`dot`] at
-/// 50 x 512); tiny inputs take the plain loop (see [`gemm_nt`] on nalgebra's small path).
-#[inline]
-pub fn dots_rows(rows: &[f32], x: &[f32], out: &mut [f32]) {
-    let dim = x.len();
-    debug_assert_eq!(rows.len(), dim * out.len());
-    if out.len() <= SMALL || dim <= SMALL {
-        dots_rows_slices(rows, x, out);
-        return;
-    }
-    let m = DMatrixView::from_slice(rows, dim, out.len());
-    let xv = DVectorView::from_slice(x, dim);
-    let mut o = DVectorViewMut::from_slice(out, m.ncols());
-    o.gemv_tr(1.0, &m, &xv, 0.0);
-}
-
-/// [`dots_rows`] as a loop of [`dot`]; public for the benchmark's comparison.
-pub fn dots_rows_slices(rows: &[f32], x: &[f32], out: &mut [f32]) {
-    let dim = x.len();
-    for (o, row) in out.iter_mut().zip(rows.chunks_exact(dim.max(1))) {
-        *o = dot(row, x);
-    }
-}
-
 /// `out[i * nb + j] = dot(a_i, b_j)`: `a` holds `na` rows and `b` holds `nb` rows of `dim`
 /// columns, both row-major; `out` is `na x nb`, row-major.
 pub fn gemm_nt(a: &[f32], b: &[f32], dim: usize, out: &mut [f32]) {
@@ -77,11 +208,9 @@ pub fn gemm_nt(a: &[f32], b: &[f32], dim: usize, out: &mut [f32]) {
     if na == 0 || nb == 0 {
         return;
     }
-    // nalgebra sends products with any side of at most 5 to its own loops, which mis-index
-    // row-major strided views (a debug-build precondition panic in `blas_uninit.rs`); such small
-    // products gain nothing from blocking anyway, so they take the plain path.
-    if na <= SMALL || nb <= SMALL || dim <= SMALL {
-        gemm_nt_slices(a, b, dim, out);
+    // A thin side: packing for a blocked product costs more than it saves.
+    if nb <= THIN || na <= THIN || dim <= SMALL {
+        ARCH.dispatch(Thin { a, b, dim, out });
         return;
     }
     // Row-major (na x dim) is column-major (dim x na): A^T as a plain view, then A = its
@@ -92,8 +221,8 @@ pub fn gemm_nt(a: &[f32], b: &[f32], dim: usize, out: &mut [f32]) {
     out_view.gemm(1.0, &a_view, &bt_view, 0.0);
 }
 
-/// The same product as [`gemm_nt`] with plain slices (one [`dot`] per pair). Kept public so the
-/// benchmark can compare the two; the core calls [`gemm_nt`].
+/// The same product as [`gemm_nt`] with plain slices (one plain dot per pair). Kept public so
+/// the benchmark can compare; the core calls [`gemm_nt`].
 pub fn gemm_nt_slices(a: &[f32], b: &[f32], dim: usize, out: &mut [f32]) {
     let (_, nb) = shape(a, b, dim, out);
     if dim == 0 {
@@ -103,6 +232,19 @@ pub fn gemm_nt_slices(a: &[f32], b: &[f32], dim: usize, out: &mut [f32]) {
     for (row_out, ai) in out.chunks_exact_mut(nb.max(1)).zip(a.chunks_exact(dim)) {
         dots_rows_slices(b, ai, row_out);
     }
+}
+
+/// [`gemm_nt`] always through nalgebra / matrixmultiply; public for the benchmark.
+pub fn gemm_nt_blocked(a: &[f32], b: &[f32], dim: usize, out: &mut [f32]) {
+    let (na, nb) = shape(a, b, dim, out);
+    if na <= SMALL || nb <= SMALL || dim <= SMALL {
+        gemm_nt_slices(a, b, dim, out);
+        return;
+    }
+    let a_view = DMatrixView::from_slice_with_strides(a, na, dim, dim, 1);
+    let bt_view = DMatrixView::from_slice(b, dim, nb);
+    let mut out_view = DMatrixViewMut::from_slice_with_strides_mut(out, na, nb, nb, 1);
+    out_view.gemm(1.0, &a_view, &bt_view, 0.0);
 }
 
 fn shape(a: &[f32], b: &[f32], dim: usize, out: &[f32]) -> (usize, usize) {
@@ -123,10 +265,24 @@ pub fn argmax(v: &[f32]) -> usize {
     best
 }
 
+/// The L2 norm, accumulated in f64 (so huge finite values cannot overflow) over 8 independent
+/// lanes (a single running sum would be one long latency chain).
+pub fn norm_f64(v: &[f32]) -> f64 {
+    let (chunks, tail) = v.as_chunks::<8>();
+    let mut acc = [0.0f64; 8];
+    for c in chunks {
+        for i in 0..8 {
+            acc[i] += f64::from(c[i]) * f64::from(c[i]);
+        }
+    }
+    let tail: f64 = tail.iter().map(|&x| f64::from(x) * f64::from(x)).sum();
+    (((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7])) + tail).sqrt()
+}
+
 /// L2-normalise in place (f64 accumulation). Returns false, leaving `v` untouched, if its norm is
 /// zero or not finite.
 pub fn normalize(v: &mut [f32]) -> bool {
-    let norm = v.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>().sqrt();
+    let norm = norm_f64(v);
     if !(norm.is_finite() && norm > 0.0) {
         return false;
     }
@@ -165,15 +321,54 @@ mod tests {
 
     #[test]
     fn gemm_paths_agree() {
-        for (na, nb, dim) in [(1, 1, 3), (7, 9, 33), (40, 30, 512), (3, 0, 8)] {
+        for (na, nb, dim) in [(1, 1, 3), (7, 9, 33), (40, 30, 512), (3, 0, 8), (120, 100, 64), (50, 200, 17)] {
             let a = pseudo(na * dim, 3);
             let b = pseudo(nb * dim, 4);
             let mut x = vec![0.0; na * nb];
             let mut y = vec![0.0; na * nb];
+            let mut z = vec![0.0; na * nb];
             gemm_nt(&a, &b, dim, &mut x);
             gemm_nt_slices(&a, &b, dim, &mut y);
-            for (p, q) in x.iter().zip(&y) {
-                assert!((p - q).abs() < 1e-4);
+            gemm_nt_blocked(&a, &b, dim, &mut z);
+            for ((p, q), r) in x.iter().zip(&y).zip(&z) {
+                assert!((p - q).abs() < 1e-4 && (p - r).abs() < 1e-4);
+            }
+        }
+    }
+
+    /// Every kernel sums a pair the same way: `dot`, `dots_rows` and the thin `gemm_nt` give the
+    /// same bits, whatever the blocking.
+    #[test]
+    fn every_kernel_gives_the_same_bits() {
+        for (na, nb, dim) in [(9, 7, 37), (4, 4, 16), (13, 6, 512), (1, 5, 3)] {
+            let a = pseudo(na * dim, 7);
+            let b = pseudo(nb * dim, 8);
+            let mut g = vec![0.0; na * nb];
+            gemm_nt(&a, &b, dim, &mut g);
+            for i in 0..na {
+                let mut row = vec![0.0; nb];
+                dots_rows(&b, &a[i * dim..(i + 1) * dim], &mut row);
+                for j in 0..nb {
+                    let one = dot(&a[i * dim..(i + 1) * dim], &b[j * dim..(j + 1) * dim]);
+                    assert_eq!(g[i * nb + j].to_bits(), one.to_bits(), "{na}x{nb}x{dim} ({i},{j})");
+                    assert_eq!(row[j].to_bits(), one.to_bits());
+                }
+            }
+        }
+    }
+
+    /// The SIMD dot agrees with an f64 sum for every length (heads, tails, no head at all).
+    #[test]
+    fn simd_dots_match_f64_for_every_length() {
+        for len in 0..70 {
+            let a = pseudo(len * 3, 5);
+            let x = pseudo(len, 6);
+            let mut out = [0.0f32; 3];
+            dots_rows(&a, &x, &mut out);
+            for (r, &o) in out.iter().enumerate() {
+                let want: f64 =
+                    a[r * len..(r + 1) * len].iter().zip(&x).map(|(p, q)| f64::from(*p) * f64::from(*q)).sum();
+                assert!((f64::from(o) - want).abs() < 1e-5, "len {len}");
             }
         }
     }

@@ -111,7 +111,7 @@ impl Sample {
             return Err(SampleError::JointsOutOfRange { got: meta.joints_visible, max: joints_total });
         }
         // Norm in f64: a vector of huge finite values must not overflow to inf in f32.
-        let norm = embedding.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>().sqrt();
+        let norm = kernels::norm_f64(&embedding);
         if !(norm.is_finite() && norm > 0.0) || (norm as f32) < f32::MIN_POSITIVE {
             return Err(SampleError::ZeroNorm);
         }

@@ -49,7 +49,9 @@ impl SwarmReidGallery {
             }
             (t1, log_ratio >= f64::from(self.cfg.tau).ln())
         };
-        let near_enough = self.cfg.accept_max_distance.is_none_or(|m| 1.0 - sims[top] <= m);
+        let distance = 1.0 - sims[top];
+        let near_enough = self.cfg.accept_max_distance.is_none_or(|m| distance <= m)
+            && self.cfg.bootstrap_gate(n).is_none_or(|m| f64::from(distance) <= m);
         if accept && near_enough { Verdict::Accept(top) } else { Verdict::Unknown }
     }
 }

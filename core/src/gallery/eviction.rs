@@ -188,9 +188,9 @@ impl EvictionInput<'_> {
         let norm = w2.max(1e-24).sqrt();
         let ln_inv_n = -(self.n_classes as f64).ln();
         let mut best = (f64::NEG_INFINITY, u64::MAX, 0);
-        for x in 0..self.n {
+        for (x, &ax) in a.iter().enumerate() {
             let h = if self.n_classes > 1 {
-                entropy(self.zo[x], self.yo[x], (a[x] / norm - 1.0) * self.inv_nu)
+                entropy(self.zo[x], self.yo[x], (ax / norm - 1.0) * self.inv_nu)
             } else {
                 0.0
             };

@@ -211,7 +211,10 @@ impl SwarmReidGallery {
                     cand.class.swarm_id = key;
                     cand.class.fresh.touch(None, now);
                     self.stats.classes_created += 1;
-                    self.adopt_class(cand.class);
+                    let i = self.adopt_class(cand.class);
+                    // A no-op unless the budget is below min_class_size (the selection step
+                    // kept every larger candidate within it).
+                    self.bound_class(i);
                 } else {
                     // Classes adopted from peers during initialisation: place it like a cluster.
                     let order = cand.class.in_order();

@@ -421,7 +421,7 @@ mod tests {
             let mut buf = UnknownBuffer::new(dim, 0.1, capacity);
             let mut i = 0u64;
             while i < 400 {
-                let batch = 1 + rng.below(if i % 3 == 0 { 9 } else { 1 }) as u64;
+                let batch = 1 + rng.below(if i.is_multiple_of(3) { 9 } else { 1 }) as u64;
                 let mut rows = Vec::new();
                 let mut metas = Vec::new();
                 for k in i..i + batch {
