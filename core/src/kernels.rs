@@ -156,6 +156,15 @@ impl WithSimd for Thin<'_> {
     }
 }
 
+/// Run `w` compiled for the widest vector unit the CPU has: its `#[inline(always)]`
+/// `with_simd` body lands inside pulp's target-feature function, so plain element-wise loops
+/// there are vectorised with AVX-512 or AVX2. (A closure would not do: the compiler need not
+/// inline a large one, and outside the target-feature function it gets the SSE2 baseline.)
+#[inline(always)]
+pub(crate) fn vectorized<W: WithSimd>(w: W) -> W::Output {
+    ARCH.dispatch(w)
+}
+
 /// Dot product of two equal-length slices.
 #[inline]
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {

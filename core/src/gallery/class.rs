@@ -179,11 +179,11 @@ impl Class {
     }
 
     fn is_empty_sum(&self) -> bool {
-        self.len() == 0 || self.wsum.iter().map(|s| s * s).sum::<f64>() < 1e-12
+        self.len() == 0 || sum_squares(&self.wsum) < 1e-12
     }
 
     fn refresh_centroid(&mut self) {
-        let norm = self.wsum.iter().map(|s| s * s).sum::<f64>().sqrt();
+        let norm = sum_squares(&self.wsum).sqrt();
         if norm > 1e-12 && norm.is_finite() {
             for (c, s) in self.centroid.iter_mut().zip(&self.wsum) {
                 *c = (s / norm) as f32;
@@ -267,6 +267,19 @@ impl Class {
         }
         chosen
     }
+}
+
+/// `sum v^2` in eight lanes (a single running sum is one long latency chain).
+fn sum_squares(v: &[f64]) -> f64 {
+    let (chunks, tail) = v.as_chunks::<8>();
+    let mut acc = [0.0f64; 8];
+    for c in chunks {
+        for i in 0..8 {
+            acc[i] += c[i] * c[i];
+        }
+    }
+    let tail: f64 = tail.iter().map(|x| x * x).sum();
+    (((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))) + tail
 }
 
 /// The members' Gram matrix, `n x stride` row-major (the stride grows by doubling), and per row

@@ -10,12 +10,13 @@
 //!   centroid version ([`OtherCache`]), so only columns whose centroid moved are recomputed;
 //! - the leave-one-out centroid is closed-form: with `W = sum r_j x_j`, `a_m = x_m . W` and
 //!   `|W|^2 = sum r_m a_m`, removing `x` gives `x_m . c_x = (a_m - r_x g_mx) / |W - r_x x_x|`;
-//! - a screen: each member's entropy, as a function of its own logit `u`, is expanded to first
-//!   order around its logit with the whole class (`n` exponentials in all), with a rigorous
-//!   bound on the remainder from `|H''(u)| <= p(1 - p)(1 + |u - mean of the other logits|)`
-//!   over the range the removals move `u` in. That gives every candidate's score within an
-//!   interval in `O(n^2)` multiply-adds; only the candidates whose interval reaches below the
-//!   best upper end are scored exactly. The exact scores are the closed form, so the member
+//! - a screen: each member's entropy, as a function of its own logit `u`, is expanded to second
+//!   order around its logit with the whole class (`n` exponentials and logarithms in all), with
+//!   a rigorous bound on the remainder from `|H'''(u)| <= p(1 - p)(2 + |u - mean of the other
+//!   logits|)` over the range the removals move `u` in. That gives every candidate's score
+//!   within an interval in `O(n^2)` multiply-adds. When one interval lies wholly below all the
+//!   others, that candidate is the argmin; otherwise only the candidates whose interval reaches
+//!   below the best upper end are scored exactly, with the closed form. Either way the member
 //!   chosen is the one the closed form chooses over all candidates (property-tested, and
 //!   tested against the reference's literal computation).
 
@@ -23,6 +24,7 @@ use super::SwarmReidGallery;
 use super::class::{Class, OtherCache, shifted_exp};
 use crate::config::EvictionRule;
 use crate::kernels;
+use pulp::{Simd, WithSimd};
 
 /// The rule's inputs for one class: its Gram matrix (`n x stride`), weights, members'
 /// diversities and insertion stamps, and per member the other classes' summed probability
@@ -40,6 +42,8 @@ pub(crate) struct EvictionInput<'a> {
     pub n_classes: usize,
     pub gamma: f64,
     pub inv_nu: f64,
+    /// `(1 - gamma) ln N`, the diversity term's weight.
+    pub div_weight: f64,
 }
 
 impl EvictionInput<'_> {
@@ -51,32 +55,36 @@ impl EvictionInput<'_> {
         (0..self.n).min_by_key(|&m| self.stamps[m]).unwrap_or(0)
     }
 
+    /// Row `m` of the Gram matrix (it is symmetric: also column `m`).
+    fn row(&self, m: usize) -> &[f32] {
+        &self.gram[m * self.stride..m * self.stride + self.n]
+    }
+
     /// `a_m = x_m . W`, and `|W - r_x x_x|` for every `x`.
     fn closed_form(&self) -> (Vec<f64>, f64, Vec<f64>) {
         let n = self.n;
         let r = |m: usize| f64::from(self.weights[m]);
-        let a: Vec<f64> = (0..n)
-            .map(|m| {
-                let row = &self.gram[m * self.stride..m * self.stride + n];
-                row.iter().zip(self.weights).map(|(&g, &w)| f64::from(g) * f64::from(w)).sum()
-            })
-            .collect();
+        // a_m = sum_j r_j g_jm, summed in j order for every m at once (element-wise over m).
+        let mut a = vec![0.0f64; n];
+        kernels::vectorized(WeightedRows { input: self, a: &mut a });
         let w2: f64 = (0..n).map(|m| r(m) * a[m]).sum();
         let norms = (0..n).map(|x| (w2 - 2.0 * r(x) * a[x] + r(x) * r(x) * self.g(x, x)).max(1e-24).sqrt()).collect();
         (a, w2, norms)
     }
 
     fn diversity_term(&self, x: usize) -> f64 {
-        (1.0 - self.gamma) * (self.n_classes as f64).ln() * f64::from(self.div[x])
+        self.div_weight * f64::from(self.div[x])
     }
 
     /// The exact score of removing `x`.
     fn score(&self, a: &[f64], norms: &[f64], x: usize) -> f64 {
         let rx = f64::from(self.weights[x]);
         let mut h = 0.0;
-        for m in (0..self.n).filter(|&m| m != x) {
-            let s = (a[m] - rx * self.g(m, x)) / norms[x];
-            h += entropy(self.zo[m], self.yo[m], (s - 1.0) * self.inv_nu);
+        for (m, &g) in self.row(x).iter().enumerate() {
+            if m != x {
+                let s = (a[m] - rx * f64::from(g)) / norms[x];
+                h += entropy(self.zo[m], self.yo[m], (s - 1.0) * self.inv_nu);
+            }
         }
         self.gamma * h + self.diversity_term(x)
     }
@@ -107,69 +115,89 @@ impl EvictionInput<'_> {
         let (a, w2, norms) = self.closed_form();
         let n0 = w2.max(1e-24).sqrt();
         let nu = self.inv_nu;
-        // Each member's entropy, its derivative in its own logit, and the data of the bound.
+        // Each member's entropy H, its first two derivatives in its own logit u, and what the
+        // remainder bound needs. With p its own probability, t = u - ln zo (p = sigmoid t) and
+        // the other logits' mean m_o = yo / zo: H' = -p (1 - p)(u - m_o),
+        // H'' = -p (1 - p) [(1 - 2p)(u - m_o) + 1], and |H'''| <= p (1 - p)(|u - m_o| + 2).
         let mut h0 = vec![0.0f64; n];
-        let mut dh = vec![0.0f64; n];
+        let mut d1 = vec![0.0f64; n];
+        let mut d2 = vec![0.0f64; n];
         let mut centre = vec![0.0f64; n];
+        let mut e_centre = vec![0.0f64; n];
         for m in 0..n {
             let c = (a[m] / n0 - 1.0) * nu;
             centre[m] = c;
-            if self.zo[m] > 0.0 {
+            let zo = self.zo[m];
+            if zo > 0.0 {
                 let e = c.exp();
-                let z = self.zo[m] + e;
-                let mean = (self.yo[m] + e * c) / z;
-                h0[m] = z.ln() - mean;
-                dh[m] = -(e / z) * (c - mean);
+                let z = zo + e;
+                let p = e / z;
+                let q = p * (1.0 - p);
+                let gap = c - self.yo[m] / zo;
+                h0[m] = z.ln() - (self.yo[m] + e * c) / z;
+                d1[m] = -q * gap;
+                d2[m] = -q * ((1.0 - 2.0 * p) * gap + 1.0);
+                e_centre[m] = e;
             }
         }
         let kappa: Vec<f64> = norms.iter().map(|&nx| 1.0 / nx - 1.0 / n0).collect();
         let rho: Vec<f64> = (0..n).map(|x| f64::from(self.weights[x]) / norms[x]).collect();
-        // Pass 1: how far any removal moves each member's logit.
+        // Removing x moves member m's own logit by d_mx = (a_m kappa_x - rho_x g_mx) / nu.
+        // Pass 1: how far any removal moves each logit (x = m included: a looser bound).
         let mut reach = vec![0.0f64; n];
-        for x in 0..n {
-            let row = &self.gram[x * self.stride..x * self.stride + n];
-            for (m, (&g, w)) in row.iter().zip(reach.iter_mut()).enumerate() {
-                if m != x {
-                    let d = (a[m] * kappa[x] - rho[x] * f64::from(g)) * nu;
-                    *w = w.max(d.abs());
-                }
-            }
-        }
-        let bound: Vec<f64> = (0..n)
+        let moves = Moves { input: self, a: &a, kappa: &kappa, rho: &rho };
+        kernels::vectorized(Reach { moves, reach: &mut reach });
+        // The bound on |H'''| over each member's range [c - w, c + w]: p (1 - p) is largest
+        // where t is nearest 0; with r = e^t, p (1 - p) = r / (1 + r)^2, and r at the ends is
+        // bracketed by e^c (1 - w) / zo and e^c (1 + w + w^2) / zo (valid for w < 1).
+        let third: Vec<f64> = (0..n)
             .map(|m| {
-                if self.zo[m] <= 0.0 {
+                let zo = self.zo[m];
+                if zo <= 0.0 {
                     return 0.0;
                 }
-                let (lo, hi) = (centre[m] - reach[m], centre[m] + reach[m]);
-                let l = self.zo[m].ln();
-                let t = if l < lo {
-                    lo - l
-                } else if l > hi {
-                    l - hi
+                let w = reach[m];
+                let (lo, hi) = (centre[m] - w, centre[m] + w);
+                let q = if w >= 1.0 {
+                    0.25
                 } else {
-                    0.0
+                    let (at_lo, at_hi) = (e_centre[m] * (1.0 - w) / zo, e_centre[m] * (1.0 + w + w * w) / zo);
+                    let peak = |r: f64| r / ((1.0 + r) * (1.0 + r));
+                    if at_lo > 1.0 {
+                        peak(at_lo)
+                    } else if at_hi < 1.0 {
+                        peak(at_hi)
+                    } else {
+                        0.25
+                    }
                 };
-                let q = 1.0 / (2.0 + t.exp() + (-t).exp());
-                let mean_other = self.yo[m] / self.zo[m];
-                q * (1.0 + (lo - mean_other).abs().max((hi - mean_other).abs()))
+                let mean_other = self.yo[m] / zo;
+                q * (2.0 + (lo - mean_other).abs().max((hi - mean_other).abs()))
             })
             .collect();
-        // Pass 2: every candidate's first-order score and remainder bound.
+        // Pass 2: every candidate's second-order terms and remainder bound, accumulated over m
+        // for all x at once (element-wise over x); the m = x terms leave the expansion after
+        // (the remainder keeps its own, which only loosens the bound).
         let total: f64 = h0.iter().sum();
+        let mut lin = vec![0.0f64; n];
+        let mut quad = vec![0.0f64; n];
+        let mut rem = vec![0.0f64; n];
+        kernels::vectorized(Expand {
+            moves,
+            d1: &d1,
+            d2: &d2,
+            third: &third,
+            lin: &mut lin,
+            quad: &mut quad,
+            rem: &mut rem,
+        });
         let mut lower = vec![0.0f64; n];
         let mut upper = vec![0.0f64; n];
         for x in 0..n {
-            let row = &self.gram[x * self.stride..x * self.stride + n];
-            let (mut lin, mut rem) = (0.0, 0.0);
-            for (m, &g) in row.iter().enumerate() {
-                if m != x {
-                    let d = (a[m] * kappa[x] - rho[x] * f64::from(g)) * nu;
-                    lin += dh[m] * d;
-                    rem += bound[m] * d * d;
-                }
-            }
-            let approx = self.gamma * (total - h0[x] + lin) + self.diversity_term(x);
-            let err = self.gamma * 0.5 * rem;
+            let d = (a[x] * kappa[x] - rho[x] * self.g(x, x)) * nu;
+            let own = d1[x] * d + 0.5 * d2[x] * d * d;
+            let approx = self.gamma * (total - h0[x] + lin[x] + quad[x] - own) + self.diversity_term(x);
+            let err = self.gamma * rem[x];
             lower[x] = approx - err;
             upper[x] = approx + err;
         }
@@ -177,6 +205,11 @@ impl EvictionInput<'_> {
         let slack = 1e-9 * (1.0 + self.gamma * total.abs());
         let best_upper = upper.iter().copied().fold(f64::INFINITY, f64::min);
         let survivors: Vec<usize> = (0..n).filter(|&x| lower[x] <= best_upper + slack).collect();
+        if let [only] = survivors[..] {
+            // Every other candidate's score is above this one's upper bound: it is the argmin,
+            // and the only one (an equal score would have survived too).
+            return (only, 0);
+        }
         let scored = survivors.len();
         (self.argmin(survivors.into_iter().map(|x| (x, self.score(&a, &norms, x)))), scored)
     }
@@ -189,11 +222,8 @@ impl EvictionInput<'_> {
         let ln_inv_n = -(self.n_classes as f64).ln();
         let mut best = (f64::NEG_INFINITY, u64::MAX, 0);
         for (x, &ax) in a.iter().enumerate() {
-            let h = if self.n_classes > 1 {
-                entropy(self.zo[x], self.yo[x], (ax / norm - 1.0) * self.inv_nu)
-            } else {
-                0.0
-            };
+            let h =
+                if self.n_classes > 1 { entropy(self.zo[x], self.yo[x], (ax / norm - 1.0) * self.inv_nu) } else { 0.0 };
             let score = self.gamma * h * ln_inv_n - (1.0 - self.gamma) * f64::from(self.div[x]);
             if score > best.0 || (score == best.0 && self.stamps[x] < best.1) {
                 best = (score, self.stamps[x], x);
@@ -212,6 +242,91 @@ impl EvictionInput<'_> {
             }
         }
         best.2
+    }
+}
+
+/// `a_m = sum_j r_j g_jm` for every m, summed in j order (element-wise over m).
+struct WeightedRows<'a> {
+    input: &'a EvictionInput<'a>,
+    a: &'a mut [f64],
+}
+
+impl WithSimd for WeightedRows<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        for j in 0..self.input.n {
+            let rj = f64::from(self.input.weights[j]);
+            for (am, &g) in self.a.iter_mut().zip(self.input.row(j)) {
+                *am += f64::from(g) * rj;
+            }
+        }
+    }
+}
+
+/// What removing member x does to member m's own logit: `d_mx = (a_m kappa_x - rho_x g_mx) / nu`.
+#[derive(Clone, Copy)]
+struct Moves<'a> {
+    input: &'a EvictionInput<'a>,
+    a: &'a [f64],
+    kappa: &'a [f64],
+    rho: &'a [f64],
+}
+
+/// The screen's pass 1: how far any removal moves each logit, `max_x |d_mx|` (x = m included:
+/// a looser bound), element-wise over m.
+struct Reach<'a> {
+    moves: Moves<'a>,
+    reach: &'a mut [f64],
+}
+
+impl WithSimd for Reach<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let Moves { input, a, kappa, rho } = self.moves;
+        let nu = input.inv_nu;
+        for x in 0..input.n {
+            let (kx, rx) = (kappa[x], rho[x]);
+            for ((w, &am), &g) in self.reach.iter_mut().zip(a).zip(input.row(x)) {
+                *w = w.max(((am * kx - rx * f64::from(g)) * nu).abs());
+            }
+        }
+    }
+}
+
+/// The screen's pass 2: for every candidate x at once (element-wise over x), the first- and
+/// second-order terms `sum_m H'_m d_mx`, `sum_m H''_m d_mx^2 / 2` and the remainder bound
+/// `sum_m B_m |d_mx|^3 / 6`, over all m (the caller takes the m = x terms out).
+struct Expand<'a> {
+    moves: Moves<'a>,
+    d1: &'a [f64],
+    d2: &'a [f64],
+    third: &'a [f64],
+    lin: &'a mut [f64],
+    quad: &'a mut [f64],
+    rem: &'a mut [f64],
+}
+
+impl WithSimd for Expand<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let Moves { input, a, kappa, rho } = self.moves;
+        let nu = input.inv_nu;
+        for m in 0..input.n {
+            let (am, g1, g2, b3) = (a[m], self.d1[m], 0.5 * self.d2[m], self.third[m] / 6.0);
+            let row = input.row(m);
+            let n = row.len();
+            let (lin, quad, rem) = (&mut self.lin[..n], &mut self.quad[..n], &mut self.rem[..n]);
+            let (kappa, rho) = (&kappa[..n], &rho[..n]);
+            for x in 0..n {
+                let d = (am * kappa[x] - rho[x] * f64::from(row[x])) * nu;
+                lin[x] += g1 * d;
+                quad[x] += g2 * d * d;
+                rem[x] += b3 * (d * d * d).abs();
+            }
+        }
     }
 }
 
@@ -276,7 +391,7 @@ impl SwarmReidGallery {
             self.refresh_other_cache(i);
         }
         let class = &self.classes[i];
-        let (zo, yo) = other_mass(class, i, n_classes, 1.0 / f64::from(self.cfg.nu));
+        let (zo, yo) = other_mass(class, n_classes, 1.0 / f64::from(self.cfg.nu));
         let div: Vec<f32> = (0..class.len()).map(|m| class.member_diversity(m)).collect();
         let stamps: Vec<u64> = (0..class.len()).map(|m| class.stamp(m)).collect();
         let (gram, stride) = class.gram_block();
@@ -292,6 +407,7 @@ impl SwarmReidGallery {
             n_classes,
             gamma: f64::from(self.cfg.gamma),
             inv_nu: 1.0 / f64::from(self.cfg.nu),
+            div_weight: (1.0 - f64::from(self.cfg.gamma)) * (n_classes as f64).ln(),
         };
         match self.cfg.eviction {
             EvictionRule::Reference => input.victim(),
@@ -310,30 +426,53 @@ fn write_row(cache: &mut OtherCache, m: usize, entries: impl Iterator<Item = (us
     }
 }
 
-/// Per member, the other classes' `zo = sum_k e^{u_k}` and `yo = sum_k e^{u_k} u_k`.
-fn other_mass(class: &Class, own: usize, n_classes: usize, inv_nu: f64) -> (Vec<f64>, Vec<f64>) {
-    let cache = &class.cache;
-    let s = cache.stride;
+/// Per member, the other classes' `zo = sum_k e^{u_k}` and `yo = sum_k e^{u_k} u_k` (the own
+/// column's exponential is kept at 0, so it adds nothing).
+fn other_mass(class: &Class, n_classes: usize, inv_nu: f64) -> (Vec<f64>, Vec<f64>) {
     let n = class.len();
     let mut zo = vec![0.0f64; n];
     let mut yo = vec![0.0f64; n];
-    if n_classes <= 1 {
-        return (zo, yo);
-    }
-    for m in 0..n {
-        let (mut z, mut y) = (0.0, 0.0);
-        let sims = &cache.sims[m * s..m * s + n_classes];
-        let exps = &cache.exps[m * s..m * s + n_classes];
-        for (k, (&v, &e)) in sims.iter().zip(exps).enumerate() {
-            if k != own {
-                z += e;
-                y += e * ((f64::from(v) - 1.0) * inv_nu);
-            }
-        }
-        zo[m] = z;
-        yo[m] = y;
+    if n_classes > 1 {
+        kernels::vectorized(Mass { cache: &class.cache, n_classes, inv_nu, zo: &mut zo, yo: &mut yo });
     }
     (zo, yo)
+}
+
+/// [`other_mass`]'s sums, in eight lanes per row (one running sum would be one long latency
+/// chain), element-wise within a row.
+struct Mass<'a> {
+    cache: &'a OtherCache,
+    n_classes: usize,
+    inv_nu: f64,
+    zo: &'a mut [f64],
+    yo: &'a mut [f64],
+}
+
+impl WithSimd for Mass<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let s = self.cache.stride;
+        for (m, (zo, yo)) in self.zo.iter_mut().zip(self.yo.iter_mut()).enumerate() {
+            let sims = &self.cache.sims[m * s..m * s + self.n_classes];
+            let exps = &self.cache.exps[m * s..m * s + self.n_classes];
+            let (mut z, mut y) = ([0.0f64; 8], [0.0f64; 8]);
+            let (sc, st) = sims.as_chunks::<8>();
+            let (ec, et) = exps.as_chunks::<8>();
+            for (s8, e8) in sc.iter().zip(ec) {
+                for i in 0..8 {
+                    z[i] += e8[i];
+                    y[i] += e8[i] * ((f64::from(s8[i]) - 1.0) * self.inv_nu);
+                }
+            }
+            for (i, (&v, &e)) in st.iter().zip(et).enumerate() {
+                z[i] += e;
+                y[i] += e * ((f64::from(v) - 1.0) * self.inv_nu);
+            }
+            *zo = ((z[0] + z[4]) + (z[2] + z[6])) + ((z[1] + z[5]) + (z[3] + z[7]));
+            *yo = ((y[0] + y[4]) + (y[2] + y[6])) + ((y[1] + y[5]) + (y[3] + y[7]));
+        }
+    }
 }
 
 #[cfg(test)]
@@ -344,7 +483,7 @@ mod tests {
 
     /// A random class of `n` members around one centre, `others` other centroids (some near it,
     /// for ambiguous members), weights of 9 to 17 joints, stamps a permutation.
-    struct Case {
+    pub(crate) struct Case {
         dim: usize,
         members: Vec<Vec<f32>>,
         weights: Vec<f32>,
@@ -359,7 +498,7 @@ mod tests {
         v
     }
 
-    fn case(seed: u64, n: usize, others: usize, dim: usize, spread: f32) -> Case {
+    pub(crate) fn case(seed: u64, n: usize, others: usize, dim: usize, spread: f32) -> Case {
         let mut rng = SplitMix64::new(seed);
         let centre = rng.unit(dim);
         let noisy = |rng: &mut SplitMix64, c: &[f32], s: f32| {
@@ -383,7 +522,7 @@ mod tests {
     }
 
     /// The fast path's inputs, as the gallery builds them (f32 products, cached exponentials).
-    fn run(c: &Case, check: impl FnOnce(&EvictionInput)) {
+    pub(crate) fn run(c: &Case, check: impl FnOnce(&EvictionInput)) {
         let n = c.members.len();
         let gram: Vec<f32> = (0..n)
             .flat_map(|a| (0..n).map(move |b| (a, b)))
@@ -420,6 +559,7 @@ mod tests {
             n_classes: c.others.len() + 1,
             gamma: c.gamma,
             inv_nu: c.inv_nu,
+            div_weight: (1.0 - c.gamma) * ((c.others.len() + 1) as f64).ln(),
         };
         check(&input);
     }
