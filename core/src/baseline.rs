@@ -1,4 +1,4 @@
-//! The baseline of Kegeleirs et al. (ALGORITHM.md section 6): distance-threshold clustering on
+//! The baseline of Kegeleirs et al. (`docs/algorithm.md`, "Baseline"): distance-threshold clustering on
 //! ingestion, helped by the tracker's track ids, and the same threshold rule to fuse a peer's
 //! cluster database on a meeting. No unknown manager, no optimisation.
 

@@ -1,6 +1,6 @@
 //! Validated configuration of the galleries and of the swarm exchange.
 //!
-//! Defaults are those of `shared/ALGORITHM.md` (the reference implementation of Casao et al.);
+//! Defaults are those of the reference implementation of Casao et al. (`docs/algorithm.md`);
 //! fields marked *chosen* are ours. `serde` is used only to read these plain structs from a
 //! config file (`deny_unknown_fields`, so a typo is an error, not a silent default);
 //! [`GalleryConfig::validate`] and friends report every out-of-range value at once.
@@ -105,7 +105,7 @@ pub enum EvictionRule {
     PaperEq9,
 }
 
-/// The Swarm-ReID open-world gallery (ALGORITHM.md sections 1-4).
+/// The Swarm-ReID open-world gallery (paper III-B; `docs/algorithm.md`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct GalleryConfig {
@@ -275,7 +275,7 @@ impl GalleryConfig {
     }
 }
 
-/// The baseline of Kegeleirs et al. (ALGORITHM.md section 6).
+/// The baseline of Kegeleirs et al. (`docs/algorithm.md`, "Baseline").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BaselineConfig {
@@ -312,7 +312,7 @@ impl BaselineConfig {
     }
 }
 
-/// What offers carry and how merges stay bounded (ALGORITHM.md section 5; all *chosen*).
+/// What offers carry and how merges stay bounded (paper III-C; `docs/algorithm.md`, "Exchange"; all *chosen*).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ExchangeConfig {

@@ -1,4 +1,4 @@
-//! Evaluation of a gallery a robot built (ALGORITHM.md section 7).
+//! Evaluation of a gallery a robot built (paper IV-A-1; `docs/algorithm.md`, "Evaluation").
 //!
 //! Every stored sample is labelled with its class's label, the majority true identity of the
 //! class's members (ties: the smallest id), so mis-clustering costs accuracy. Queries are ranked

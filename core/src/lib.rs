@@ -19,6 +19,7 @@ pub mod eval;
 pub mod gallery;
 pub mod ids;
 pub mod kernels;
+pub mod method;
 pub mod node;
 pub mod offer;
 pub mod radio;
@@ -27,11 +28,10 @@ pub mod synth;
 
 pub use baseline::BaselineGallery;
 pub use config::{BaselineConfig, ConfigErrors, EvictionRule, ExchangeConfig, GalleryConfig, Profile};
-pub use engine::{
-    ClassView, Decision, Engine, GallerySnapshot, GalleryState, Method, RestoreError, SnapshotClass, Stats,
-};
+pub use engine::{ClassView, Decision, Engine, GallerySnapshot, GalleryState, RestoreError, SnapshotClass, Stats};
 pub use gallery::SwarmReidGallery;
 pub use ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
+pub use method::Method;
 pub use node::{Node, NodeConfig, NodeStats, Outgoing, Pose, Strategy};
 pub use offer::{ClassSummary, Embedding, MergeReport, Offer, OfferRequest, SharedSample};
 pub use sample::{Observation, RejectReason, Sample, SampleError, SampleMeta};

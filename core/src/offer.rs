@@ -1,4 +1,4 @@
-//! What robots exchange: gallery summaries and unknown samples (ALGORITHM.md section 5).
+//! What robots exchange: gallery summaries and unknown samples (paper III-C; `docs/algorithm.md`, "Exchange").
 //!
 //! These are core types, not wire types: `proto/` converts them at the boundary. An [`Offer`] is
 //! built by [`crate::Engine::offer`] and merged by [`crate::Engine::merge`], a pure function of

@@ -79,7 +79,7 @@ pub struct ClassSummary {
     pub members: Vec<SharedSample>,
 }
 
-/// A gallery summary and unknown samples from one robot to one peer (ALGORITHM.md section 5).
+/// A gallery summary and unknown samples from one robot to one peer (paper III-C; `docs/algorithm.md`, "Exchange").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Offer {
     pub from: u32,

@@ -3,7 +3,7 @@
 //!
 //! Row `i` of `gallery_features.npy` becomes observation `i` of robot 0 at time `i / rate_hz`;
 //! its true identity stays here, in the harness, and is used only to label the final gallery for
-//! scoring (ALGORITHM.md section 7).
+//! scoring (`docs/algorithm.md`, "Evaluation").
 
 use crate::stream::Stream;
 use serde::{Deserialize, Serialize};

@@ -398,7 +398,9 @@ impl OtherCache {
             return;
         }
         let n = self.row_valid.len();
-        let stride = (2 * self.stride).max(classes).max(16);
+        // Classes come one at a time and rarely: a little headroom, no doubling (the cache is
+        // the largest per-class item, `n x stride x 12` bytes).
+        let stride = classes + 8;
         let mut sims = vec![0.0f32; n * stride];
         let mut exps = vec![0.0f64; n * stride];
         for r in 0..n {

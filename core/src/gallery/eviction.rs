@@ -142,11 +142,13 @@ impl EvictionInput<'_> {
         }
         let kappa: Vec<f64> = norms.iter().map(|&nx| 1.0 / nx - 1.0 / n0).collect();
         let rho: Vec<f64> = (0..n).map(|x| f64::from(self.weights[x]) / norms[x]).collect();
-        // Removing x moves member m's own logit by d_mx = (a_m kappa_x - rho_x g_mx) / nu.
-        // Pass 1: how far any removal moves each logit (x = m included: a looser bound).
-        let mut reach = vec![0.0f64; n];
+        // Removing x moves member m's own logit by d_mx = (a_m kappa_x - rho_x g_mx) / nu, so
+        // by at most w_m = (|a_m| max |kappa| + max rho) / nu (|g| <= 1): the range each
+        // member's logit can take, in O(n).
+        let k_max = kappa.iter().fold(0.0f64, |m, k| m.max(k.abs()));
+        let r_max = rho.iter().fold(0.0f64, |m, r| m.max(r.abs()));
+        let reach: Vec<f64> = a.iter().map(|am| (am.abs() * k_max + r_max * 1.0001) * nu).collect();
         let moves = Moves { input: self, a: &a, kappa: &kappa, rho: &rho };
-        kernels::vectorized(Reach { moves, reach: &mut reach });
         // The bound on |H'''| over each member's range [c - w, c + w]: p (1 - p) is largest
         // where t is nearest 0; with r = e^t, p (1 - p) = r / (1 + r)^2, and r at the ends is
         // bracketed by e^c (1 - w) / zo and e^c (1 + w + w^2) / zo (valid for w < 1).
@@ -273,29 +275,7 @@ struct Moves<'a> {
     rho: &'a [f64],
 }
 
-/// The screen's pass 1: how far any removal moves each logit, `max_x |d_mx|` (x = m included:
-/// a looser bound), element-wise over m.
-struct Reach<'a> {
-    moves: Moves<'a>,
-    reach: &'a mut [f64],
-}
-
-impl WithSimd for Reach<'_> {
-    type Output = ();
-    #[inline(always)]
-    fn with_simd<S: Simd>(self, _: S) {
-        let Moves { input, a, kappa, rho } = self.moves;
-        let nu = input.inv_nu;
-        for x in 0..input.n {
-            let (kx, rx) = (kappa[x], rho[x]);
-            for ((w, &am), &g) in self.reach.iter_mut().zip(a).zip(input.row(x)) {
-                *w = w.max(((am * kx - rx * f64::from(g)) * nu).abs());
-            }
-        }
-    }
-}
-
-/// The screen's pass 2: for every candidate x at once (element-wise over x), the first- and
+/// The screen's pass: for every candidate x at once (element-wise over x), the first- and
 /// second-order terms `sum_m H'_m d_mx`, `sum_m H''_m d_mx^2 / 2` and the remainder bound
 /// `sum_m B_m |d_mx|^3 / 6`, over all m (the caller takes the m = x terms out).
 struct Expand<'a> {
@@ -314,8 +294,8 @@ impl WithSimd for Expand<'_> {
     fn with_simd<S: Simd>(self, _: S) {
         let Moves { input, a, kappa, rho } = self.moves;
         let nu = input.inv_nu;
-        for m in 0..input.n {
-            let (am, g1, g2, b3) = (a[m], self.d1[m], 0.5 * self.d2[m], self.third[m] / 6.0);
+        for (m, &am) in a.iter().enumerate().take(input.n) {
+            let (g1, g2, b3) = (self.d1[m], 0.5 * self.d2[m], self.third[m] / 6.0);
             let row = input.row(m);
             let n = row.len();
             let (lin, quad, rem) = (&mut self.lin[..n], &mut self.quad[..n], &mut self.rem[..n]);
