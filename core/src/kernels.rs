@@ -114,13 +114,12 @@ impl WithSimd for Thin<'_> {
         let zero = simd.splat_f32s(0.0);
         let b_rows: Vec<(&[S::f32s], &[f32])> = self.b.chunks_exact(d).map(S::as_simd_f32s).collect();
         for (a4, out4) in self.a.chunks(4 * d).zip(self.out.chunks_mut(4 * nb)) {
-            if a4.len() < 4 * d {
-                for (ai, row_out) in a4.chunks_exact(d).zip(out4.chunks_exact_mut(nb)) {
-                    simd.vectorize(Dots { rows: self.b, x: ai, out: row_out });
-                }
-                continue;
-            }
-            let a: [(&[S::f32s], &[f32]); 4] = std::array::from_fn(|i| S::as_simd_f32s(&a4[i * d..(i + 1) * d]));
+            // A last block of fewer than 4 rows repeats its last row (those products are
+            // computed and dropped), so `b` is still read once per block; each pair's sum is
+            // its own, so the real rows' bits do not change.
+            let rows = a4.len() / d;
+            let a: [(&[S::f32s], &[f32]); 4] =
+                std::array::from_fn(|i| S::as_simd_f32s(&a4[i.min(rows - 1) * d..(i.min(rows - 1) + 1) * d]));
             let mut j = 0;
             while j + 4 <= nb {
                 let b = [b_rows[j], b_rows[j + 1], b_rows[j + 2], b_rows[j + 3]];
@@ -134,7 +133,7 @@ impl WithSimd for Thin<'_> {
                         }
                     }
                 }
-                for (r, row) in acc.iter().enumerate() {
+                for (r, row) in acc.iter().enumerate().take(rows) {
                     for c in 0..4 {
                         out4[r * nb + j + c] = finish(simd, row[c], a[r].1, b[c].1);
                     }
@@ -148,7 +147,7 @@ impl WithSimd for Thin<'_> {
                         acc[r] = simd.mul_add_f32s(a[r].0[k], *q, acc[r]);
                     }
                 }
-                for r in 0..4 {
+                for r in 0..rows {
                     out4[r * nb + jj] = finish(simd, acc[r], a[r].1, bj.1);
                 }
             }

@@ -104,14 +104,17 @@ impl Sample {
         if embedding.len() != dim {
             return Err(SampleError::WrongDimension { expected: dim, got: embedding.len() });
         }
-        if let Some(index) = embedding.iter().position(|v| !v.is_finite()) {
+        // Norm in f64: a vector of huge finite values must not overflow to inf in f32, and a NaN
+        // or an infinity makes it non-finite, so one pass checks both (the index is looked for
+        // only then).
+        let norm = kernels::norm_f64(&embedding);
+        if !norm.is_finite() {
+            let index = embedding.iter().position(|v| !v.is_finite()).unwrap_or(0);
             return Err(SampleError::NonFinite { index });
         }
         if meta.joints_visible > joints_total {
             return Err(SampleError::JointsOutOfRange { got: meta.joints_visible, max: joints_total });
         }
-        // Norm in f64: a vector of huge finite values must not overflow to inf in f32.
-        let norm = kernels::norm_f64(&embedding);
         if !(norm.is_finite() && norm > 0.0) || (norm as f32) < f32::MIN_POSITIVE {
             return Err(SampleError::ZeroNorm);
         }

@@ -38,6 +38,9 @@ pub(crate) struct Class {
     pub(crate) cache: OtherCache,
     /// `(version, min_m dot(x_m, centroid))`: the class's angular radius, for pruning Eq. 5.
     pub(crate) radius: (u64, f32),
+    /// `(version, k, members)`: [`Class::diverse_members`] as of that version (offers repeat
+    /// it every exchange period).
+    diverse: (u64, usize, Vec<usize>),
 }
 
 impl Class {
@@ -57,6 +60,7 @@ impl Class {
             gram: track_gram.then(Gram::default),
             cache: OtherCache::default(),
             radius: (u64::MAX, 0.0),
+            diverse: (u64::MAX, 0, Vec::new()),
         }
     }
 
@@ -237,6 +241,18 @@ impl Class {
         if best.is_finite() { 1.0 - best } else { 2.0 }
     }
 
+    /// Make [`Class::diverse_cached`] current for `k` members.
+    pub fn refresh_diverse(&mut self, k: usize) {
+        if self.diverse.0 != self.version || self.diverse.1 != k {
+            self.diverse = (self.version, k, self.diverse_members(k));
+        }
+    }
+
+    /// The members [`Class::refresh_diverse`] chose last.
+    pub fn diverse_cached(&self) -> &[usize] {
+        &self.diverse.2
+    }
+
     /// Up to `k` members chosen greedily for diversity: first the member nearest the centroid,
     /// then repeatedly the member farthest from all chosen (farthest-point sampling).
     pub fn diverse_members(&self, k: usize) -> Vec<usize> {
@@ -301,7 +317,7 @@ impl Gram {
         debug_assert_eq!(dots.len(), self.n);
         let n = self.n;
         if n + 1 > self.stride {
-            let stride = (2 * self.stride).max(64).max(n + 1);
+            let stride = (2 * self.stride).max(8).max(n + 1);
             let mut g = vec![0.0f32; stride * stride];
             for r in 0..n {
                 g[r * stride..r * stride + n].copy_from_slice(&self.g[r * self.stride..r * self.stride + n]);

@@ -17,11 +17,17 @@ impl SwarmReidGallery {
         self.stats.offers_built += 1;
         let mut classes = Vec::new();
         if let Some(since) = req.classes_since {
-            let mut picked: Vec<&Class> = self.classes.iter().filter(|c| c.fresh.news_for(req.to, since)).collect();
-            picked.sort_by(|a, b| b.fresh.latest().cmp(&a.fresh.latest()).then(a.key.cmp(&b.key)));
+            let mut picked: Vec<usize> =
+                (0..self.classes.len()).filter(|&i| self.classes[i].fresh.news_for(req.to, since)).collect();
+            let c = &self.classes;
+            picked.sort_by(|&a, &b| c[b].fresh.latest().cmp(&c[a].fresh.latest()).then(c[a].key.cmp(&c[b].key)));
             picked.truncate(self.xcfg.max_classes_per_offer);
-            picked.sort_by_key(|c| c.key);
-            classes = picked.into_iter().map(|c| self.summary(c)).collect();
+            picked.sort_by_key(|&i| self.classes[i].key);
+            let k = self.xcfg.k_share;
+            for &i in &picked {
+                self.classes[i].refresh_diverse(k);
+            }
+            classes = picked.into_iter().map(|i| self.summary(&self.classes[i])).collect();
         }
         let mut unknowns = Vec::new();
         let mut high_water = req.unknowns_after.unwrap_or(0);
@@ -163,9 +169,9 @@ impl SwarmReidGallery {
     fn summary(&self, class: &Class) -> ClassSummary {
         let q = self.xcfg.quantize_f16;
         let members = class
-            .diverse_members(self.xcfg.k_share)
-            .into_iter()
-            .map(|m| SharedSample { meta: class.metas()[m], embedding: Embedding::encode(class.member(m), q) })
+            .diverse_cached()
+            .iter()
+            .map(|&m| SharedSample { meta: class.metas()[m], embedding: Embedding::encode(class.member(m), q) })
             .collect();
         ClassSummary {
             key: class.key,
