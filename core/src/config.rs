@@ -123,25 +123,25 @@ pub struct GalleryConfig {
     pub min_class_size: usize,
     /// Initialisation ends when this many candidate classes are promotable...
     pub min_classes: usize,
-    /// ...or (*chosen*) when this much time has passed since the first sample and at least one
-    /// candidate is promotable: a robot may never see `min_classes` people. Ten minutes: in the
-    /// simulated world a one-minute time-out left a few classes, and the ratio test then absorbs
-    /// newcomers into them (README, "Choices and deviations").
+    /// ...or (*chosen*, default profile) when this much time has passed since the first sample
+    /// and at least one candidate is promotable: a robot may never see `min_classes` people.
+    /// Two minutes, so a short run has a gallery; without `accept_max_distance` the few
+    /// classes of an early end would absorb the newcomers (README, "Choices and deviations").
     pub init_timeout_secs: f64,
     /// nu, the softmax temperature.
     pub nu: f32,
     /// tau, the top-1 / top-2 probability ratio needed to accept a classification.
     pub tau: f32,
-    /// *chosen*, off by default (the paper has only the ratio test): also require the top
-    /// class's centroid within this cosine distance. Without it, a new person whose similarity
-    /// gap between the two nearest classes happens to reach `nu * ln(tau)` is absorbed.
-    pub accept_max_distance: Option<f32>,
-    /// *chosen*, default profile: while the gallery has fewer than `min_classes` classes, a
-    /// sample is accepted only if the top class's centroid is within this cosine distance
-    /// (`"none"`: no bound). A young gallery's few classes otherwise absorb newcomers through
-    /// the ratio test, which has no absolute bound.
+    /// *chosen*, default profile: also require the top class's centroid within this cosine
+    /// distance (`"none"`: the ratio test alone, as in the paper and the reference). The ratio
+    /// test has no absolute bound: a newcomer whose similarity gap between its two nearest
+    /// classes reaches `nu ln tau` (0.069) is absorbed by the nearer one, and look-alikes are
+    /// absorbed for good. 0.12 sits just above the 99th percentile (0.099) of a stored
+    /// member's distance to its own class centroid on the oracle stream: it refuses only
+    /// samples outside every class's spread. README, "Choices and deviations", has its
+    /// measured effect.
     #[serde(with = "opt_limit")]
-    pub bootstrap_max_distance: Option<f64>,
+    pub accept_max_distance: Option<f64>,
     /// Run DBSCAN on the unknown buffer after this many new unknowns.
     pub cluster_every: usize,
     /// DBSCAN neighbourhood radius (cosine distance).
@@ -175,11 +175,10 @@ impl Default for GalleryConfig {
             eps_init: 0.1,
             min_class_size: 20,
             min_classes: 20,
-            init_timeout_secs: 600.0,
+            init_timeout_secs: 120.0,
             nu: 0.1,
             tau: 2.0,
-            accept_max_distance: None,
-            bootstrap_max_distance: None,
+            accept_max_distance: Some(0.12),
             cluster_every: 100,
             dbscan_eps: 0.1,
             dbscan_min_samples: 2,
@@ -213,10 +212,7 @@ impl GalleryConfig {
         c.range("nu", f64::from(self.nu), 0.01, 100.0);
         c.range("tau", f64::from(self.tau), 1.0, 1e6);
         if let Some(d) = self.accept_max_distance {
-            c.range("accept_max_distance", f64::from(d), 0.0, 2.0);
-        }
-        if let Some(d) = self.bootstrap_max_distance {
-            c.range("bootstrap_max_distance", d, 0.0, 2.0);
+            c.range("accept_max_distance", d, 0.0, 2.0);
         }
         c.at_least("cluster_every", self.cluster_every, 1);
         c.range("dbscan_eps", f64::from(self.dbscan_eps), 0.0, 2.0);
@@ -235,7 +231,6 @@ impl GalleryConfig {
                 ("init_timeout_secs", self.init_timeout_secs != d.init_timeout_secs),
                 ("unknown_capacity", self.unknown_capacity != d.unknown_capacity),
                 ("accept_max_distance", self.accept_max_distance != d.accept_max_distance),
-                ("bootstrap_max_distance", self.bootstrap_max_distance != d.bootstrap_max_distance),
             ];
             for (field, set) in only_default {
                 c.check(!set, field, "has no effect with profile = \"reference\" (leave it at its default)");
@@ -264,9 +259,9 @@ impl GalleryConfig {
         (self.profile == Profile::Default).then_some(self.init_timeout_secs)
     }
 
-    /// The bootstrapping gate's distance, while the gallery has `classes` classes.
-    pub(crate) fn bootstrap_gate(&self, classes: usize) -> Option<f64> {
-        if self.profile == Profile::Default && classes < self.min_classes { self.bootstrap_max_distance } else { None }
+    /// The absolute acceptance gate, if this profile has one.
+    pub(crate) fn accept_gate(&self) -> Option<f64> {
+        self.accept_max_distance.filter(|_| self.profile == Profile::Default)
     }
 
     /// Samples the unknown buffer (and the candidates) may hold, if bounded.

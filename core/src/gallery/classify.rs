@@ -2,7 +2,8 @@
 //! the weighted class centroids; the top class is accepted when `p_top1 / p_top2 >= tau`, which
 //! is `(s_1 - s_2) / nu >= ln tau` in similarities. With one class only, the sample is accepted
 //! when its centroid is within `eps_init` (*chosen*: the reference has no one-class case).
-//! `accept_max_distance` (*chosen*, off by default) also bounds the top class's distance.
+//! Under the default profile `accept_max_distance` (*chosen*, 0.12) also bounds the top class's
+//! distance: the ratio test alone absorbs newcomers that look like a known person.
 
 use super::SwarmReidGallery;
 use crate::ids::SimTime;
@@ -49,9 +50,8 @@ impl SwarmReidGallery {
             }
             (t1, log_ratio >= f64::from(self.cfg.tau).ln())
         };
-        let distance = 1.0 - sims[top];
-        let near_enough = self.cfg.accept_max_distance.is_none_or(|m| distance <= m)
-            && self.cfg.bootstrap_gate(n).is_none_or(|m| f64::from(distance) <= m);
+        let distance = f64::from(1.0 - sims[top]);
+        let near_enough = self.cfg.accept_gate().is_none_or(|m| distance <= m);
         if accept && near_enough { Verdict::Accept(top) } else { Verdict::Unknown }
     }
 }

@@ -525,3 +525,25 @@ fn a_gallery_restored_during_initialisation_keeps_its_candidates() {
     assert!(!back.initialised());
     assert_eq!(back.export().pending, state.pending);
 }
+
+/// The default profile's absolute gate: a sample that passes the ratio test but lies farther
+/// than `accept_max_distance` from the top centroid goes to the unknowns; the reference
+/// profile, which has only the ratio test, accepts it.
+#[test]
+fn the_default_profile_refuses_a_confident_but_distant_sample() {
+    // 30 degrees from person 0's axis, away from person 1: the ratio test passes easily.
+    let far = || at(4, 0, 3, 30.0);
+    let mut d = gallery(GalleryConfig { accept_max_distance: Some(0.12), ..small_cfg() });
+    two_people(&mut d);
+    // 1 - cos 30 deg = 0.134 > 0.12 from class 0's centroid (which is within 4 degrees of axis 0).
+    assert_eq!(d.observe(SimTime(60), obs(far(), 60)), Decision::Unknown { buffered: true });
+    let mut r = gallery(GalleryConfig {
+        profile: crate::config::Profile::Reference,
+        accept_max_distance: GalleryConfig::default().accept_max_distance,
+        init_timeout_secs: GalleryConfig::default().init_timeout_secs,
+        unknown_capacity: GalleryConfig::default().unknown_capacity,
+        ..small_cfg()
+    });
+    two_people(&mut r);
+    assert!(matches!(r.observe(SimTime(60), obs(far(), 60)), Decision::Accepted { .. }));
+}
