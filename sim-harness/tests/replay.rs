@@ -195,3 +195,28 @@ fn a_bad_config_names_every_bad_value() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("tua"));
 }
+
+/// `--trace` writes a decision trace the oracle loader reads, one record per row; it is refused
+/// with one line for the baseline, which has no such decisions.
+#[test]
+fn replay_writes_a_trace_of_every_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("trace.json");
+    let o = bin()
+        .args(["replay", "--demo", "--samples", "3000", "--json", "--trace"])
+        .arg(&trace)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t = swarm_reid_sim::oracle::load(&trace).unwrap();
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(t.rows.len() as u64, report["samples"].as_u64().unwrap());
+    assert_eq!(t.end.gallery.len() as u64, report["classes"].as_u64().unwrap());
+    assert_eq!(report["profile"], "default");
+    assert_eq!(report["camera_protocol"], "no cameras");
+    let o = bin().args(["replay", "--demo", "--method", "baseline", "--trace"]).arg(&trace).output().unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("--trace"), "{err}");
+}

@@ -452,6 +452,53 @@ mod tests {
         }
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 1000, ..Default::default() })]
+
+        /// Random buffers: after every batch push and every removal, the kept eps-graph gives
+        /// the clusters DBSCAN gives from scratch on the buffer's rows, and one-by-one pushes of
+        /// the same rows build the same buffer.
+        #[test]
+        fn batched_neighbour_search_is_the_graph_from_scratch(
+            seed in proptest::prelude::any::<u64>(), dim in 3usize..12, cap in proptest::option::of(5usize..40),
+            steps in 5usize..30,
+        ) {
+            let mut rng = SplitMix64::new(seed);
+            let centres: Vec<Vec<f32>> = (0..4).map(|_| rng.unit(dim)).collect();
+            let mut batched = UnknownBuffer::new(dim, 0.1, cap);
+            let mut single = UnknownBuffer::new(dim, 0.1, cap);
+            let mut next = 0u64;
+            for step in 0..steps {
+                let b = 1 + rng.below(12);
+                let mut rows = Vec::new();
+                let mut metas = Vec::new();
+                let mut seqs = Vec::new();
+                for _ in 0..b {
+                    let c = &centres[rng.below(4)];
+                    let mut x: Vec<f32> = c.iter().map(|v| v + 0.15 * rng.normal() as f32 / (dim as f32).sqrt()).collect();
+                    kernels::normalize(&mut x);
+                    single.push_batch(&x, &[meta(next)], &[next]);
+                    rows.extend(x);
+                    metas.push(meta(next));
+                    seqs.push(next);
+                    next += 1;
+                }
+                batched.push_batch(&rows, &metas, &seqs);
+                if step % 4 == 3 {
+                    let keep: Vec<bool> = (0..batched.len()).map(|_| rng.below(3) != 0).collect();
+                    batched.retain(&keep);
+                    single.retain(&keep);
+                }
+                let scratch_rows: Vec<f32> = batched.iter().flat_map(|(r, _, _)| r.iter().copied()).collect();
+                proptest::prop_assert_eq!(batched.dbscan(2), dbscan::dbscan(&scratch_rows, dim, 0.1, 2));
+                proptest::prop_assert_eq!(batched.dbscan(2), single.dbscan(2));
+                let a: Vec<u64> = batched.iter().map(|e| e.2).collect();
+                let b: Vec<u64> = single.iter().map(|e| e.2).collect();
+                proptest::prop_assert_eq!(a, b);
+            }
+        }
+    }
+
     /// A batch larger than the capacity keeps its newest rows, as one-by-one pushes would.
     #[test]
     fn an_oversized_batch_keeps_its_newest_rows() {
