@@ -229,6 +229,22 @@ pub fn gemm_nt(a: &[f32], b: &[f32], dim: usize, out: &mut [f32]) {
     out_view.gemm(1.0, &a_view, &bt_view, 0.0);
 }
 
+/// [`gemm_nt`] always through the thin 4 x 4 kernel, whatever the sizes: every entry is the
+/// same bits as [`dot`] of its pair. For a product whose entries decide against a threshold
+/// and must agree with one-by-one [`dots_rows`] (the unknown buffer's eps-graph); fast enough
+/// up to a few hundred rows a side, where packing for a blocked product does not pay.
+pub fn gemm_nt_exact(a: &[f32], b: &[f32], dim: usize, out: &mut [f32]) {
+    let (na, nb) = shape(a, b, dim, out);
+    if na == 0 || nb == 0 {
+        return;
+    }
+    if dim == 0 {
+        out.fill(0.0);
+        return;
+    }
+    ARCH.dispatch(Thin { a, b, dim, out });
+}
+
 /// The same product as [`gemm_nt`] with plain slices (one plain dot per pair). Kept public so
 /// the benchmark can compare; the core calls [`gemm_nt`].
 pub fn gemm_nt_slices(a: &[f32], b: &[f32], dim: usize, out: &mut [f32]) {
@@ -360,6 +376,24 @@ mod tests {
                     let one = dot(&a[i * dim..(i + 1) * dim], &b[j * dim..(j + 1) * dim]);
                     assert_eq!(g[i * nb + j].to_bits(), one.to_bits(), "{na}x{nb}x{dim} ({i},{j})");
                     assert_eq!(row[j].to_bits(), one.to_bits());
+                }
+            }
+        }
+    }
+
+    /// `gemm_nt_exact` keeps the same bits when both sides are wide (where `gemm_nt` packs).
+    #[test]
+    fn the_exact_product_is_the_dots_at_any_size() {
+        for (na, nb, dim) in [(130, 101, 256), (97, 200, 37), (3, 150, 512)] {
+            let a = pseudo(na * dim, 3);
+            let b = pseudo(nb * dim, 4);
+            let mut g = vec![0.0; na * nb];
+            gemm_nt_exact(&a, &b, dim, &mut g);
+            for i in 0..na {
+                let mut row = vec![0.0; nb];
+                dots_rows(&b, &a[i * dim..(i + 1) * dim], &mut row);
+                for j in 0..nb {
+                    assert_eq!(g[i * nb + j].to_bits(), row[j].to_bits(), "{na}x{nb}x{dim} ({i},{j})");
                 }
             }
         }

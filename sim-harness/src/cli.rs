@@ -468,6 +468,7 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
     writeln!(stdout, "CMC@1 / @5 / @10  {:.3} / {:.3} / {:.3}", r.cmc1, r.cmc5, r.cmc10)?;
     writeln!(stdout, "mAP               {:.3}", r.map)?;
     writeln!(stdout, "strict CMC@1      {:.3} (skipped {:.1}%)", r.strict_cmc1, 100.0 * r.skipped_fraction)?;
+    writeln!(stdout, "strict mAP        {:.3}", r.strict_map)?;
     writeln!(
         stdout,
         "gallery (mean)    {:.1} classes for {:.1} identities, purity {:.3}",

@@ -202,11 +202,7 @@ fn a_bad_config_names_every_bad_value() {
 fn replay_writes_a_trace_of_every_row() {
     let dir = tempfile::tempdir().unwrap();
     let trace = dir.path().join("trace.json");
-    let o = bin()
-        .args(["replay", "--demo", "--samples", "3000", "--json", "--trace"])
-        .arg(&trace)
-        .output()
-        .unwrap();
+    let o = bin().args(["replay", "--demo", "--samples", "3000", "--json", "--trace"]).arg(&trace).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let t = swarm_reid_sim::oracle::load(&trace).unwrap();
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();

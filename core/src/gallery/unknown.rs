@@ -4,9 +4,11 @@
 //! each cluster of `min_class_size` placed by Eq. 5: merged into the nearest of its candidate
 //! classes, or a new class.
 //!
-//! The buffer stores its live vectors densely (a leaving sample's row takes the last row), so a
-//! new sample's neighbour search is one product over live rows only, and a batch of new samples
-//! (an offer's unknowns, initialisation's leftovers) is one matrix product. Recomputing a Gram
+//! The buffer stores its live vectors densely (a leaving sample's row takes the last row). A new
+//! sample is stored at once and linked into the graph when DBSCAN next needs it: the samples
+//! that arrived since the last run (about `cluster_every` of them) are searched together, one
+//! matrix product against the live rows, which reads each live row once per batch instead of
+//! once per sample. Free slots are never scanned. Recomputing a Gram
 //! matrix for each DBSCAN run would cost ~2 GMAC at 2,000 x 512; the kept eps-graph is exactly
 //! the one that matrix would give, so the clusters are the same (tested against DBSCAN from
 //! scratch).
@@ -26,8 +28,10 @@ struct Slot {
     seq: u64,
     /// Row of the dense block.
     pos: u32,
-    /// Live slots within eps.
+    /// Live slots within eps (empty until linked).
     neighbours: Vec<u32>,
+    /// Whether `neighbours` has been computed (see [`UnknownBuffer::link`]).
+    linked: bool,
 }
 
 #[derive(Clone, Debug)]
@@ -43,7 +47,10 @@ pub(crate) struct UnknownBuffer {
     free: Vec<u32>,
     /// Live slots, oldest first: the order DBSCAN and offers see.
     order: VecDeque<u32>,
+    /// Stored slots not yet linked into the graph, in arrival order.
+    unlinked: Vec<u32>,
     scratch: Vec<f32>,
+    rows_scratch: Vec<f32>,
 }
 
 impl UnknownBuffer {
@@ -57,7 +64,9 @@ impl UnknownBuffer {
             slots: Vec::new(),
             free: Vec::new(),
             order: VecDeque::new(),
+            unlinked: Vec::new(),
             scratch: Vec::new(),
+            rows_scratch: Vec::new(),
         }
     }
 
@@ -85,22 +94,6 @@ impl UnknownBuffer {
         }
         let rows = &rows[skip * d..];
         let (metas, seqs) = (&metas[skip..], &seqs[skip..]);
-        let b = metas.len();
-        if b == 0 {
-            return dropped;
-        }
-        let live = self.slot_at.len();
-        // New rows against the live ones, and against each other, in two products.
-        self.scratch.clear();
-        self.scratch.resize(b * live + b * b, 0.0);
-        let (old, new) = self.scratch.split_at_mut(b * live);
-        if b == 1 {
-            kernels::dots_rows(&self.data, rows, old);
-        } else {
-            kernels::gemm_nt(rows, &self.data, d, old);
-            kernels::gemm_nt(rows, rows, d, new);
-        }
-        let mut ids = Vec::with_capacity(b);
         for (i, meta) in metas.iter().enumerate() {
             let slot = match self.free.pop() {
                 Some(s) => s,
@@ -109,36 +102,73 @@ impl UnknownBuffer {
                     (self.slots.len() - 1) as u32
                 }
             };
-            let mut neighbours = Vec::new();
-            for (pos, &sim) in old[i * live..(i + 1) * live].iter().enumerate() {
-                if sim >= self.min_sim {
-                    let other = self.slot_at[pos];
-                    neighbours.push(other);
-                    if let Some(o) = self.slots[other as usize].as_mut() {
-                        o.neighbours.push(slot);
-                    }
-                }
-            }
-            for (j, &earlier) in ids.iter().enumerate() {
-                if new[i * b + j] >= self.min_sim {
-                    neighbours.push(earlier);
-                    if let Some(o) = self.slots[earlier as usize].as_mut() {
-                        o.neighbours.push(slot);
-                    }
-                }
-            }
             let pos = self.slot_at.len() as u32;
             self.slot_at.push(slot);
             self.data.extend_from_slice(&rows[i * d..(i + 1) * d]);
-            self.slots[slot as usize] = Some(Slot { meta: *meta, seq: seqs[i], pos, neighbours });
+            self.slots[slot as usize] =
+                Some(Slot { meta: *meta, seq: seqs[i], pos, neighbours: Vec::new(), linked: false });
             self.order.push_back(slot);
-            ids.push(slot);
+            self.unlinked.push(slot);
         }
         dropped
     }
 
+    /// Link the samples stored since the last call into the eps-graph: their similarities to
+    /// every live row in one product, each pair counted once (a new sample against the linked
+    /// ones and the new ones before it). The graph is then exactly the one of all live pairs
+    /// within eps, as if each sample had been linked on arrival.
+    fn link(&mut self) {
+        let b = self.unlinked.len();
+        if b == 0 {
+            return;
+        }
+        let d = self.dim;
+        let live = self.slot_at.len();
+        self.rows_scratch.clear();
+        for &s in &self.unlinked {
+            let p = self.slots[s as usize].as_ref().map_or(0, |x| x.pos as usize);
+            self.rows_scratch.extend_from_slice(&self.data[p * d..(p + 1) * d]);
+        }
+        self.scratch.clear();
+        self.scratch.resize(b * live, 0.0);
+        // The same bits as linking each sample alone with `dots_rows`.
+        kernels::gemm_nt_exact(&self.rows_scratch, &self.data, d, &mut self.scratch);
+        // Index of each unlinked slot among the new ones (u32::MAX: already linked).
+        let mut rank = vec![u32::MAX; self.slots.len()];
+        for (i, &s) in self.unlinked.iter().enumerate() {
+            rank[s as usize] = i as u32;
+        }
+        let unlinked = std::mem::take(&mut self.unlinked);
+        for (i, &slot) in unlinked.iter().enumerate() {
+            for (pos, &sim) in self.scratch[i * live..(i + 1) * live].iter().enumerate() {
+                let other = self.slot_at[pos];
+                // A pair of new samples is linked from the later one.
+                if sim < self.min_sim || (rank[other as usize] != u32::MAX && rank[other as usize] >= i as u32) {
+                    continue;
+                }
+                if let Some(o) = self.slots[other as usize].as_mut() {
+                    o.neighbours.push(slot);
+                }
+                if let Some(me) = self.slots[slot as usize].as_mut() {
+                    me.neighbours.push(other);
+                }
+            }
+        }
+        for &slot in &unlinked {
+            if let Some(me) = self.slots[slot as usize].as_mut() {
+                me.linked = true;
+            }
+        }
+        self.unlinked = unlinked;
+        self.unlinked.clear();
+    }
+
     fn release(&mut self, slot: u32) {
         let Some(s) = self.slots[slot as usize].take() else { return };
+        if !s.linked {
+            // Nobody links to it yet; it leaves the batch waiting to be linked.
+            self.unlinked.retain(|&u| u != slot);
+        }
         for n in s.neighbours {
             if let Some(o) = self.slots[n as usize].as_mut() {
                 o.neighbours.retain(|&m| m != slot);
@@ -171,7 +201,8 @@ impl UnknownBuffer {
     }
 
     /// DBSCAN over the buffer; labels index the samples in [`Self::iter`] order.
-    pub fn dbscan(&self, min_samples: usize) -> Labels {
+    pub fn dbscan(&mut self, min_samples: usize) -> Labels {
+        self.link();
         let mut position = vec![usize::MAX; self.slots.len()];
         for (i, &s) in self.order.iter().enumerate() {
             position[s as usize] = i;
