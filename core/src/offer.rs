@@ -35,6 +35,14 @@ impl Embedding {
         }
     }
 
+    /// The values as f32, appended to `out`.
+    pub fn extend_f32(&self, out: &mut Vec<f32>) {
+        match self {
+            Embedding::F32(v) => out.extend_from_slice(v),
+            Embedding::F16(v) => out.extend(v.iter().map(|x| x.to_f32())),
+        }
+    }
+
     pub fn len(&self) -> usize {
         match self {
             Embedding::F32(v) => v.len(),
@@ -66,6 +74,18 @@ impl SharedSample {
     /// Validate and normalise, exactly as a local observation is.
     pub fn to_sample(&self, dim: usize, joints_total: u8) -> Result<Sample, SampleError> {
         Sample::new(self.embedding.to_f32(), self.meta, dim, joints_total)
+    }
+
+    /// [`Self::to_sample`] decoded onto the end of `rows` (validated and normalised there, no
+    /// allocation of its own); on error `rows` is as it was.
+    pub fn decode_onto(&self, rows: &mut Vec<f32>, dim: usize, joints_total: u8) -> Result<(), SampleError> {
+        let start = rows.len();
+        self.embedding.extend_f32(rows);
+        let r = Sample::validate_in_place(&mut rows[start..], &self.meta, dim, joints_total);
+        if r.is_err() {
+            rows.truncate(start);
+        }
+        r
     }
 }
 
@@ -230,6 +250,41 @@ impl<K: Eq + Hash + Clone, V> BoundedMap<K, V> {
                     self.map.remove(&old);
                 }
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ids::ObservationId;
+
+    fn shared(embedding: Embedding) -> SharedSample {
+        let meta = SampleMeta {
+            id: ObservationId(1),
+            origin: RobotId(2),
+            joints_visible: 17,
+            observed_at: SimTime(0),
+            track: None,
+        };
+        SharedSample { meta, embedding }
+    }
+
+    /// Decoding onto a buffer gives `to_sample`'s row; a bad sample leaves the buffer as it was.
+    #[test]
+    fn decode_onto_is_to_sample_and_refuses_in_place() {
+        let mut rows = vec![7.0f32];
+        for e in [Embedding::F32(vec![3.0, 4.0, 0.0]), Embedding::encode(&[0.6, 0.8, 0.0], true)] {
+            let s = shared(e);
+            let start = rows.len();
+            s.decode_onto(&mut rows, 3, 17).unwrap();
+            assert_eq!(&rows[start..], s.to_sample(3, 17).unwrap().embedding());
+        }
+        let before = rows.clone();
+        for bad in [vec![f32::NAN, 1.0, 0.0], vec![0.0; 3], vec![1.0; 4]] {
+            let s = shared(Embedding::F32(bad));
+            assert_eq!(s.decode_onto(&mut rows, 3, 17).unwrap_err(), s.to_sample(3, 17).unwrap_err());
+            assert_eq!(rows, before);
         }
     }
 }

@@ -101,13 +101,25 @@ impl Sample {
     /// Validate and L2-normalise. `dim` is the gallery's embedding dimension and `joints_total`
     /// the skeleton's joint count J (17 for COCO keypoints).
     pub fn new(mut embedding: Vec<f32>, meta: SampleMeta, dim: usize, joints_total: u8) -> Result<Sample, SampleError> {
+        Sample::validate_in_place(&mut embedding, &meta, dim, joints_total)?;
+        Ok(Sample { embedding, meta })
+    }
+
+    /// [`Sample::new`]'s checks and normalisation on a row held elsewhere (a buffer of
+    /// decoded rows), without an allocation of its own; on error the row is left as it was.
+    pub fn validate_in_place(
+        embedding: &mut [f32],
+        meta: &SampleMeta,
+        dim: usize,
+        joints_total: u8,
+    ) -> Result<(), SampleError> {
         if embedding.len() != dim {
             return Err(SampleError::WrongDimension { expected: dim, got: embedding.len() });
         }
         // Norm in f64: a vector of huge finite values must not overflow to inf in f32, and a NaN
         // or an infinity makes it non-finite, so one pass checks both (the index is looked for
         // only then).
-        let norm = kernels::norm_f64(&embedding);
+        let norm = kernels::norm_f64(embedding);
         if !norm.is_finite() {
             let index = embedding.iter().position(|v| !v.is_finite()).unwrap_or(0);
             return Err(SampleError::NonFinite { index });
@@ -119,11 +131,11 @@ impl Sample {
             return Err(SampleError::ZeroNorm);
         }
         let inv = 1.0 / norm;
-        for v in &mut embedding {
+        for v in embedding.iter_mut() {
             *v = (f64::from(*v) * inv) as f32;
         }
-        debug_assert!((kernels::dot(&embedding, &embedding) - 1.0).abs() < 1e-4);
-        Ok(Sample { embedding, meta })
+        debug_assert!((kernels::dot(embedding, embedding) - 1.0).abs() < 1e-4);
+        Ok(())
     }
 
     pub fn from_observation(obs: Observation, dim: usize, joints_total: u8) -> Result<Sample, SampleError> {

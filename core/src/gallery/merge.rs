@@ -85,9 +85,12 @@ impl SwarmReidGallery {
         need_all: bool,
         report: &mut MergeReport,
     ) -> (Vec<f32>, Vec<f32>, Vec<SampleMeta>) {
-        let mut all = Vec::new();
-        let mut fresh = Vec::new();
-        let mut metas = Vec::new();
+        // Sized once: growing these row by row copied them over and over (a first-contact
+        // offer decodes ~500 rows).
+        let d = self.dim;
+        let mut all = Vec::with_capacity(if need_all { samples.len() * d } else { 0 });
+        let mut fresh = Vec::with_capacity(samples.len() * d);
+        let mut metas = Vec::with_capacity(samples.len());
         for s in samples {
             let key = (s.meta.origin, s.meta.id);
             let duplicate = s.meta.origin == self.robot || self.seen.contains(&key);
@@ -95,22 +98,29 @@ impl SwarmReidGallery {
                 report.samples_duplicate += 1;
                 continue;
             }
-            let sample = match s.to_sample(self.dim, self.cfg.joints_total) {
-                Ok(x) if x.meta.joints_visible > 0 => x,
-                _ => {
+            // Decoded straight into `fresh`; moved out again if it proves a duplicate.
+            let start = fresh.len();
+            match s.decode_onto(&mut fresh, d, self.cfg.joints_total) {
+                Ok(()) if s.meta.joints_visible > 0 => {}
+                Ok(()) => {
+                    fresh.truncate(start);
                     report.samples_rejected += 1;
                     continue;
                 }
-            };
+                Err(_) => {
+                    report.samples_rejected += 1;
+                    continue;
+                }
+            }
             if need_all {
-                all.extend_from_slice(sample.embedding());
+                all.extend_from_slice(&fresh[start..]);
             }
             if duplicate || !self.seen.insert(key) {
+                fresh.truncate(start);
                 report.samples_duplicate += 1;
                 continue;
             }
-            fresh.extend_from_slice(sample.embedding());
-            metas.push(sample.meta);
+            metas.push(s.meta);
         }
         (all, fresh, metas)
     }
