@@ -118,39 +118,44 @@ impl UnknownBuffer {
     /// ones and the new ones before it). The graph is then exactly the one of all live pairs
     /// within eps, as if each sample had been linked on arrival.
     fn link(&mut self) {
-        let b = self.unlinked.len();
-        if b == 0 {
+        /// New rows per product: bounds the scratch to `LINK_CHUNK x live` (a reference-profile
+        /// robot's leftovers are unbounded) without changing a bit.
+        const LINK_CHUNK: usize = 128;
+        if self.unlinked.is_empty() {
             return;
         }
         let d = self.dim;
         let live = self.slot_at.len();
-        self.rows_scratch.clear();
-        for &s in &self.unlinked {
-            let p = self.slots[s as usize].as_ref().map_or(0, |x| x.pos as usize);
-            self.rows_scratch.extend_from_slice(&self.data[p * d..(p + 1) * d]);
-        }
-        self.scratch.clear();
-        self.scratch.resize(b * live, 0.0);
-        // The same bits as linking each sample alone with `dots_rows`.
-        kernels::gemm_nt_exact(&self.rows_scratch, &self.data, d, &mut self.scratch);
         // Index of each unlinked slot among the new ones (u32::MAX: already linked).
         let mut rank = vec![u32::MAX; self.slots.len()];
         for (i, &s) in self.unlinked.iter().enumerate() {
             rank[s as usize] = i as u32;
         }
         let unlinked = std::mem::take(&mut self.unlinked);
-        for (i, &slot) in unlinked.iter().enumerate() {
-            for (pos, &sim) in self.scratch[i * live..(i + 1) * live].iter().enumerate() {
-                let other = self.slot_at[pos];
-                // A pair of new samples is linked from the later one.
-                if sim < self.min_sim || (rank[other as usize] != u32::MAX && rank[other as usize] >= i as u32) {
-                    continue;
-                }
-                if let Some(o) = self.slots[other as usize].as_mut() {
-                    o.neighbours.push(slot);
-                }
-                if let Some(me) = self.slots[slot as usize].as_mut() {
-                    me.neighbours.push(other);
+        for (c, chunk) in unlinked.chunks(LINK_CHUNK).enumerate() {
+            self.rows_scratch.clear();
+            for &s in chunk {
+                let p = self.slots[s as usize].as_ref().map_or(0, |x| x.pos as usize);
+                self.rows_scratch.extend_from_slice(&self.data[p * d..(p + 1) * d]);
+            }
+            self.scratch.clear();
+            self.scratch.resize(chunk.len() * live, 0.0);
+            // The same bits as linking each sample alone with `dots_rows`.
+            kernels::gemm_nt_exact(&self.rows_scratch, &self.data, d, &mut self.scratch);
+            for (k, &slot) in chunk.iter().enumerate() {
+                let i = (c * LINK_CHUNK + k) as u32;
+                for (pos, &sim) in self.scratch[k * live..(k + 1) * live].iter().enumerate() {
+                    let other = self.slot_at[pos];
+                    // A pair of new samples is linked from the later one.
+                    if sim < self.min_sim || (rank[other as usize] != u32::MAX && rank[other as usize] >= i) {
+                        continue;
+                    }
+                    if let Some(o) = self.slots[other as usize].as_mut() {
+                        o.neighbours.push(slot);
+                    }
+                    if let Some(me) = self.slots[slot as usize].as_mut() {
+                        me.neighbours.push(other);
+                    }
                 }
             }
         }
@@ -528,6 +533,27 @@ mod tests {
                 proptest::prop_assert_eq!(a, b);
             }
         }
+    }
+
+    /// More new samples than one linking product takes (several chunks, pairs across chunks)
+    /// still give the graph from scratch.
+    #[test]
+    fn linking_in_chunks_is_the_graph_from_scratch() {
+        let dim = 6;
+        let mut rng = SplitMix64::new(21);
+        let centres: Vec<Vec<f32>> = (0..5).map(|_| rng.unit(dim)).collect();
+        let mut buf = UnknownBuffer::new(dim, 0.1, None);
+        let mut rows = Vec::new();
+        for i in 0..300u64 {
+            let c = &centres[rng.below(5)];
+            let mut x: Vec<f32> = c.iter().map(|v| v + 0.1 * rng.normal() as f32 / (dim as f32).sqrt()).collect();
+            kernels::normalize(&mut x);
+            buf.push_batch(&x, &[meta(i)], &[i]);
+            rows.extend(x);
+        }
+        let labels = buf.dbscan(2);
+        assert!(labels.clusters().len() >= 2);
+        assert_eq!(labels, dbscan::dbscan(&rows, dim, 0.1, 2));
     }
 
     /// A batch larger than the capacity keeps its newest rows, as one-by-one pushes would.
