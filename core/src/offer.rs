@@ -29,10 +29,9 @@ impl Embedding {
     }
 
     pub fn to_f32(&self) -> Vec<f32> {
-        match self {
-            Embedding::F32(v) => v.clone(),
-            Embedding::F16(v) => v.iter().map(|x| x.to_f32()).collect(),
-        }
+        let mut v = Vec::with_capacity(self.len());
+        self.extend_f32(&mut v);
+        v
     }
 
     /// The values as f32, appended to `out`.

@@ -127,7 +127,7 @@ impl Sample {
         if meta.joints_visible > joints_total {
             return Err(SampleError::JointsOutOfRange { got: meta.joints_visible, max: joints_total });
         }
-        if !(norm.is_finite() && norm > 0.0) || (norm as f32) < f32::MIN_POSITIVE {
+        if norm <= 0.0 || (norm as f32) < f32::MIN_POSITIVE {
             return Err(SampleError::ZeroNorm);
         }
         let inv = 1.0 / norm;

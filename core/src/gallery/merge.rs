@@ -100,17 +100,9 @@ impl SwarmReidGallery {
             }
             // Decoded straight into `fresh`; moved out again if it proves a duplicate.
             let start = fresh.len();
-            match s.decode_onto(&mut fresh, d, self.cfg.joints_total) {
-                Ok(()) if s.meta.joints_visible > 0 => {}
-                Ok(()) => {
-                    fresh.truncate(start);
-                    report.samples_rejected += 1;
-                    continue;
-                }
-                Err(_) => {
-                    report.samples_rejected += 1;
-                    continue;
-                }
+            if s.meta.joints_visible == 0 || s.decode_onto(&mut fresh, d, self.cfg.joints_total).is_err() {
+                report.samples_rejected += 1;
+                continue;
             }
             if need_all {
                 all.extend_from_slice(&fresh[start..]);

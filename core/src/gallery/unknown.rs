@@ -8,10 +8,9 @@
 //! sample is stored at once and linked into the graph when DBSCAN next needs it: the samples
 //! that arrived since the last run (about `cluster_every` of them) are searched together, one
 //! matrix product against the live rows, which reads each live row once per batch instead of
-//! once per sample. Free slots are never scanned. Recomputing a Gram
-//! matrix for each DBSCAN run would cost ~2 GMAC at 2,000 x 512; the kept eps-graph is exactly
-//! the one that matrix would give, so the clusters are the same (tested against DBSCAN from
-//! scratch).
+//! once per sample. Free slots are never scanned. Recomputing a Gram matrix for each DBSCAN run
+//! would cost ~2 GMAC at 2,000 x 512; the kept eps-graph is exactly the one that matrix would
+//! give, so the clusters are the same (tested against DBSCAN from scratch).
 
 use super::trace::{ClusterTrace, ClusteringTrace, Placed};
 use super::{Placement, SwarmReidGallery};
