@@ -141,8 +141,13 @@ fn bad_messages_are_counted_and_change_nothing() {
     let url = fleet.metrics_urls()[0].clone();
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
-    let good =
-        wire::encode(&Message::Beacon(wire::Beacon { from: 1, step: 99_999, now_us: 0, pose: wire::Pose::default() }));
+    let good = wire::encode(&Message::Beacon(wire::Beacon {
+        from: 1,
+        step: 99_999,
+        now_us: 0,
+        pose: wire::Pose::default(),
+        digest: vec![],
+    }));
     let mut wrong_version = good.clone();
     wrong_version[0] = wrong_version[0].wrapping_add(1);
     let mut trailing = good.clone();
@@ -156,7 +161,7 @@ fn bad_messages_are_counted_and_change_nothing() {
     }));
     let injections: Vec<(String, Vec<u8>, &str)> = vec![
         (keys::step(0), vec![0xff; 40], "malformed"),
-        (keys::exchange(0, 1), vec![1, 3, 0xff], "malformed"),
+        (keys::exchange(0, 1), vec![wire::WIRE_VERSION as u8, 3, 0xff], "malformed"),
         (keys::step(0), vec![0u8; wire::MAX_MESSAGE_BYTES + 1], "oversized"),
         (keys::beacon(1), wrong_version, "wrong_version"),
         (keys::beacon(1), trailing, "trailing"),

@@ -139,9 +139,8 @@ fn bench_dbscan(c: &mut Criterion) {
 
 fn bench_merge(c: &mut Criterion) {
     let (mut a, _, _) = full_gallery(1, 3);
-    let offer =
-        a.offer(SimTime(1), &OfferRequest { to: None, classes_since: Some(SimTime::ZERO), unknowns_after: Some(0) });
-    assert_eq!(offer.classes.len(), 50);
+    let offer = a.offer(SimTime(1), &OfferRequest::all(true, true));
+    assert_eq!(offer.classes().count(), 50);
     // The receiver knows other people: every remote class is a new class on first contact.
     let (b, _, _) = full_gallery(2, 4);
     let mut group = c.benchmark_group("merge");

@@ -7,7 +7,8 @@ use crate::engine::{ClassView, Decision, Engine, GallerySnapshot, GalleryState, 
 use crate::ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
 use crate::kernels;
 use crate::offer::{
-    BoundedMap, BoundedSet, ClassSummary, Embedding, Freshness, MergeReport, Offer, OfferRequest, SharedSample,
+    BoundedMap, BoundedSet, Chunk, ClassSummary, Embedding, Item, MergeReport, Offer, OfferRequest, Published,
+    SharedSample, Tier,
 };
 use crate::sample::{Observation, Sample, SampleMeta};
 use std::collections::{HashMap, VecDeque};
@@ -20,11 +21,51 @@ struct Cluster {
     sum: Vec<f64>,
     absorbed: u64,
     centroid: Vec<f32>,
-    members: VecDeque<(Vec<f32>, SampleMeta)>,
-    fresh: Freshness,
+    members: VecDeque<Member>,
+    published: Published,
+    /// Mass fused from each peer's centroids (sum, count): what an offer to that peer leaves
+    /// out, so that it never re-absorbs its own mass (the echo).
+    from_peers: Vec<(RobotId, Vec<f64>, u64)>,
+}
+
+#[derive(Clone, Debug)]
+struct Member {
+    x: Vec<f32>,
+    meta: SampleMeta,
+    /// Publication stamp of its first offer (0: never offered), and the peer it came from.
+    shared: u64,
+    via: Option<RobotId>,
 }
 
 impl Cluster {
+    /// The centroid and size without what was fused from `peer`, or `None` if nothing else is
+    /// left.
+    fn without(&self, peer: Option<RobotId>) -> Option<(Vec<f32>, u64)> {
+        let Some((_, sum, n)) = peer.and_then(|p| self.from_peers.iter().find(|e| e.0 == p)) else {
+            return Some((self.centroid.clone(), self.absorbed));
+        };
+        let rest = self.absorbed.saturating_sub(*n);
+        let diff: Vec<f64> = self.sum.iter().zip(sum).map(|(a, b)| a - b).collect();
+        let norm = diff.iter().map(|v| v * v).sum::<f64>().sqrt();
+        (rest > 0 && norm > 1e-9).then(|| (diff.iter().map(|v| (v / norm) as f32).collect(), rest))
+    }
+
+    /// Remember `weight` x `x` as fused from `peer`.
+    fn note_fused(&mut self, peer: RobotId, x: &[f32], weight: u64) {
+        let i = match self.from_peers.iter().position(|e| e.0 == peer) {
+            Some(i) => i,
+            None => {
+                self.from_peers.push((peer, vec![0.0; x.len()], 0));
+                self.from_peers.len() - 1
+            }
+        };
+        let e = &mut self.from_peers[i];
+        for (s, &v) in e.1.iter_mut().zip(x) {
+            *s += weight as f64 * f64::from(v);
+        }
+        e.2 += weight;
+    }
+
     fn absorb(&mut self, x: &[f32], weight: f64) {
         for (s, &v) in self.sum.iter_mut().zip(x) {
             *s += weight * f64::from(v);
@@ -53,6 +94,8 @@ pub struct BaselineGallery {
     seen: BoundedSet<(RobotId, ObservationId)>,
     tracks: BoundedMap<(RobotId, TrackId), usize>,
     next_counter: u32,
+    /// The last publication stamp (see [`crate::offer::Tier`]).
+    next_pub: u64,
     stats: Stats,
 }
 
@@ -70,6 +113,7 @@ impl BaselineGallery {
             centroids: Vec::new(),
             by_key: HashMap::new(),
             next_counter: 0,
+            next_pub: 0,
             stats: Stats::default(),
         }
     }
@@ -94,7 +138,8 @@ impl BaselineGallery {
             absorbed: 0,
             centroid: vec![0.0; self.dim],
             members: VecDeque::new(),
-            fresh: Freshness::default(),
+            published: Published::default(),
+            from_peers: Vec::new(),
         });
         self.centroids.resize(self.centroids.len() + self.dim, 0.0);
         self.by_key.insert(key, i);
@@ -109,28 +154,40 @@ impl BaselineGallery {
     }
 
     /// Store a member (bounded, oldest out) and optionally fold it into the centroid.
-    fn add_member(
-        &mut self,
-        i: usize,
-        x: Vec<f32>,
-        meta: SampleMeta,
-        absorb: bool,
-        source: Option<RobotId>,
-        now: SimTime,
-    ) {
+    fn add_member(&mut self, i: usize, x: Vec<f32>, meta: SampleMeta, absorb: bool, source: Option<RobotId>) {
         let c = &mut self.clusters[i];
         if absorb {
             c.absorb(&x, 1.0);
             c.absorbed += 1;
         }
-        c.members.push_back((x, meta));
+        c.members.push_back(Member { x, meta, shared: 0, via: source });
         while c.members.len() > self.cfg.memory_per_cluster {
             c.members.pop_front();
             self.stats.evictions += 1;
         }
-        c.fresh.touch(source, now);
+        c.published.touch(source);
         let d = self.dim;
         self.centroids[i * d..(i + 1) * d].copy_from_slice(&self.clusters[i].centroid);
+    }
+
+    /// Stamp what changed since the last offer: a cluster offered for the first time is born,
+    /// any later change (fused mass, members, swarm id) is a header change; members not offered
+    /// yet take the stamp of their cluster's publication.
+    fn publish(&mut self) {
+        let mut next = self.next_pub;
+        let mut bump = || {
+            next += 1;
+            next
+        };
+        for c in &mut self.clusters {
+            if c.published.publish(&mut bump) {
+                let stamp = c.published.summary.max(c.published.born);
+                for m in c.members.iter_mut().filter(|m| m.shared == 0) {
+                    m.shared = stamp;
+                }
+            }
+        }
+        self.next_pub = next;
     }
 
     fn refresh_centroid_row(&mut self, i: usize) {
@@ -138,7 +195,7 @@ impl BaselineGallery {
         self.centroids[i * d..(i + 1) * d].copy_from_slice(&self.clusters[i].centroid);
     }
 
-    fn merge_cluster(&mut self, from: RobotId, summary: &ClassSummary, now: SimTime, report: &mut MergeReport) {
+    fn merge_cluster(&mut self, from: RobotId, summary: &ClassSummary, report: &mut MergeReport) {
         let mut centroid = summary.centroid.to_f32();
         if centroid.len() != self.dim || centroid.iter().any(|v| !v.is_finite()) || !kernels::normalize(&mut centroid) {
             report.samples_rejected += 1;
@@ -160,7 +217,9 @@ impl BaselineGallery {
                 }
                 None => {
                     report.classes_added += 1;
-                    (self.new_cluster(summary.key, summary.swarm_id), 0)
+                    let i = self.new_cluster(summary.key, summary.swarm_id);
+                    self.clusters[i].published.born_via = Some(from);
+                    (i, 0)
                 }
             },
         };
@@ -169,16 +228,18 @@ impl BaselineGallery {
         if absorbed_before != u32::MAX {
             let new = summary.size.saturating_sub(absorbed_before);
             if new > 0 {
-                self.clusters[i].absorb(&centroid, f64::from(new));
-                self.clusters[i].absorbed += u64::from(new);
-                self.clusters[i].fresh.touch(Some(from), now);
+                let c = &mut self.clusters[i];
+                c.absorb(&centroid, f64::from(new));
+                c.absorbed += u64::from(new);
+                c.note_fused(from, &centroid, u64::from(new));
+                c.published.touch(Some(from));
                 self.refresh_centroid_row(i);
             }
             self.aliases.insert(summary.key, (i, absorbed_before.max(summary.size)));
         }
         if summary.swarm_id < self.clusters[i].swarm_id {
             self.clusters[i].swarm_id = summary.swarm_id;
-            self.clusters[i].fresh.touch(Some(from), now);
+            self.clusters[i].published.touch(Some(from));
         }
         let cap = self.xcfg.k_share.max(self.cfg.memory_per_cluster);
         report.truncated += summary.members.len().saturating_sub(cap) as u32;
@@ -193,7 +254,7 @@ impl BaselineGallery {
                     report.samples_taken += 1;
                     let (v, meta) = x.into_parts();
                     // Already counted in the fused centroid.
-                    self.add_member(i, v, meta, false, Some(from), now);
+                    self.add_member(i, v, meta, false, Some(from));
                 }
                 _ => report.samples_rejected += 1,
             }
@@ -210,7 +271,7 @@ impl Engine for BaselineGallery {
         self.dim
     }
 
-    fn observe(&mut self, now: SimTime, obs: Observation) -> Decision {
+    fn observe(&mut self, _now: SimTime, obs: Observation) -> Decision {
         let decision = match Sample::from_observation(obs, self.dim, self.cfg.joints_total) {
             Err(e) => Decision::Rejected(e.reason()),
             Ok(s) if s.meta.joints_visible == 0 => Decision::Filtered,
@@ -226,7 +287,7 @@ impl Engine for BaselineGallery {
                 }
                 let key = self.clusters[i].key;
                 let (v, meta) = s.into_parts();
-                self.add_member(i, v, meta, true, None, now);
+                self.add_member(i, v, meta, true, None);
                 Decision::Accepted { class: key, stored: true }
             }
         };
@@ -236,49 +297,72 @@ impl Engine for BaselineGallery {
 
     fn offer(&mut self, now: SimTime, req: &OfferRequest) -> Offer {
         self.stats.offers_built += 1;
-        let q = self.xcfg.quantize_f16;
-        let mut classes = Vec::new();
-        if let Some(since) = req.classes_since {
-            let mut picked: Vec<&Cluster> = self.clusters.iter().filter(|c| c.fresh.news_for(req.to, since)).collect();
-            picked.sort_by(|a, b| b.fresh.latest().cmp(&a.fresh.latest()).then(a.key.cmp(&b.key)));
-            picked.truncate(self.xcfg.max_classes_per_offer);
-            picked.sort_by_key(|c| c.key);
-            classes = picked
-                .into_iter()
-                .map(|c| ClassSummary {
+        let mut chunks = Vec::new();
+        if req.galleries {
+            self.publish();
+            let q = self.xcfg.quantize_f16;
+            let to = req.to;
+            let mut picked: Vec<(Tier, u64, usize)> = Vec::new();
+            for (i, c) in self.clusters.iter().enumerate().filter(|(_, c)| c.published.born > 0) {
+                match c.published.lacks(to, &req.after) {
+                    (true, _) => picked.push((Tier::NewClass, c.published.born, i)),
+                    (false, true) => picked.push((Tier::Summary, c.published.summary, i)),
+                    (false, false) => {}
+                }
+            }
+            picked.sort_unstable();
+            let mut after = req.after;
+            let mut per_tier = [0usize; 4];
+            for (tier, stamp, i) in picked {
+                if per_tier[tier.index()] >= self.xcfg.max_classes_per_offer {
+                    continue;
+                }
+                let c = &self.clusters[i];
+                // New members only, unless the class itself is new; never the peer's own.
+                let since = if tier == Tier::NewClass { 0 } else { req.after[Tier::Summary.index()] };
+                let members: Vec<SharedSample> = c
+                    .members
+                    .iter()
+                    .rev()
+                    .filter(|m| m.shared > since && !to.is_some_and(|p| m.meta.origin == p || m.via == Some(p)))
+                    .take(self.xcfg.k_share)
+                    .map(|m| SharedSample { meta: m.meta, embedding: Embedding::encode(&m.x, q) })
+                    .collect();
+                let Some((centroid, size)) = c.without(to) else { continue };
+                per_tier[tier.index()] += 1;
+                let item = Item::Class(ClassSummary {
                     key: c.key,
                     swarm_id: c.swarm_id,
-                    size: c.absorbed.min(u64::from(u32::MAX)) as u32,
-                    centroid: Embedding::encode(&c.centroid, q),
-                    // The most recent members: the baseline keeps no diversity information.
-                    members: c
-                        .members
-                        .iter()
-                        .rev()
-                        .take(self.xcfg.k_share)
-                        .map(|(v, m)| SharedSample { meta: *m, embedding: Embedding::encode(v, q) })
-                        .collect(),
-                })
-                .collect();
+                    size: size.min(u64::from(u32::MAX)) as u32,
+                    centroid: Embedding::encode(&centroid, q),
+                    members,
+                });
+                chunks.push(Chunk { tier, after: after[tier.index()], stamp, item });
+                after[tier.index()] = stamp;
+            }
         }
-        Offer {
-            from: self.robot,
-            created_at: now,
-            classes,
-            unknowns: Vec::new(),
-            unknowns_high_water: req.unknowns_after.unwrap_or(0),
-        }
+        Offer { from: self.robot, created_at: now, epoch: 0, chunks }
     }
 
-    fn merge(&mut self, now: SimTime, offer: &Offer) -> MergeReport {
+    fn tier_heads(&self) -> [u64; 4] {
+        [self.next_pub, self.next_pub, 0, 0]
+    }
+
+    fn merge(&mut self, _now: SimTime, offer: &Offer) -> MergeReport {
         let mut report = MergeReport::default();
         if offer.from == self.robot {
             return report;
         }
-        let n = offer.classes.len().min(self.xcfg.max_classes_per_offer);
-        report.truncated += (offer.classes.len() - n + offer.unknowns.len()) as u32;
-        for summary in &offer.classes[..n] {
-            self.merge_cluster(offer.from, summary, now, &mut report);
+        let mut classes = 0;
+        for chunk in &offer.chunks {
+            match &chunk.item {
+                Item::Class(summary) if classes < self.xcfg.max_classes_per_offer.saturating_mul(2) => {
+                    classes += 1;
+                    self.merge_cluster(offer.from, summary, &mut report);
+                }
+                // No unknown manager here: unknowns are not the baseline's to take.
+                _ => report.truncated += 1,
+            }
         }
         self.stats.offers_merged += 1;
         self.stats.merge.add(&report);
@@ -293,8 +377,8 @@ impl Engine for BaselineGallery {
             .map(|c| SnapshotClass {
                 key: c.key,
                 swarm_id: c.swarm_id,
-                members: c.members.iter().map(|(_, m)| *m).collect(),
-                embeddings: c.members.iter().flat_map(|(v, _)| v.iter().copied()).collect(),
+                members: c.members.iter().map(|m| m.meta).collect(),
+                embeddings: c.members.iter().flat_map(|m| m.x.iter().copied()).collect(),
             })
             .collect();
         classes.sort_by_key(|c| c.key);
@@ -387,8 +471,7 @@ mod tests {
         let mut o = obs(&[0.0, 1.0], 1, None);
         o.meta.origin = RobotId(2);
         b.observe(SimTime(0), o);
-        let offer =
-            a.offer(SimTime(1), &OfferRequest { to: None, classes_since: Some(SimTime::ZERO), unknowns_after: None });
+        let offer = a.offer(SimTime(1), &OfferRequest::all(true, false));
         b.merge(SimTime(1), &offer);
         let once = b.snapshot();
         let r = b.merge(SimTime(2), &offer);

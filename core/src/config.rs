@@ -408,12 +408,38 @@ mod tests {
 /// Serde for an optional distance where `None` means "no limit": written as the string
 /// `"none"` (TOML has no null, so an omitted key would silently take the default instead).
 pub mod opt_limit {
-    use serde::{Deserialize, Deserializer, Serializer};
+    use serde::{Deserializer, Serializer};
 
     pub fn serialize<S: Serializer>(v: &Option<f64>, s: S) -> Result<S::Ok, S::Error> {
+        super::opt_word::serialize(v, s, "none")
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+        super::opt_word::deserialize(d, "none")
+    }
+}
+
+/// An optional rate: a number, or the word "unlimited" for `None`.
+pub mod opt_unlimited {
+    use serde::{Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<f64>, s: S) -> Result<S::Ok, S::Error> {
+        super::opt_word::serialize(v, s, "unlimited")
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+        super::opt_word::deserialize(d, "unlimited")
+    }
+}
+
+/// An optional number written as a number, or as one word for `None`.
+mod opt_word {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<f64>, s: S, word: &str) -> Result<S::Ok, S::Error> {
         match v {
             Some(x) => s.serialize_f64(*x),
-            None => s.serialize_str("none"),
+            None => s.serialize_str(word),
         }
     }
 
@@ -424,11 +450,11 @@ pub mod opt_limit {
         Text(String),
     }
 
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D, word: &str) -> Result<Option<f64>, D::Error> {
         match Raw::deserialize(d)? {
             Raw::Number(x) => Ok(Some(x)),
-            Raw::Text(t) if t == "none" => Ok(None),
-            Raw::Text(t) => Err(serde::de::Error::custom(format!("expected a number or \"none\", found {t:?}"))),
+            Raw::Text(t) if t == word => Ok(None),
+            Raw::Text(t) => Err(serde::de::Error::custom(format!("expected a number or \"{word}\", found {t:?}"))),
         }
     }
 }

@@ -88,6 +88,8 @@ pub struct MergeTotals {
     pub samples_duplicate: u64,
     pub samples_rejected: u64,
     pub truncated: u64,
+    pub samples_not_diverse: u64,
+    pub headers_orphaned: u64,
 }
 
 impl MergeTotals {
@@ -99,6 +101,8 @@ impl MergeTotals {
         self.samples_duplicate += u64::from(r.samples_duplicate);
         self.samples_rejected += u64::from(r.samples_rejected);
         self.truncated += u64::from(r.truncated);
+        self.samples_not_diverse += u64::from(r.samples_not_diverse);
+        self.headers_orphaned += u64::from(r.headers_orphaned);
     }
 }
 
@@ -191,8 +195,12 @@ pub trait Engine: Send {
     fn robot(&self) -> RobotId;
     fn dim(&self) -> usize;
     fn observe(&mut self, now: SimTime, obs: Observation) -> Decision;
-    /// Build an offer. Counted in [`Stats::offers_built`], hence `&mut`.
+    /// Build an offer of what a peer holding our stamps through `req.after` lacks (see
+    /// [`crate::offer::Tier`]). Counted in [`Stats::offers_built`], hence `&mut`.
     fn offer(&mut self, now: SimTime, req: &OfferRequest) -> Offer;
+    /// The highest stamp of each tier this engine has published: a peer's digest claiming more
+    /// is wrong (or from an earlier incarnation) and is not believed.
+    fn tier_heads(&self) -> [u64; 4];
     fn merge(&mut self, now: SimTime, offer: &Offer) -> MergeReport;
     fn snapshot(&self) -> GallerySnapshot;
     fn stats(&self) -> &Stats;

@@ -32,6 +32,8 @@ pub use engine::{ClassView, Decision, Engine, GallerySnapshot, GalleryState, Res
 pub use gallery::SwarmReidGallery;
 pub use ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
 pub use method::Method;
-pub use node::{Node, NodeConfig, NodeStats, Outgoing, Pose, Strategy};
-pub use offer::{ClassSummary, Embedding, MergeReport, Offer, OfferRequest, SharedSample};
+pub use node::{Beacon, Node, NodeConfig, NodeStats, Outgoing, Pose, Strategy, Traffic};
+pub use offer::{
+    Chunk, ClassSummary, Digest, DigestEntry, Embedding, Item, MergeReport, Offer, OfferRequest, SharedSample, Tier,
+};
 pub use sample::{Observation, RejectReason, Sample, SampleError, SampleMeta};

@@ -1,23 +1,38 @@
-//! The sans-IO robot node (the quinn-proto pattern): one robot's gallery, its view of its peers
-//! and its exchange schedule, driven by events with the time as an argument.
+//! The sans-IO robot node (the quinn-proto pattern): one robot's gallery, its view of its peers,
+//! its radio and its exchange schedule, driven by events with the time as an argument.
 //!
-//! Drivers (the in-process simulator, the zenoh daemon) feed it events and carry out what it
-//! returns; neither makes a re-id decision of its own, so both compute the same galleries:
-//! - [`Node::on_peer`]: a peer's beacon (its pose) or its departure;
-//! - [`Node::on_step`]: the robot's own pose and this step's observations; returns the offers
-//!   due to in-range peers and the meetings that started or ended;
-//! - [`Node::on_offer`]: a peer's offer, gated and merged;
-//! - [`Node::poll_timeout`]: when the next exchange falls due.
+//! Drivers (the in-process simulator, the zenoh daemon) deliver every message and carry out
+//! what the node returns; neither makes a decision of its own, so both compute the same
+//! galleries by construction:
+//! - [`Node::set_pose`]: the robot's pose for this instant (before its peers' beacons);
+//! - [`Node::on_peer`]: a peer's beacon (pose and digest) or its departure;
+//! - [`Node::on_step`]: this step's observations; returns the meetings that started or ended
+//!   and the offer messages the links carry now;
+//! - [`Node::on_offer`]: a peer's offer message, gated and merged;
+//! - [`Node::beacon`]: the digest this robot's beacon carries;
+//! - [`Node::poll_timeout`]: when the node next has something to send.
 //!
-//! The radio gate here is the hard disc of `radius_m` between the last known poses, applied on
-//! send and on receive; richer radio models (RSSI, loss) live in the driver, which simply does
-//! not deliver what they drop.
+//! **The radio** (when simulated; [`Radio`]) gates beacons on receipt, offers on send and on
+//! receipt, from the poses the beacons carry: a peer is in a meeting while its beacons arrive.
+//! A link of limited capacity (`link_bytes_per_sec`) accrues a byte budget while the meeting
+//! lasts; an offer waits in the link's queue as chunks in priority order and a chunk goes once
+//! the budget covers it; what is still queued when the meeting ends is lost (counted).
+//!
+//! **Anti-entropy.** Every beacon carries a [`Digest`]: per sender, the stamp through which
+//! this robot holds each tier of that sender's offers. At each exchange a node offers what the
+//! peer's latest digest lacks, so a lost message is re-sent because the digest still lacks it,
+//! and nothing the peer holds is sent again. A digest claiming more than was published (a lie,
+//! garbage, or an earlier incarnation of ours) is not believed: the peer gets everything.
 
 use crate::engine::{Decision, Engine};
 use crate::ids::{RobotId, SimTime};
-use crate::offer::{MergeReport, Offer, OfferRequest};
+use crate::offer::{Chunk, Digest, DigestEntry, MergeReport, Offer, OfferRequest};
+use crate::radio::{Kind, Link, Radio};
 use crate::sample::Observation;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
+
+/// Entries a digest carries, and senders a node keeps track of, at most.
+pub const MAX_DIGEST_ENTRIES: usize = 256;
 
 /// A robot's pose in the world frame.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -53,16 +68,12 @@ impl Strategy {
     }
 }
 
-/// The exchange schedule and the gate.
+/// The exchange schedule.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NodeConfig {
     pub strategy: Strategy,
-    /// Communication radius R_c; `None` ("none"; the default): every known peer is in range,
-    /// the driver's radio being the gate.
-    #[serde(with = "crate::config::opt_limit")]
-    pub radius_m: Option<f64>,
-    /// *chosen*: while a meeting lasts, offer again this often (and at its start).
+    /// *chosen*: while a meeting lasts, offer what the peer lacks this often (and at its start).
     pub exchange_period_secs: f64,
     /// *chosen*: a peer not heard from for this long is treated as gone.
     pub peer_timeout_secs: f64,
@@ -70,29 +81,45 @@ pub struct NodeConfig {
 
 impl Default for NodeConfig {
     fn default() -> Self {
-        NodeConfig { strategy: Strategy::Both, radius_m: None, exchange_period_secs: 2.0, peer_timeout_secs: 5.0 }
+        NodeConfig { strategy: Strategy::Both, exchange_period_secs: 2.0, peer_timeout_secs: 5.0 }
     }
 }
 
 impl NodeConfig {
     pub fn check(&self, c: &mut crate::config::Checker) {
-        if let Some(r) = self.radius_m {
-            c.range("radius_m", r, 0.0, 1e9);
-        }
         c.range_open_low("exchange_period_secs", self.exchange_period_secs, 0.0, 1e9);
         c.range_open_low("peer_timeout_secs", self.peer_timeout_secs, 0.0, 1e9);
     }
 }
 
+/// What a beacon carries.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Beacon {
+    pub pose: Pose,
+    pub digest: Digest,
+}
+
+/// One direction of a link: the queue of chunks and the byte budget.
+#[derive(Clone, Debug, Default)]
+struct LinkQueue {
+    chunks: VecDeque<Chunk>,
+    budget: f64,
+    accrued_at: SimTime,
+    /// The offer in the queue lost no message so far.
+    intact: bool,
+}
+
 #[derive(Clone, Debug, Default)]
 struct PeerView {
+    /// The pose its last beacon carried (heard or not: the simulated radio needs it).
     pose: Option<Pose>,
-    heard_at: SimTime,
+    /// When a beacon of it last got through.
+    heard_at: Option<SimTime>,
     meeting_since: Option<SimTime>,
     next_exchange: SimTime,
-    /// Classes updated at or after this time are news to the peer.
-    classes_since: SimTime,
-    unknowns_after: u64,
+    /// Per tier, the stamp through which it holds ours (its last digest, believed).
+    has: [u64; 4],
+    link: LinkQueue,
 }
 
 /// What the driver must carry out.
@@ -103,16 +130,55 @@ pub enum Outgoing {
     MeetingEnded { peer: RobotId, started_at: SimTime, at: SimTime },
 }
 
+/// What crossed (or failed to cross) one robot's radio: sends counted by the sender, receipts
+/// by the receiver. On the wire in the lockstep `Ack` (field order is its wire format).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Traffic {
+    /// Offer messages received through the gate and merged...
+    pub offers_delivered: u64,
+    /// ...and their payload bytes.
+    pub offer_bytes: u64,
+    /// Offer messages the radio dropped on send.
+    pub offers_lost: u64,
+    pub beacons_delivered: u64,
+    pub beacons_lost: u64,
+    /// Offers built (each a queue of chunks)...
+    pub offers_built: u64,
+    /// ...of which every chunk went out and no message was lost.
+    pub offers_complete: u64,
+    /// Chunks still queued when their meeting ended, and their bytes.
+    pub chunks_dropped: u64,
+    pub bytes_dropped: u64,
+    /// Digests about us not believed (claimed more than we published, or another epoch).
+    pub digests_refused: u64,
+}
+
+impl Traffic {
+    pub fn add(&mut self, o: &Traffic) {
+        self.offers_delivered += o.offers_delivered;
+        self.offer_bytes += o.offer_bytes;
+        self.offers_lost += o.offers_lost;
+        self.beacons_delivered += o.beacons_delivered;
+        self.beacons_lost += o.beacons_lost;
+        self.offers_built += o.offers_built;
+        self.offers_complete += o.offers_complete;
+        self.chunks_dropped += o.chunks_dropped;
+        self.bytes_dropped += o.bytes_dropped;
+        self.digests_refused += o.digests_refused;
+    }
+}
+
 /// Counters of the node's own decisions (the engine has its own [`crate::Stats`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct NodeStats {
     pub offers_sent: u64,
     pub offers_received: u64,
-    /// Offers from a peer outside the gate (or of unknown pose): dropped.
+    /// Offers from a peer outside the gate (or never heard): dropped.
     pub offers_out_of_range: u64,
     /// Offers received while the strategy is `none`: dropped.
     pub offers_ignored: u64,
     pub meetings: u64,
+    pub traffic: Traffic,
 }
 
 /// One robot.
@@ -120,8 +186,13 @@ pub struct Node {
     robot: RobotId,
     cfg: NodeConfig,
     engine: Box<dyn Engine>,
+    radio: Option<Radio>,
+    /// This incarnation's stamp space: digests of another epoch say nothing about us.
+    epoch: u64,
     pose: Pose,
     peers: BTreeMap<RobotId, PeerView>,
+    /// What we hold of each sender's offers.
+    received: BTreeMap<RobotId, DigestEntry>,
     stats: NodeStats,
 }
 
@@ -132,8 +203,27 @@ impl std::fmt::Debug for Node {
 }
 
 impl Node {
-    pub fn new(cfg: NodeConfig, engine: Box<dyn Engine>, pose: Pose) -> Node {
-        Node { robot: engine.robot(), cfg, engine, pose, peers: BTreeMap::new(), stats: NodeStats::default() }
+    /// A node; `radio` is the simulated radio (`None`: a real robot, whose real radio is the
+    /// gate: everything delivered is in range, at unlimited capacity).
+    pub fn new(cfg: NodeConfig, engine: Box<dyn Engine>, pose: Pose, radio: Option<Radio>) -> Node {
+        Node {
+            robot: engine.robot(),
+            cfg,
+            engine,
+            radio,
+            epoch: 0,
+            pose,
+            peers: BTreeMap::new(),
+            received: BTreeMap::new(),
+            stats: NodeStats::default(),
+        }
+    }
+
+    /// Set this incarnation's epoch (a daemon: its start time), so that peers' digests of an
+    /// earlier incarnation are not taken for this one's.
+    pub fn with_epoch(mut self, epoch: u64) -> Node {
+        self.epoch = epoch;
+        self
     }
 
     pub fn robot(&self) -> RobotId {
@@ -142,6 +232,12 @@ impl Node {
 
     pub fn engine(&self) -> &dyn Engine {
         self.engine.as_ref()
+    }
+
+    /// The engine, to drive it directly (tests, tools); offers built this way bypass the
+    /// node's digests and links.
+    pub fn engine_mut(&mut self) -> &mut dyn Engine {
+        self.engine.as_mut()
     }
 
     pub fn stats(&self) -> NodeStats {
@@ -157,40 +253,70 @@ impl Node {
     /// simulated world), so the peers' times no longer compare with the new ones.
     pub fn reset_peers(&mut self) {
         self.peers.clear();
+        self.received.clear();
     }
 
     /// Peers known (heard within the time-out) and peers in a meeting now.
     pub fn peer_counts(&self) -> (usize, usize) {
-        (self.peers.len(), self.peers.values().filter(|v| v.meeting_since.is_some()).count())
+        let known = self.peers.values().filter(|v| v.heard_at.is_some()).count();
+        (known, self.peers.values().filter(|v| v.meeting_since.is_some()).count())
     }
 
-    fn in_range(&self, peer: &PeerView) -> bool {
-        match (self.cfg.radius_m, peer.pose) {
-            (None, _) => true,
-            (Some(r), Some(p)) => self.pose.distance_m(&p) <= r,
-            (Some(_), None) => false,
-        }
+    /// The robot's pose now (the radio gates what arrives from here on against it).
+    pub fn set_pose(&mut self, pose: Pose) {
+        self.pose = pose;
     }
 
-    /// A peer's beacon (`Some(pose)`) or its departure (`None`).
-    pub fn on_peer(&mut self, now: SimTime, peer: RobotId, pose: Option<Pose>) -> Vec<Outgoing> {
+    /// What this robot's beacon carries: what it holds of every sender it heard from.
+    pub fn beacon(&self) -> Beacon {
+        Beacon { pose: self.pose, digest: Digest { entries: self.received.values().copied().collect() } }
+    }
+
+    /// Does the simulated radio carry this message?
+    fn gate(&self, kind: Kind, from: RobotId, to: RobotId, at: SimTime, from_pose: &Pose, to_pose: &Pose) -> bool {
+        self.radio.as_ref().is_none_or(|r| r.delivers(Link { kind, from, to, at }, from_pose, to_pose))
+    }
+
+    /// A peer's beacon (`Some`) or its departure (`None`).
+    pub fn on_peer(&mut self, now: SimTime, peer: RobotId, beacon: Option<Beacon>) -> Vec<Outgoing> {
         if peer == self.robot {
             return Vec::new();
         }
-        match pose {
-            Some(p) => {
-                let view = self.peers.entry(peer).or_default();
-                view.pose = Some(p);
-                view.heard_at = now;
-                Vec::new()
-            }
-            None => self.forget(now, peer).into_iter().collect(),
+        let Some(b) = beacon else { return self.forget(now, peer).into_iter().collect() };
+        let heard = self.gate(Kind::Beacon, peer, self.robot, now, &b.pose, &self.pose);
+        let view = self.peers.entry(peer).or_default();
+        view.pose = Some(b.pose);
+        if !heard {
+            self.stats.traffic.beacons_lost += 1;
+            return Vec::new();
         }
+        self.stats.traffic.beacons_delivered += 1;
+        view.heard_at = Some(now);
+        // What it holds of ours, if believable: our epoch, and nothing we never published.
+        let heads = self.engine.tier_heads();
+        view.has = match b.digest.entries.iter().take(MAX_DIGEST_ENTRIES).find(|e| e.robot == self.robot) {
+            None => [0; 4],
+            Some(e) if e.epoch == self.epoch && e.through.iter().zip(&heads).all(|(t, h)| t <= h) => e.through,
+            Some(_) => {
+                self.stats.traffic.digests_refused += 1;
+                [0; 4]
+            }
+        };
+        Vec::new()
     }
 
     fn forget(&mut self, now: SimTime, peer: RobotId) -> Option<Outgoing> {
-        let view = self.peers.remove(&peer)?;
+        let mut view = self.peers.remove(&peer)?;
+        self.drop_queue(&mut view.link);
         view.meeting_since.map(|started_at| Outgoing::MeetingEnded { peer, started_at, at: now })
+    }
+
+    /// The meeting ended: what is still queued is lost.
+    fn drop_queue(&mut self, link: &mut LinkQueue) {
+        let t = &mut self.stats.traffic;
+        t.chunks_dropped += link.chunks.len() as u64;
+        t.bytes_dropped += link.chunks.iter().map(|c| c.cost_bytes() as u64).sum::<u64>();
+        *link = LinkQueue::default();
     }
 
     /// The robot's step: its pose, then its observations, then the meetings and offers due.
@@ -204,80 +330,155 @@ impl Node {
         let decisions = observations.into_iter().map(|o| self.engine.observe(now, o)).collect();
         let mut out = Vec::new();
         let timeout = self.cfg.peer_timeout_secs;
-        let silent: Vec<RobotId> =
-            self.peers.iter().filter(|(_, v)| now.saturating_since(v.heard_at) > timeout).map(|(&p, _)| p).collect();
+        let silent: Vec<RobotId> = self
+            .peers
+            .iter()
+            .filter(|(_, v)| v.heard_at.is_none_or(|h| now.saturating_since(h) > timeout))
+            .map(|(&p, _)| p)
+            .collect();
         for p in silent {
             out.extend(self.forget(now, p));
         }
-        let period = SimTime::from_secs_f64(self.cfg.exchange_period_secs);
         let ids: Vec<RobotId> = self.peers.keys().copied().collect();
         for peer in ids {
-            let in_range = self.peers.get(&peer).is_some_and(|v| self.in_range(v));
-            let Some(view) = self.peers.get_mut(&peer) else { continue };
-            match (view.meeting_since, in_range) {
-                (None, true) => {
-                    view.meeting_since = Some(now);
-                    view.next_exchange = now;
-                    self.stats.meetings += 1;
-                    out.push(Outgoing::MeetingStarted { peer, at: now });
-                }
-                (Some(started_at), false) => {
-                    view.meeting_since = None;
-                    out.push(Outgoing::MeetingEnded { peer, started_at, at: now });
-                    continue;
-                }
-                (None, false) => continue,
-                (Some(_), true) => {}
+            let Some(mut view) = self.peers.remove(&peer) else { continue };
+            if view.meeting_since.is_none() {
+                view.meeting_since = Some(now);
+                view.next_exchange = now;
+                view.link = LinkQueue { accrued_at: now, ..LinkQueue::default() };
+                self.stats.meetings += 1;
+                out.push(Outgoing::MeetingStarted { peer, at: now });
             }
-            if self.cfg.strategy == Strategy::None || now < view.next_exchange {
-                continue;
-            }
-            view.next_exchange = SimTime(now.0 + period.0);
-            let req = OfferRequest {
-                to: Some(peer),
-                classes_since: self.cfg.strategy.galleries().then_some(view.classes_since),
-                unknowns_after: self.cfg.strategy.unknowns().then_some(view.unknowns_after),
-            };
-            let (classes_since, unknowns_after) = (req.classes_since, req.unknowns_after);
-            let offer = self.engine.offer(now, &req);
-            let view = self.peers.get_mut(&peer).expect("peer present: looked up above");
-            if classes_since.is_some() {
-                // Next time, what changed from now on: changes stamped `now` that come after
-                // this offer (a merge later in the same instant) must not be skipped; those
-                // stamped `now` that it already holds are sent again, which merges ignore.
-                view.classes_since = now;
-            }
-            if unknowns_after.is_some() {
-                view.unknowns_after = offer.unknowns_high_water;
-            }
-            if !offer.is_empty() {
-                self.stats.offers_sent += 1;
-                out.push(Outgoing::Offer { to: peer, offer });
-            }
+            self.exchange(now, peer, &mut view, &mut out);
+            self.peers.insert(peer, view);
         }
         (decisions, out)
     }
 
-    /// A peer's offer: dropped (and counted) when the peer is outside the gate, else merged.
+    /// One meeting's link at `now`: accrue the budget, queue a new offer when one is due and the
+    /// queue is empty, send what the budget covers.
+    fn exchange(&mut self, now: SimTime, peer: RobotId, view: &mut PeerView, out: &mut Vec<Outgoing>) {
+        if self.cfg.strategy == Strategy::None {
+            return;
+        }
+        let rate = self.radio.as_ref().and_then(|r| r.config().link_bytes_per_sec);
+        let due = now >= view.next_exchange;
+        if due {
+            view.next_exchange = SimTime(now.0 + SimTime::from_secs_f64(self.cfg.exchange_period_secs).0);
+        }
+        let link = &mut view.link;
+        link.budget += rate.map_or(f64::INFINITY, |r| r * now.saturating_since(link.accrued_at));
+        link.accrued_at = now;
+        // A new offer only once the last one has gone: what the peer lacks then.
+        if due && link.chunks.is_empty() {
+            let req = OfferRequest {
+                to: Some(peer),
+                after: view.has,
+                galleries: self.cfg.strategy.galleries(),
+                unknowns: self.cfg.strategy.unknowns(),
+            };
+            let offer = self.engine.offer(now, &req);
+            if !offer.is_empty() {
+                self.stats.traffic.offers_built += 1;
+                link.chunks.extend(offer.chunks);
+                link.intact = true;
+            }
+        }
+        let mut chunks = Vec::new();
+        while let Some(c) = link.chunks.front() {
+            let cost = c.cost_bytes() as f64;
+            if cost > link.budget {
+                break;
+            }
+            link.budget -= cost;
+            chunks.extend(link.chunks.pop_front());
+        }
+        if link.chunks.is_empty() {
+            // Air time not used now cannot be used later.
+            link.budget = 0.0;
+        }
+        if chunks.is_empty() {
+            return;
+        }
+        let to_pose = view.pose.unwrap_or_default();
+        let delivered = self.gate(Kind::Offer, self.robot, peer, now, &self.pose, &to_pose);
+        let link = &mut view.link;
+        if delivered {
+            self.stats.offers_sent += 1;
+            if link.chunks.is_empty() && link.intact {
+                self.stats.traffic.offers_complete += 1;
+            }
+            let offer = Offer { from: self.robot, created_at: now, epoch: self.epoch, chunks };
+            out.push(Outgoing::Offer { to: peer, offer });
+        } else {
+            self.stats.traffic.offers_lost += 1;
+            link.intact = false;
+        }
+    }
+
+    /// A peer's offer message: dropped (and counted) when the peer is outside the gate, else
+    /// merged, and what it completes of the sender's tiers recorded for our digest.
     pub fn on_offer(&mut self, now: SimTime, offer: &Offer) -> Option<MergeReport> {
         self.stats.offers_received += 1;
         if self.cfg.strategy == Strategy::None {
             self.stats.offers_ignored += 1;
             return None;
         }
-        if !self.peers.get(&offer.from).is_some_and(|v| self.in_range(v)) {
+        let from_pose = self.peers.get(&offer.from).and_then(|v| v.heard_at.and(v.pose));
+        let Some(from_pose) = from_pose else {
+            self.stats.offers_out_of_range += 1;
+            return None;
+        };
+        if !self.gate(Kind::Offer, offer.from, self.robot, now, &from_pose, &self.pose) {
             self.stats.offers_out_of_range += 1;
             return None;
         }
-        Some(self.engine.merge(now, offer))
+        let report = self.engine.merge(now, offer);
+        self.stats.traffic.offers_delivered += 1;
+        self.stats.traffic.offer_bytes += offer.payload_bytes() as u64;
+        self.note_received(offer);
+        Some(report)
     }
 
-    /// When the node next wants to offer something, if a meeting is on.
+    /// Advance our record of `offer.from`'s tiers over the chunks that continue it.
+    fn note_received(&mut self, offer: &Offer) {
+        if !self.received.contains_key(&offer.from) && self.received.len() >= MAX_DIGEST_ENTRIES {
+            return; // it will send again what we do not record
+        }
+        let e = self.received.entry(offer.from).or_insert(DigestEntry {
+            robot: offer.from,
+            epoch: offer.epoch,
+            through: [0; 4],
+        });
+        if e.epoch != offer.epoch {
+            *e = DigestEntry { robot: offer.from, epoch: offer.epoch, through: [0; 4] };
+        }
+        for c in &offer.chunks {
+            let t = &mut e.through[c.tier.index()];
+            if *t >= c.after && c.stamp > *t {
+                *t = c.stamp;
+            }
+        }
+    }
+
+    /// When the node next wants to send something, if a meeting is on: the next exchange, or
+    /// when the budget will cover the next queued chunk.
     pub fn poll_timeout(&self) -> Option<SimTime> {
         if self.cfg.strategy == Strategy::None {
             return None;
         }
-        self.peers.values().filter(|v| v.meeting_since.is_some()).map(|v| v.next_exchange).min()
+        let rate = self.radio.as_ref().and_then(|r| r.config().link_bytes_per_sec);
+        self.peers
+            .values()
+            .filter(|v| v.meeting_since.is_some())
+            .map(|v| match (v.link.chunks.front(), rate) {
+                (Some(c), Some(r)) => {
+                    let wait = (c.cost_bytes() as f64 - v.link.budget).max(0.0) / r;
+                    SimTime(v.link.accrued_at.0 + SimTime::from_secs_f64(wait).0).min(v.next_exchange)
+                }
+                _ => v.next_exchange,
+            })
+            .min()
     }
 }
 
@@ -287,6 +488,8 @@ mod tests {
     use crate::config::{ExchangeConfig, GalleryConfig};
     use crate::gallery::SwarmReidGallery;
     use crate::ids::ObservationId;
+    use crate::offer::Tier;
+    use crate::radio::RadioConfig;
     use crate::sample::SampleMeta;
     use crate::synth::SplitMix64;
 
@@ -295,7 +498,8 @@ mod tests {
     fn node(robot: u32, strategy: Strategy, x: f64) -> Node {
         let cfg = GalleryConfig { min_class_size: 3, min_classes: 2, cluster_every: 5, ..GalleryConfig::default() };
         let g = SwarmReidGallery::new(RobotId(robot), D, cfg, ExchangeConfig::default());
-        Node::new(NodeConfig { strategy, radius_m: Some(5.0), ..NodeConfig::default() }, Box::new(g), pose(x))
+        let radio = RadioConfig { radius_m: Some(5.0), link_bytes_per_sec: None, ..RadioConfig::default() };
+        Node::new(NodeConfig { strategy, ..NodeConfig::default() }, Box::new(g), pose(x), Some(Radio::new(radio, 1)))
     }
 
     fn pose(x: f64) -> Pose {
@@ -331,8 +535,11 @@ mod tests {
         obs: (Vec<Observation>, Vec<Observation>),
     ) -> Vec<Outgoing> {
         let now = SimTime::from_secs_f64(t);
-        a.on_peer(now, b.robot(), Some(pose(xb)));
-        b.on_peer(now, a.robot(), Some(pose(xa)));
+        a.set_pose(pose(xa));
+        b.set_pose(pose(xb));
+        let (ba, bb) = (a.beacon(), b.beacon());
+        a.on_peer(now, b.robot(), Some(bb));
+        b.on_peer(now, a.robot(), Some(ba));
         let (_, oa) = a.on_step(now, pose(xa), obs.0);
         let (_, ob) = b.on_step(now, pose(xb), obs.1);
         for o in oa.iter().chain(&ob) {
@@ -381,8 +588,11 @@ mod tests {
         assert!(out.iter().all(|o| !matches!(o, Outgoing::Offer { .. })));
         let out = step(&mut a, &mut b, 8.5, 0.0, 3.0, (vec![], vec![]));
         assert!(out.iter().all(|o| !matches!(o, Outgoing::Offer { .. })), "{out:?}");
-        // Apart again: the meeting ends on both sides.
+        // Apart again: no beacon gets through, and once the peers time out (5 s after the last
+        // beacon heard) the meeting ends on both sides.
         let out = step(&mut a, &mut b, 9.0, 0.0, 30.0, (vec![], vec![]));
+        assert!(out.is_empty(), "{out:?}");
+        let out = step(&mut a, &mut b, 13.6, 0.0, 30.0, (vec![], vec![]));
         assert_eq!(out.iter().filter(|o| matches!(o, Outgoing::MeetingEnded { .. })).count(), 2);
     }
 
@@ -408,11 +618,13 @@ mod tests {
         }
         for t in [6.0, 8.0, 10.0] {
             let now = SimTime::from_secs_f64(t);
+            // Every beacon is delivered; the radio (a disc of 5 m) keeps A and C apart.
+            let beacons: Vec<Beacon> = nodes.iter().map(Node::beacon).collect();
             for a in 0..3 {
                 for b in 0..3 {
-                    if a != b && (xs[a] - xs[b]).abs() <= 5.0 {
+                    if a != b {
                         let from = nodes[a].robot();
-                        nodes[b].on_peer(now, from, Some(pose(xs[a])));
+                        nodes[b].on_peer(now, from, Some(beacons[a].clone()));
                     }
                 }
             }
@@ -441,9 +653,7 @@ mod tests {
         for k in 0..6 {
             step(&mut a, &mut b, k as f64, 0.0, 50.0, (seen(&mut rng, 1, 0, 3, &mut id), vec![]));
         }
-        let offer = a
-            .engine
-            .offer(SimTime(9), &OfferRequest { to: None, classes_since: Some(SimTime::ZERO), unknowns_after: None });
+        let offer = a.engine.offer(SimTime(9), &OfferRequest::all(true, false));
         assert!(b.on_offer(SimTime(10), &offer).is_none());
         assert_eq!(b.stats().offers_out_of_range, 1);
         assert_eq!(b.engine().class_count(), 0);
@@ -465,5 +675,212 @@ mod tests {
             assert!(out.iter().all(|o| !matches!(o, Outgoing::Offer { .. })));
         }
         assert_eq!(a.engine().snapshot(), lone.engine().snapshot());
+    }
+
+    fn node_with(robot: u32, strategy: Strategy, x: f64, radio: RadioConfig) -> Node {
+        let cfg = GalleryConfig { min_class_size: 3, min_classes: 2, cluster_every: 5, ..GalleryConfig::default() };
+        let g = SwarmReidGallery::new(RobotId(robot), D, cfg, ExchangeConfig::default());
+        Node::new(NodeConfig { strategy, ..NodeConfig::default() }, Box::new(g), pose(x), Some(Radio::new(radio, 1)))
+    }
+
+    /// `step`, with the driver choosing which offers reach their peer (a real network's loss).
+    fn step_keeping(
+        a: &mut Node,
+        b: &mut Node,
+        t: f64,
+        obs: (Vec<Observation>, Vec<Observation>),
+        keep: &mut dyn FnMut(&Offer) -> bool,
+    ) -> Vec<Offer> {
+        let now = SimTime::from_secs_f64(t);
+        let (ba, bb) = (a.beacon(), b.beacon());
+        a.on_peer(now, b.robot(), Some(bb));
+        b.on_peer(now, a.robot(), Some(ba));
+        let (_, oa) = a.on_step(now, pose(0.0), obs.0);
+        let (_, ob) = b.on_step(now, pose(1.0), obs.1);
+        let mut sent = Vec::new();
+        for o in oa.into_iter().chain(ob) {
+            if let Outgoing::Offer { to, offer } = o {
+                if keep(&offer) {
+                    if to == b.robot() {
+                        b.on_offer(now, &offer)
+                    } else {
+                        a.on_offer(now, &offer)
+                    };
+                }
+                sent.push(offer);
+            }
+        }
+        sent
+    }
+
+    /// Robot 1 knowing people 0 and 1, robot 2 knowing nobody yet.
+    fn one_knows_two(rng: &mut SplitMix64, radio: RadioConfig) -> (Node, Node, u64) {
+        let mut a = node_with(1, Strategy::Both, 0.0, radio.clone());
+        let b = node_with(2, Strategy::Both, 1.0, radio);
+        let mut id = 0;
+        for k in 0..6 {
+            let obs = [seen(rng, 1, 0, 2, &mut id), seen(rng, 1, 1, 2, &mut id)].concat();
+            a.on_step(SimTime::from_secs_f64(k as f64), pose(0.0), obs);
+        }
+        (a, b, id)
+    }
+
+    fn open_radio() -> RadioConfig {
+        RadioConfig { radius_m: Some(5.0), link_bytes_per_sec: None, ..RadioConfig::default() }
+    }
+
+    #[test]
+    fn a_lost_offer_is_sent_again_because_the_digest_still_lacks_it() {
+        let mut rng = SplitMix64::new(11);
+        let (mut a, mut b, _) = one_knows_two(&mut rng, open_radio());
+        // The first exchange is lost on the way (the driver drops it).
+        let first = step_keeping(&mut a, &mut b, 10.0, (vec![], vec![]), &mut |o| o.from != RobotId(1));
+        let lost: Vec<_> = first.iter().filter(|o| o.from == RobotId(1)).collect();
+        assert_eq!(lost.len(), 1);
+        assert_eq!(b.engine().class_count(), 0);
+        // Within the period nothing goes; at the next exchange the same content goes again.
+        assert!(step_keeping(&mut a, &mut b, 11.0, (vec![], vec![]), &mut |_| true).is_empty());
+        let again = step_keeping(&mut a, &mut b, 12.0, (vec![], vec![]), &mut |_| true);
+        let again: Vec<_> = again.iter().filter(|o| o.from == RobotId(1)).collect();
+        assert_eq!(again.len(), 1);
+        assert_eq!(again[0].chunks, lost[0].chunks);
+        assert_eq!(b.engine().class_count(), 2);
+        // Once it arrived, b's digest holds it: nothing more is sent.
+        let later = step_keeping(&mut a, &mut b, 14.0, (vec![], vec![]), &mut |_| true);
+        assert!(later.iter().all(|o| o.from != RobotId(1)), "{later:?}");
+    }
+
+    #[test]
+    fn nothing_is_sent_twice() {
+        let mut rng = SplitMix64::new(12);
+        let (mut a, mut b, mut id) = one_knows_two(&mut rng, open_radio());
+        let mut delivered = std::collections::HashSet::new();
+        for k in 0..20 {
+            // Both keep seeing people (a: 0 and 1; b: 1 and 2), so classes keep changing.
+            let oa = seen(&mut rng, 1, k % 2, 2, &mut id);
+            let ob = [seen(&mut rng, 2, 1, 2, &mut id), seen(&mut rng, 2, 2, 2, &mut id)].concat();
+            for o in step_keeping(&mut a, &mut b, 10.0 + k as f64, (oa, ob), &mut |_| true) {
+                for c in &o.chunks {
+                    assert!(delivered.insert((o.from, c.tier, c.stamp)), "sent twice: {:?} {:?}", o.from, c.tier);
+                }
+            }
+        }
+        assert!(delivered.len() > 4, "{}", delivered.len());
+    }
+
+    #[test]
+    fn a_digest_claiming_more_than_was_published_is_not_believed() {
+        let mut rng = SplitMix64::new(13);
+        let (mut a, _, _) = one_knows_two(&mut rng, open_radio());
+        let now = SimTime::from_secs_f64(10.0);
+        let liar = |epoch: u64, through: [u64; 4]| Beacon {
+            pose: pose(1.0),
+            digest: Digest { entries: vec![DigestEntry { robot: RobotId(1), epoch, through }] },
+        };
+        // Claims everything a will ever publish: not believed, counted, a sends all it has.
+        a.on_peer(now, RobotId(2), Some(liar(0, [u64::MAX; 4])));
+        let (_, out) = a.on_step(now, pose(0.0), vec![]);
+        let offer = out.iter().find_map(|o| if let Outgoing::Offer { offer, .. } = o { Some(offer) } else { None });
+        assert_eq!(offer.expect("an offer").classes().count(), 2);
+        assert_eq!(a.stats().traffic.digests_refused, 1);
+        // Another epoch (an earlier incarnation of robot 1) says nothing about this one.
+        a.on_peer(SimTime::from_secs_f64(11.0), RobotId(2), Some(liar(7, [1, 0, 0, 0])));
+        assert_eq!(a.stats().traffic.digests_refused, 2);
+        // A believable claim withholds only what was published so far: a new class still goes.
+        let heads = a.engine().tier_heads();
+        a.on_peer(SimTime::from_secs_f64(12.0), RobotId(2), Some(liar(0, heads)));
+        let mut id = 1000;
+        let new_person = seen(&mut rng, 1, 5, 4, &mut id);
+        let (_, _) = a.on_step(SimTime::from_secs_f64(12.0), pose(0.0), new_person.clone());
+        a.on_peer(SimTime::from_secs_f64(13.0), RobotId(2), Some(liar(0, heads)));
+        let mut offered = 0;
+        for t in [13.0, 14.0, 15.0, 16.0] {
+            let now = SimTime::from_secs_f64(t);
+            a.on_peer(now, RobotId(2), Some(liar(0, heads)));
+            let more = seen(&mut rng, 1, 5, 4, &mut id);
+            let (_, out) = a.on_step(now, pose(0.0), more);
+            for o in out {
+                if let Outgoing::Offer { offer, .. } = o {
+                    offered += offer.chunks.len();
+                }
+            }
+        }
+        assert!(offered > 0, "new content is offered despite the claim");
+        // A digest of garbage (far too many entries) is read only so far, and costs nothing.
+        let junk = Digest {
+            entries: (0..100_000u32)
+                .map(|r| DigestEntry { robot: RobotId(r + 10), epoch: 3, through: [9; 4] })
+                .collect(),
+        };
+        a.on_peer(SimTime::from_secs_f64(17.0), RobotId(2), Some(Beacon { pose: pose(1.0), digest: junk }));
+        assert!(a.beacon().digest.entries.len() <= MAX_DIGEST_ENTRIES);
+    }
+
+    #[test]
+    fn chunks_cross_a_link_of_limited_capacity_in_priority_order() {
+        let mut rng = SplitMix64::new(14);
+        let radio = RadioConfig { link_bytes_per_sec: Some(2_000.0), ..open_radio() };
+        let (mut a, mut b, mut id) = one_knows_two(&mut rng, radio);
+        // An unknown of a's own: halfway between its two people.
+        let mut half: Vec<f32> = (0..D).map(|j| if j < 2 { 1.0 } else { 0.0 }).collect();
+        crate::kernels::normalize(&mut half);
+        id += 1;
+        let meta = SampleMeta {
+            id: ObservationId(id),
+            origin: RobotId(1),
+            joints_visible: 17,
+            observed_at: SimTime(id),
+            track: None,
+        };
+        a.on_step(SimTime::from_secs_f64(9.0), pose(0.0), vec![Observation { embedding: half, meta }]);
+        let mut arrived: Vec<(Tier, usize)> = Vec::new();
+        let mut t = 10.0;
+        let start = SimTime::from_secs_f64(t);
+        while t < 30.0 {
+            for o in step_keeping(&mut a, &mut b, t, (vec![], vec![]), &mut |_| true) {
+                if o.from == RobotId(1) {
+                    let bytes: usize = o.chunks.iter().map(Chunk::cost_bytes).sum();
+                    // Never more than the budget accrued since the meeting began.
+                    let budget = 2_000.0 * SimTime::from_secs_f64(t).saturating_since(start);
+                    let sent: usize = arrived.iter().map(|e| e.1).sum::<usize>() + bytes;
+                    assert!(sent as f64 <= budget + 1e-6, "{sent} > {budget}");
+                    arrived.extend(o.chunks.iter().map(|c| (c.tier, c.cost_bytes())));
+                }
+            }
+            t += 0.2;
+        }
+        assert!(arrived.len() >= 3, "{arrived:?}");
+        assert!(arrived.windows(2).all(|w| w[0].0 <= w[1].0), "priority order: {arrived:?}");
+        assert_eq!(arrived.first().map(|e| e.0), Some(Tier::NewClass));
+        assert_eq!(arrived.last().map(|e| e.0), Some(Tier::Unknowns));
+        assert_eq!(b.engine().class_count(), 2);
+        assert_eq!(a.stats().traffic.offers_complete, 1);
+        assert_eq!(a.stats().traffic.chunks_dropped, 0);
+    }
+
+    #[test]
+    fn what_is_queued_when_a_meeting_ends_is_lost_and_counted() {
+        let mut rng = SplitMix64::new(15);
+        let radio = RadioConfig { link_bytes_per_sec: Some(200.0), ..open_radio() };
+        let (mut a, mut b, _) = one_knows_two(&mut rng, radio);
+        // Together for 1 s: 200 B cross, the rest of the offer waits (and what goes out after
+        // the peer left is lost on the air).
+        for k in 0..5 {
+            step_keeping(&mut a, &mut b, 10.0 + 0.2 * k as f64, (vec![], vec![]), &mut |_| true);
+        }
+        // Apart: no beacon arrives, the peer times out, the queue is dropped.
+        let far = pose(50.0);
+        for k in 0..40 {
+            let now = SimTime::from_secs_f64(11.0 + 0.2 * k as f64);
+            let beacon = Beacon { pose: far, digest: b.beacon().digest };
+            a.on_peer(now, RobotId(2), Some(beacon));
+            a.on_step(now, pose(0.0), vec![]);
+        }
+        let t = a.stats().traffic;
+        assert!(t.chunks_dropped > 0 && t.bytes_dropped > 0, "{t:?}");
+        assert!(t.offers_lost > 0, "{t:?}");
+        assert_eq!(t.offers_complete, 0);
+        assert_eq!(t.offers_built, 1);
+        assert_eq!(a.peer_counts(), (0, 0));
     }
 }

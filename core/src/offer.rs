@@ -88,6 +88,13 @@ impl SharedSample {
     }
 }
 
+impl SharedSample {
+    /// The vector plus a fixed allowance for the provenance.
+    pub fn payload_bytes(&self) -> usize {
+        self.embedding.payload_bytes() + 32
+    }
+}
+
 /// The compact summary of one class.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ClassSummary {
@@ -101,44 +108,144 @@ pub struct ClassSummary {
     pub members: Vec<SharedSample>,
 }
 
-/// One robot's offer to a peer.
+impl ClassSummary {
+    pub fn payload_bytes(&self) -> usize {
+        self.centroid.payload_bytes() + 24 + self.members.iter().map(SharedSample::payload_bytes).sum::<usize>()
+    }
+}
+
+/// The priority tiers of an offer, in the order they cross a link of limited capacity: classes
+/// the peer has never had, then changed summaries (a lower swarm id, a fused centroid), then new
+/// members of classes it has, then unknowns. Each tier is its own stamp sequence: the peer's
+/// [`Digest`] holds, per sender and tier, the stamp through which it has everything.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Tier {
+    NewClass = 0,
+    Summary = 1,
+    Members = 2,
+    Unknowns = 3,
+}
+
+impl Tier {
+    pub const ALL: [Tier; 4] = [Tier::NewClass, Tier::Summary, Tier::Members, Tier::Unknowns];
+
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
+    pub fn from_index(i: usize) -> Option<Tier> {
+        Tier::ALL.get(i).copied()
+    }
+}
+
+/// What one chunk carries.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Item {
+    /// A class summary: whole (a new class: centroid and most diverse members), a header (key,
+    /// swarm id, size; empty centroid, no members), or members of a class the peer has.
+    Class(ClassSummary),
+    /// One of the sender's own unknown samples.
+    Unknown(SharedSample),
+}
+
+/// One piece of an offer, with its place in its tier's sequence: the receiver that has
+/// everything of this tier through `after` has everything through `stamp` once it holds this.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Chunk {
+    pub tier: Tier,
+    pub after: u64,
+    pub stamp: u64,
+    pub item: Item,
+}
+
+impl Chunk {
+    /// What the chunk costs on a link of limited capacity (the vector payload plus a fixed
+    /// allowance per sample and per class header).
+    pub fn cost_bytes(&self) -> usize {
+        16 + match &self.item {
+            Item::Class(c) => c.payload_bytes(),
+            Item::Unknown(s) => s.payload_bytes(),
+        }
+    }
+}
+
+/// One robot's offer to a peer: chunks in tier order, each tier in stamp order.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Offer {
     pub from: RobotId,
     pub created_at: SimTime,
-    pub classes: Vec<ClassSummary>,
-    pub unknowns: Vec<SharedSample>,
-    /// Sequence number of the newest unknown included; pass it back as
-    /// [`OfferRequest::unknowns_after`] next time to send only newer ones.
-    pub unknowns_high_water: u64,
+    /// The sender's incarnation: stamps compare only within one epoch (a restarted robot
+    /// numbers its stamps again).
+    pub epoch: u64,
+    pub chunks: Vec<Chunk>,
 }
 
 impl Offer {
     pub fn is_empty(&self) -> bool {
-        self.classes.is_empty() && self.unknowns.is_empty()
+        self.chunks.is_empty()
+    }
+
+    /// The class summaries, in order.
+    pub fn classes(&self) -> impl Iterator<Item = &ClassSummary> {
+        self.chunks.iter().filter_map(|c| match &c.item {
+            Item::Class(s) => Some(s),
+            Item::Unknown(_) => None,
+        })
+    }
+
+    /// The unknown samples, in order.
+    pub fn unknowns(&self) -> impl Iterator<Item = &SharedSample> {
+        self.chunks.iter().filter_map(|c| match &c.item {
+            Item::Unknown(s) => Some(s),
+            Item::Class(_) => None,
+        })
     }
 
     /// Vector payload in bytes (an estimate of the wire size without framing).
     pub fn payload_bytes(&self) -> usize {
-        let per_sample = |s: &SharedSample| s.embedding.payload_bytes() + 32;
-        self.classes
-            .iter()
-            .map(|c| c.centroid.payload_bytes() + 24 + c.members.iter().map(per_sample).sum::<usize>())
-            .sum::<usize>()
-            + self.unknowns.iter().map(per_sample).sum::<usize>()
+        self.chunks.iter().map(Chunk::cost_bytes).sum()
     }
 }
 
-/// What to put in an offer.
+/// What to put in an offer: the peer it is for, what it already has (per tier, the stamp
+/// through which it holds everything of ours), and what the strategy shares.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct OfferRequest {
-    /// The peer the offer is for: classes whose only news since `classes_since` came from
-    /// this peer are left out (it has them already: no echo).
+    /// The peer: what came from it (its own samples, classes it gave us, changes it caused) is
+    /// not sent back (no echo).
     pub to: Option<RobotId>,
-    /// Include the classes updated at or after this time (`Some(SimTime::ZERO)`: all).
-    pub classes_since: Option<SimTime>,
-    /// Include own unknowns with a sequence number above this (`Some(0)`: all).
-    pub unknowns_after: Option<u64>,
+    /// Per tier: send what is stamped after this (0: everything).
+    pub after: [u64; 4],
+    pub galleries: bool,
+    pub unknowns: bool,
+}
+
+impl OfferRequest {
+    /// Everything the strategy shares, for a peer that has nothing.
+    pub fn all(galleries: bool, unknowns: bool) -> OfferRequest {
+        OfferRequest { to: None, after: [0; 4], galleries, unknowns }
+    }
+}
+
+/// What a robot holds of each sender's offers: per sender, its epoch and per tier the stamp
+/// through which everything arrived (a version vector). Beacons carry it.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Digest {
+    pub entries: Vec<DigestEntry>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DigestEntry {
+    pub robot: RobotId,
+    pub epoch: u64,
+    pub through: [u64; 4],
+}
+
+impl Digest {
+    /// The entry about `robot`, if any.
+    pub fn entry(&self, robot: RobotId) -> Option<&DigestEntry> {
+        self.entries.iter().find(|e| e.robot == robot)
+    }
 }
 
 /// What a merge did, for metrics and tests.
@@ -158,6 +265,10 @@ pub struct MergeReport {
     pub samples_rejected: u32,
     /// Classes or samples beyond the per-offer bounds: ignored.
     pub truncated: u32,
+    /// Remote members the receiver's diversity gate refused (optimisation on).
+    pub samples_not_diverse: u32,
+    /// Headers of classes not held here (nothing to apply them to).
+    pub headers_orphaned: u32,
 }
 
 impl MergeReport {
@@ -166,33 +277,58 @@ impl MergeReport {
     }
 }
 
-/// When a class (or cluster) last changed, by source: our own observations, or a merge of a
-/// peer's offer. Lets an offer to peer p skip classes whose news all came from p.
+/// Where one class stands in its robot's publication sequences: when offers first carried it,
+/// when its header last changed and because of whom. Lets an offer to peer p skip what p has
+/// (stamped through p's digest) and what p itself caused (no echo).
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
-pub(crate) struct Freshness {
-    local_at: Option<SimTime>,
-    remote_at: Vec<(RobotId, SimTime)>,
+pub(crate) struct Published {
+    /// Stamp of the first publication (0: not yet published).
+    pub born: u64,
+    /// The peer the class was adopted from (it has the class already).
+    pub born_via: Option<RobotId>,
+    /// Stamp of the last published header change (0: none since birth)...
+    pub summary: u64,
+    /// ...and the one peer that caused all of it (`None`: ourselves, or several).
+    pub summary_via: Option<RobotId>,
+    /// Header changes since the last publication: `None` none; `Some(source)`: all from that
+    /// source (`Some(None)`: ours, or several sources).
+    pending: Option<Option<RobotId>>,
 }
 
-impl Freshness {
-    pub fn touch(&mut self, source: Option<RobotId>, now: SimTime) {
-        match source {
-            None => self.local_at = Some(now),
-            Some(p) => match self.remote_at.iter_mut().find(|(q, _)| *q == p) {
-                Some(e) => e.1 = now,
-                None => self.remote_at.push((p, now)),
-            },
+impl Published {
+    /// A header change, from `source` (`None`: our own).
+    pub fn touch(&mut self, source: Option<RobotId>) {
+        self.pending = Some(match self.pending {
+            None => source,
+            Some(s) if s == source => s,
+            Some(_) => None,
+        });
+    }
+
+    /// Publish the pending change (if any) under the stamp `next()` returns; true if stamped.
+    /// A class not yet born is born instead (its header goes with it).
+    pub fn publish(&mut self, next: &mut impl FnMut() -> u64) -> bool {
+        if self.born == 0 {
+            self.born = next();
+            self.pending = None;
+            return true;
+        }
+        match self.pending.take() {
+            Some(via) => {
+                self.summary = next();
+                self.summary_via = via;
+                true
+            }
+            None => false,
         }
     }
 
-    /// Has anything but `to` changed it at or after `since`?
-    pub fn news_for(&self, to: Option<RobotId>, since: SimTime) -> bool {
-        self.local_at.is_some_and(|t| t >= since) || self.remote_at.iter().any(|&(q, t)| Some(q) != to && t >= since)
-    }
-
-    /// The last change from any source.
-    pub fn latest(&self) -> SimTime {
-        self.remote_at.iter().map(|e| e.1).chain(self.local_at).max().unwrap_or(SimTime::ZERO)
+    /// Whether peer `to`, which holds our tier stamps through `after`, lacks the class itself,
+    /// or only its header.
+    pub fn lacks(&self, to: Option<RobotId>, after: &[u64; 4]) -> (bool, bool) {
+        let new = self.born > after[Tier::NewClass.index()] && (to.is_none() || self.born_via != to);
+        let header = !new && self.summary > after[Tier::Summary.index()] && (to.is_none() || self.summary_via != to);
+        (new, header)
     }
 }
 

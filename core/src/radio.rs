@@ -13,6 +13,11 @@ use crate::node::Pose;
 use crate::synth::SplitMix64;
 use serde::{Deserialize, Serialize};
 
+/// *chosen*: 250 kB/s (2 Mbit/s) per link: what one pair of robots can expect from a shared
+/// 802.11 channel at the edge of range, with several robots and their video on the same air
+/// (README, "The radio"). The paper's grid runs `unlimited`.
+pub const DEFAULT_LINK_BYTES_PER_SEC: f64 = 250_000.0;
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RadioConfig {
@@ -27,11 +32,22 @@ pub struct RadioConfig {
     pub shadowing_db: f64,
     /// Independent loss probability of every message (beacons and offers).
     pub packet_loss: f64,
+    /// Per-link capacity for offers (bytes/s, each direction), accrued while a meeting lasts;
+    /// `None` ("unlimited"): an offer crosses in the instant it is made.
+    #[serde(with = "crate::config::opt_unlimited")]
+    pub link_bytes_per_sec: Option<f64>,
 }
 
 impl Default for RadioConfig {
     fn default() -> Self {
-        RadioConfig { radius_m: Some(10.0), rssi: false, path_loss_exponent: 3.0, shadowing_db: 4.0, packet_loss: 0.0 }
+        RadioConfig {
+            radius_m: Some(10.0),
+            rssi: false,
+            path_loss_exponent: 3.0,
+            shadowing_db: 4.0,
+            packet_loss: 0.0,
+            link_bytes_per_sec: Some(DEFAULT_LINK_BYTES_PER_SEC),
+        }
     }
 }
 
@@ -43,6 +59,15 @@ impl RadioConfig {
         c.range("path_loss_exponent", self.path_loss_exponent, 1.0, 10.0);
         c.range("shadowing_db", self.shadowing_db, 0.0, 40.0);
         c.range("packet_loss", self.packet_loss, 0.0, 1.0);
+        if let Some(r) = self.link_bytes_per_sec {
+            c.range_open_low("link_bytes_per_sec", r, 0.0, 1e12);
+        }
+    }
+
+    /// A radio that delivers everything (what a daemon on a real robot runs: the real radio
+    /// is the gate there).
+    pub fn open() -> RadioConfig {
+        RadioConfig { radius_m: None, link_bytes_per_sec: None, ..RadioConfig::default() }
     }
 }
 
@@ -133,6 +158,19 @@ mod tests {
         assert_eq!(toml::from_str::<RadioConfig>(&text).unwrap(), cfg);
         assert_eq!(toml::from_str::<RadioConfig>("radius_m = 4.5").unwrap().radius_m, Some(4.5));
         assert!(toml::from_str::<RadioConfig>("radius_m = \"far\"").is_err());
+    }
+
+    #[test]
+    fn unlimited_capacity_survives_a_config_file() {
+        let cfg = RadioConfig { link_bytes_per_sec: None, ..RadioConfig::default() };
+        let text = toml::to_string(&cfg).unwrap();
+        assert!(text.contains("link_bytes_per_sec = \"unlimited\""), "{text}");
+        assert_eq!(toml::from_str::<RadioConfig>(&text).unwrap(), cfg);
+        assert_eq!(toml::from_str::<RadioConfig>("link_bytes_per_sec = 25000").unwrap().link_bytes_per_sec, Some(25e3));
+        let zero = RadioConfig { link_bytes_per_sec: Some(0.0), ..RadioConfig::default() };
+        let mut c = Checker::new("radio.");
+        zero.check(&mut c);
+        assert!(c.finish().unwrap_err().to_string().contains("link_bytes_per_sec"));
     }
 
     #[test]

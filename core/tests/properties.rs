@@ -7,8 +7,8 @@ use std::collections::BTreeSet;
 use swarm_reid_core::eval::{self, LabelledGallery};
 use swarm_reid_core::synth::{self, SplitMix64, SynthConfig};
 use swarm_reid_core::{
-    ClassKey, Engine, ExchangeConfig, GalleryConfig, Observation, ObservationId, OfferRequest, RobotId, SampleMeta,
-    SimTime, SwarmReidGallery, kernels,
+    ClassKey, Engine, ExchangeConfig, GalleryConfig, Node, NodeConfig, Observation, ObservationId, Offer, OfferRequest,
+    Outgoing, Pose, RobotId, SampleMeta, SimTime, Strategy, SwarmReidGallery, kernels,
 };
 
 /// A class as an order-free value: key, swarm id, sorted member provenance.
@@ -172,11 +172,11 @@ proptest! {
         };
         let mut r2 = people(0..3, 2, seed);
         let mut r3 = people(8..11, 3, seed.wrapping_add(1));
-        let all = OfferRequest { to: None, classes_since: Some(SimTime::ZERO), unknowns_after: None };
+        let all = OfferRequest::all(true, false);
         let o2 = r2.offer(SimTime(1), &all);
         let o3 = r3.offer(SimTime(1), &all);
-        prop_assert_eq!(o2.classes.len(), 3);
-        prop_assert_eq!(o3.classes.len(), 3);
+        prop_assert_eq!(o2.classes().count(), 3);
+        prop_assert_eq!(o3.classes().count(), 3);
         let receiver = || people(20..22, 1, seed.wrapping_add(2));
         let mut a = receiver();
         a.merge(SimTime(5), &o2);
@@ -194,4 +194,119 @@ proptest! {
         prop_assert_eq!(a.class_count(), 8);
         prop_assert_eq!(classes(&a), classes(&b));
     }
+
+    /// Any interleaving of digests (beacons) and offers between two robots, some of them lost,
+    /// ends, once the link is clean, where a lossless full exchange ends: a full offer of
+    /// everything the peer holds brings nothing new, and the classes and swarm ids are those of
+    /// an exchange that lost nothing. (Which members a class offers depends on when it was
+    /// offered, so the member sets themselves may differ between schedules.)
+    #[test]
+    fn any_interleaving_of_digests_and_offers_converges(seed in any::<u64>(), ops in prop::collection::vec(0u8..6, 0..40)) {
+        let lossless = exchange(seed, &[]);
+        let lossy = exchange(seed, &ops);
+        prop_assert_eq!(lossy, lossless);
+    }
+}
+
+/// Two robots that each know three people (one in common), then the exchange schedule `ops`
+/// (0/1: a beacon of robot 1/2 reaches the other; 2/3: robot 1/2 steps and its offers are
+/// delivered; 4/5: the same, its offers lost), then a clean link until nothing moves. Returns
+/// each robot's classes and swarm ids, once a full offer from its peer has been checked to
+/// bring nothing new.
+fn exchange(seed: u64, ops: &[u8]) -> Vec<(usize, BTreeSet<ClassKey>)> {
+    let dim = 16;
+    let mut rng = SplitMix64::new(seed);
+    let cfg = GalleryConfig { optimize: false, ..small(50, false) };
+    let node_cfg = NodeConfig { strategy: Strategy::Galleries, exchange_period_secs: 0.5, peer_timeout_secs: 1e6 };
+    let mut nodes: Vec<Node> = (1..=2u32)
+        .map(|r| {
+            let g = SwarmReidGallery::new(RobotId(r), dim, cfg.clone(), ExchangeConfig::default());
+            Node::new(node_cfg.clone(), Box::new(g), Pose::default(), None)
+        })
+        .collect();
+    let mut id = 0u64;
+    for (r, axes) in [(0usize, [0usize, 1, 2]), (1, [2, 3, 4])] {
+        for k in 0..8 {
+            let obs: Vec<Observation> = axes
+                .iter()
+                .map(|&a| {
+                    let mut v: Vec<f32> =
+                        (0..dim).map(|j| if j == a { 1.0 } else { 0.02 * rng.normal() as f32 }).collect();
+                    kernels::normalize(&mut v);
+                    id += 1;
+                    let meta = SampleMeta {
+                        id: ObservationId(id),
+                        origin: RobotId(r as u32 + 1),
+                        joints_visible: 17,
+                        observed_at: SimTime(k),
+                        track: None,
+                    };
+                    Observation { embedding: v, meta }
+                })
+                .collect();
+            nodes[r].on_step(SimTime(k), Pose::default(), obs);
+        }
+    }
+    let mut t = 10.0;
+    let run = |nodes: &mut [Node], op: u8, t: f64| -> usize {
+        let now = SimTime::from_secs_f64(t);
+        let r = usize::from(op % 2);
+        match op {
+            0 | 1 => {
+                let b = nodes[r].beacon();
+                let from = nodes[r].robot();
+                nodes[1 - r].on_peer(now, from, Some(b));
+                0
+            }
+            _ => {
+                let (_, out) = nodes[r].on_step(now, Pose::default(), vec![]);
+                let offers: Vec<Offer> = out
+                    .into_iter()
+                    .filter_map(|o| if let Outgoing::Offer { offer, .. } = o { Some(offer) } else { None })
+                    .collect();
+                if op < 4 {
+                    for o in &offers {
+                        nodes[1 - r].on_offer(now, o);
+                    }
+                }
+                offers.len()
+            }
+        }
+    };
+    for &op in ops {
+        run(&mut nodes, op, t);
+        t += 1.0;
+    }
+    // A clean link: beacons both ways, both step and deliver, until no offer is made twice
+    // in a row.
+    let mut quiet = 0;
+    for _ in 0..60 {
+        let mut sent = 0;
+        for op in [0u8, 1, 2, 3] {
+            sent += run(&mut nodes, op, t);
+        }
+        t += 1.0;
+        quiet = if sent == 0 { quiet + 1 } else { 0 };
+        if quiet == 2 {
+            break;
+        }
+    }
+    assert_eq!(quiet, 2, "the exchange never settles");
+    let now = SimTime::from_secs_f64(t);
+    for r in 0..2 {
+        let to = nodes[r].robot();
+        let full =
+            nodes[1 - r].engine_mut().offer(now, &OfferRequest { to: Some(to), ..OfferRequest::all(true, false) });
+        let before = nodes[r].engine().snapshot();
+        let report = nodes[r].engine_mut().merge(now, &full);
+        assert_eq!((report.samples_taken, report.classes_added, report.classes_merged), (0, 0, 0), "{report:?}");
+        assert_eq!(nodes[r].engine().snapshot(), before);
+    }
+    nodes
+        .iter()
+        .map(|n| {
+            let s = n.engine().snapshot();
+            (s.classes.len(), s.classes.iter().map(|c| c.swarm_id).collect())
+        })
+        .collect()
 }

@@ -39,7 +39,7 @@ use anyhow::Context;
 use std::collections::{BTreeMap, BTreeSet, HashSet};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use swarm_reid_core::radio::{Kind, Link, Radio};
+use swarm_reid_core::radio::Radio;
 use swarm_reid_core::{Decision, Node, Outgoing, Pose, RejectReason, RobotId, SimTime};
 use swarm_reid_proto::convert;
 use swarm_reid_proto::{self as wire, Message, keys};
@@ -172,18 +172,14 @@ struct Daemon {
     cfg: DaemonConfig,
     me: u32,
     node: Node,
-    radio: Option<Radio>,
     metrics: Arc<Metrics>,
     session: zenoh::Session,
     beacon_pub: zenoh::pubsub::Publisher<'static>,
     ack_pub: zenoh::pubsub::Publisher<'static>,
-    /// Last pose heard from every peer (all beacons arrive on loopback; the gate decides).
-    poses: BTreeMap<u32, Pose>,
     alive: BTreeSet<u32>,
     current: Option<Current>,
     last_done: u64,
     inbox: Inbox,
-    traffic: wire::Traffic,
     last_now: SimTime,
     dirty: bool,
     tasks: TaskTracker,
@@ -224,7 +220,10 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     let engine = cfg.method.engine(RobotId(me), cfg.dim, &cfg.gallery, &cfg.baseline, &cfg.exchange);
     let free_running = cfg.source.kind != SourceKind::World;
     let start_pose = if free_running { cfg.pose.fixed() } else { Pose::default() };
-    let mut node = Node::new(cfg.node.clone(), engine, start_pose);
+    // The simulated radio (when on) lives in the node; on a real robot the real radio is the
+    // gate.
+    let radio = cfg.gate.enabled.then(|| Radio::new(cfg.gate.radio.clone(), cfg.gate.seed));
+    let mut node = Node::new(cfg.node.clone(), engine, start_pose, radio);
     let mut resumed_now = SimTime(0);
     // Resume before anything else: a refused snapshot stops the daemon here.
     if let Some(dir) = &cfg.snapshot_dir
@@ -262,6 +261,9 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     let (listener, metrics_addr) =
         crate::metrics::bind(cfg.metrics_listen).await.with_context(|| format!("metrics on {}", cfg.metrics_listen))?;
     let session = open_zenoh(&cfg.zenoh).await?;
+    // This incarnation's epoch: from the session's id, random per start, so that peers' digests
+    // of an earlier incarnation (whose stamps started again from 0) are not taken for ours.
+    let node = node.with_epoch(epoch_of(&session.zid().to_string()));
     let tasks = TaskTracker::new();
     let stop_producers = shutdown.child_token();
     tasks.spawn(crate::metrics::serve(listener, metrics.clone(), stop_producers.clone()));
@@ -366,20 +368,17 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     let token = session.liveliness().declare_token(keys::alive(me)).await.map_err(|e| zerr("liveliness token", e))?;
 
     let mut d = Daemon {
-        radio: cfg.gate.enabled.then(|| Radio::new(cfg.gate.radio.clone(), cfg.gate.seed)),
         me,
         node,
         metrics: metrics.clone(),
         session: session.clone(),
         beacon_pub,
         ack_pub,
-        poses: BTreeMap::new(),
         alive: BTreeSet::new(),
         current: None,
         // Step numbers belong to one run of the world; a resumed gallery joins the next run.
         last_done: 0,
         inbox: Inbox::default(),
-        traffic: wire::Traffic::default(),
         last_now: SimTime(0),
         dirty: false,
         tasks: tasks.clone(),
@@ -661,27 +660,18 @@ impl Daemon {
     async fn handle_free(&mut self, ev: Event) {
         let Some(free) = self.free.as_mut() else { return };
         let now = free.clock.now();
-        let pose = free.pose;
         match ev {
             Event::Perceived(f) => self.on_perceived(now, *f).await,
-            Event::Pose(p) => free.pose = p,
-            Event::Beacon(b) => {
-                let p = convert::pose_from_wire(b.pose);
-                self.poses.insert(b.from, p);
-                if self.gate(Kind::Beacon, b.from, self.me, now, &p, &pose) {
-                    self.traffic.beacons_delivered += 1;
-                    let out = self.node.on_peer(now, RobotId(b.from), Some(p));
-                    self.record_meetings(out);
-                } else {
-                    self.traffic.beacons_lost += 1;
-                    self.metrics.message("in", "beacon", "out_of_range", 0);
-                }
+            Event::Pose(p) => {
+                free.pose = p;
+                self.node.set_pose(p);
             }
+            Event::Beacon(b) => self.apply_beacon(now, b),
             Event::Exchange(x) => {
                 if x.to != self.me {
                     self.metrics.message("in", "exchange", "misaddressed", 0);
                 } else if let Some(offer) = x.offer {
-                    self.merge(now, x.from, offer, &pose);
+                    self.merge(now, offer);
                     self.dirty = true;
                     self.update_gauges();
                 }
@@ -735,8 +725,15 @@ impl Daemon {
         let pose = free.pose;
         free.beacons_sent += 1;
         let step = free.beacons_sent;
-        let beacon =
-            Message::Beacon(wire::Beacon { from: self.me, step, now_us: now.0, pose: convert::pose_to_wire(pose) });
+        self.node.set_pose(pose);
+        let digest = convert::digest_to_wire(&self.node.beacon().digest);
+        let beacon = Message::Beacon(wire::Beacon {
+            from: self.me,
+            step,
+            now_us: now.0,
+            pose: convert::pose_to_wire(pose),
+            digest,
+        });
         self.publish_beacon(&beacon).await;
         self.step_free(now, pose, Vec::new()).await;
     }
@@ -756,12 +753,6 @@ impl Daemon {
         for o in out {
             match o {
                 Outgoing::Offer { to, offer } => {
-                    let to_pose = self.poses.get(&to.0).copied().unwrap_or_default();
-                    if !self.gate(Kind::Offer, self.me, to.0, now, &pose, &to_pose) {
-                        self.traffic.offers_lost += 1;
-                        self.metrics.message("out", "offer", "out_of_range", 0);
-                        continue;
-                    }
                     let step = self.free.as_ref().map_or(0, |f| f.frames_done);
                     let msg = Message::Exchange(wire::Exchange {
                         from: self.me,
@@ -787,7 +778,6 @@ impl Daemon {
             self.current = None;
             self.inbox = Inbox::default();
             self.node.reset_peers();
-            self.poses.clear();
         }
         let probe = s.step == 0 && self.last_done == 0;
         if !probe && s.step <= self.last_done {
@@ -803,7 +793,10 @@ impl Daemon {
         self.metrics.frames.inc();
         let now = SimTime(s.now_us);
         self.last_now = now;
-        let beacon = Message::Beacon(wire::Beacon { from: self.me, step: s.step, now_us: s.now_us, pose: s.pose });
+        // The digest as it stands before this step: what the in-process swarm's beacons carry.
+        let digest = convert::digest_to_wire(&self.node.beacon().digest);
+        let beacon =
+            Message::Beacon(wire::Beacon { from: self.me, step: s.step, now_us: s.now_us, pose: s.pose, digest });
         self.publish_beacon(&beacon).await;
         let waiting: BTreeSet<u32> =
             s.live.iter().copied().filter(|&p| p != self.me && self.alive.contains(&p)).collect();
@@ -887,16 +880,10 @@ impl Daemon {
             self.send_ack(0, Vec::new(), missed.into_iter().collect()).await;
             return;
         }
-        for (from, b) in beacons {
-            let p = convert::pose_from_wire(b.pose);
-            self.poses.insert(from, p);
-            if self.gate(Kind::Beacon, from, self.me, now, &p, &pose) {
-                self.traffic.beacons_delivered += 1;
-                self.node.on_peer(now, RobotId(from), Some(p));
-            } else {
-                self.traffic.beacons_lost += 1;
-                self.metrics.message("in", "beacon", "out_of_range", 0);
-            }
+        // Every robot's pose first, then its peers' beacons gated against it (in sender order).
+        self.node.set_pose(pose);
+        for (_, b) in beacons {
+            self.apply_beacon(now, b);
         }
         self.metrics.observations.inc_by(observations.len() as u64);
         let (decisions, out) = self.node.on_step(now, pose, observations);
@@ -907,13 +894,7 @@ impl Daemon {
         for o in out {
             match o {
                 Outgoing::Offer { to, offer } => {
-                    let to_pose = self.poses.get(&to.0).copied().unwrap_or_default();
-                    if self.gate(Kind::Offer, self.me, to.0, now, &pose, &to_pose) {
-                        offers.insert(to.0, offer);
-                    } else {
-                        self.traffic.offers_lost += 1;
-                        self.metrics.message("out", "offer", "out_of_range", 0);
-                    }
+                    offers.insert(to.0, offer);
                 }
                 other => rest.push(other),
             }
@@ -959,17 +940,29 @@ impl Daemon {
         }
     }
 
-    /// A peer's offer through the gate on receive, then into the node.
-    fn merge(&mut self, now: SimTime, from: u32, offer: wire::Offer, my_pose: &Pose) {
-        let from_pose = self.poses.get(&from).copied().unwrap_or_default();
-        if !self.gate(Kind::Offer, from, self.me, now, &from_pose, my_pose) {
-            self.metrics.message("in", "offer", "out_of_range", 0);
-            return;
+    /// A peer's beacon into the node (which gates it).
+    fn apply_beacon(&mut self, now: SimTime, b: wire::Beacon) {
+        let lost = self.node.stats().traffic.beacons_lost;
+        let from = b.from;
+        let out = self.node.on_peer(now, RobotId(from), Some(convert::beacon_from_wire(b)));
+        if self.node.stats().traffic.beacons_lost > lost {
+            self.metrics.message("in", "beacon", "out_of_range", 0);
         }
-        let offer = convert::offer_from_wire(offer);
-        self.traffic.offers_delivered += 1;
-        self.traffic.offer_bytes += offer.payload_bytes() as u64;
-        if let Some(r) = self.node.on_offer(now, &offer) {
+        self.record_meetings(out);
+    }
+
+    /// A peer's offer into the node (which gates it on receipt).
+    fn merge(&mut self, now: SimTime, offer: wire::Offer) {
+        let Some(offer) = convert::offer_from_wire(offer) else {
+            self.metrics.message("in", "offer", "malformed", 0);
+            return;
+        };
+        let out_of_range = self.node.stats().offers_out_of_range;
+        let merged = self.node.on_offer(now, &offer);
+        if self.node.stats().offers_out_of_range > out_of_range {
+            self.metrics.message("in", "offer", "out_of_range", 0);
+        }
+        if let Some(r) = merged {
             for (result, n) in
                 [("taken", r.samples_taken), ("duplicate", r.samples_duplicate), ("rejected", r.samples_rejected)]
             {
@@ -982,9 +975,9 @@ impl Daemon {
         let Some(c) = self.current.take() else { return };
         let exchanges = self.inbox.exchanges.remove(&c.step).unwrap_or_default();
         // Sender order: the order the in-process swarm merges in.
-        for (from, x) in exchanges {
+        for x in exchanges.into_values() {
             if let Some(offer) = x.offer {
-                self.merge(c.now, from, offer, &c.pose);
+                self.merge(c.now, offer);
             }
         }
         // Drop what is older than the next step.
@@ -998,7 +991,8 @@ impl Daemon {
     }
 
     async fn send_ack(&mut self, step: u64, meetings: Vec<wire::MeetingEvent>, peers_missed: Vec<u32>) {
-        let msg = Message::Ack(wire::Ack { robot: self.me, step, meetings, traffic: self.traffic, peers_missed });
+        let traffic = self.node.stats().traffic;
+        let msg = Message::Ack(wire::Ack { robot: self.me, step, meetings, traffic, peers_missed });
         publish(&self.ack_pub, &msg, &self.metrics).await;
     }
 
@@ -1018,14 +1012,6 @@ impl Daemon {
             if let Some(c) = self.current.as_mut() {
                 c.meetings.push(ev);
             }
-        }
-    }
-
-    /// The simulated radio (when on): both ends compute the same answer for a message.
-    fn gate(&self, kind: Kind, from: u32, to: u32, at: SimTime, from_pose: &Pose, to_pose: &Pose) -> bool {
-        match &self.radio {
-            None => true,
-            Some(r) => r.delivers(Link { kind, from: RobotId(from), to: RobotId(to), at }, from_pose, to_pose),
         }
     }
 
@@ -1095,4 +1081,9 @@ impl Daemon {
             }
         })
     }
+}
+
+/// A 64-bit epoch from a session id (FNV-1a: stable, and any bit of the id changes it).
+fn epoch_of(zid: &str) -> u64 {
+    zid.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
 }

@@ -71,44 +71,91 @@ fn shared_from_wire(s: wire::SharedSample) -> core::SharedSample {
     core::SharedSample { meta: meta_from_wire(&s.meta), embedding: embedding_from_wire(s.embedding) }
 }
 
+fn summary_to_wire(c: &core::ClassSummary) -> wire::ClassSummary {
+    wire::ClassSummary {
+        key: key_to_wire(c.key),
+        swarm_id: key_to_wire(c.swarm_id),
+        size: c.size,
+        centroid: embedding_to_wire(&c.centroid),
+        members: c.members.iter().map(shared_to_wire).collect(),
+    }
+}
+
+fn summary_from_wire(c: wire::ClassSummary) -> core::ClassSummary {
+    core::ClassSummary {
+        key: key_from_wire(c.key),
+        swarm_id: key_from_wire(c.swarm_id),
+        size: c.size,
+        centroid: embedding_from_wire(c.centroid),
+        members: c.members.into_iter().map(shared_from_wire).collect(),
+    }
+}
+
 pub fn offer_to_wire(o: &core::Offer) -> wire::Offer {
     wire::Offer {
         from: o.from.0,
         created_at_us: o.created_at.0,
-        classes: o
-            .classes
+        epoch: o.epoch,
+        chunks: o
+            .chunks
             .iter()
-            .map(|c| wire::ClassSummary {
-                key: key_to_wire(c.key),
-                swarm_id: key_to_wire(c.swarm_id),
-                size: c.size,
-                centroid: embedding_to_wire(&c.centroid),
-                members: c.members.iter().map(shared_to_wire).collect(),
+            .map(|c| wire::Chunk {
+                tier: c.tier as u8,
+                after: c.after,
+                stamp: c.stamp,
+                item: match &c.item {
+                    core::Item::Class(s) => wire::Item::Class(summary_to_wire(s)),
+                    core::Item::Unknown(s) => wire::Item::Unknown(shared_to_wire(s)),
+                },
             })
             .collect(),
-        unknowns: o.unknowns.iter().map(shared_to_wire).collect(),
-        unknowns_high_water: o.unknowns_high_water,
     }
 }
 
-pub fn offer_from_wire(o: wire::Offer) -> core::Offer {
-    core::Offer {
+/// The core's offer, or `None` if a chunk names a tier that does not exist (the message is
+/// malformed: the caller counts and drops it whole).
+pub fn offer_from_wire(o: wire::Offer) -> Option<core::Offer> {
+    let chunks = o
+        .chunks
+        .into_iter()
+        .map(|c| {
+            Some(core::Chunk {
+                tier: core::Tier::from_index(usize::from(c.tier))?,
+                after: c.after,
+                stamp: c.stamp,
+                item: match c.item {
+                    wire::Item::Class(s) => core::Item::Class(summary_from_wire(s)),
+                    wire::Item::Unknown(s) => core::Item::Unknown(shared_from_wire(s)),
+                },
+            })
+        })
+        .collect::<Option<Vec<_>>>()?;
+    Some(core::Offer {
         from: core::RobotId(o.from),
         created_at: core::SimTime(o.created_at_us),
-        classes: o
-            .classes
+        epoch: o.epoch,
+        chunks,
+    })
+}
+
+pub fn digest_to_wire(d: &core::Digest) -> Vec<wire::DigestEntry> {
+    d.entries.iter().map(|e| wire::DigestEntry { robot: e.robot.0, epoch: e.epoch, through: e.through }).collect()
+}
+
+/// At most [`core::node::MAX_DIGEST_ENTRIES`] entries are read (the node reads no more).
+pub fn digest_from_wire(d: Vec<wire::DigestEntry>) -> core::Digest {
+    core::Digest {
+        entries: d
             .into_iter()
-            .map(|c| core::ClassSummary {
-                key: key_from_wire(c.key),
-                swarm_id: key_from_wire(c.swarm_id),
-                size: c.size,
-                centroid: embedding_from_wire(c.centroid),
-                members: c.members.into_iter().map(shared_from_wire).collect(),
-            })
+            .take(core::node::MAX_DIGEST_ENTRIES)
+            .map(|e| core::DigestEntry { robot: core::RobotId(e.robot), epoch: e.epoch, through: e.through })
             .collect(),
-        unknowns: o.unknowns.into_iter().map(shared_from_wire).collect(),
-        unknowns_high_water: o.unknowns_high_water,
     }
+}
+
+/// A peer's beacon as the node takes it.
+pub fn beacon_from_wire(b: wire::Beacon) -> core::Beacon {
+    core::Beacon { pose: pose_from_wire(b.pose), digest: digest_from_wire(b.digest) }
 }
 
 /// The snapshot as the core's state (the harness scores the `snapshot` part).
@@ -163,5 +210,41 @@ pub fn engine_snapshot_ref<'a>(
             .map(|o| wire::Observation { meta: meta_to_wire(&o.meta), embedding: o.embedding })
             .collect(),
         next_counter,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An offer survives the round trip; a chunk of a tier that does not exist makes the whole
+    /// message malformed (`None`), and a digest is read only to the node's bound.
+    #[test]
+    fn offers_and_digests_cross_the_boundary() {
+        let meta = core::SampleMeta {
+            id: core::ObservationId(4),
+            origin: core::RobotId(2),
+            joints_visible: 17,
+            observed_at: core::SimTime(9),
+            track: None,
+        };
+        let sample = core::SharedSample { meta, embedding: core::Embedding::F32(vec![1.0, 0.0]) };
+        let offer = core::Offer {
+            from: core::RobotId(2),
+            created_at: core::SimTime(9),
+            epoch: 5,
+            chunks: vec![core::Chunk {
+                tier: core::Tier::Unknowns,
+                after: 1,
+                stamp: 2,
+                item: core::Item::Unknown(sample),
+            }],
+        };
+        assert_eq!(offer_from_wire(offer_to_wire(&offer)), Some(offer.clone()));
+        let mut bad = offer_to_wire(&offer);
+        bad.chunks[0].tier = 9;
+        assert_eq!(offer_from_wire(bad), None);
+        let many = (0..1000).map(|r| wire::DigestEntry { robot: r, epoch: 1, through: [1; 4] }).collect();
+        assert_eq!(digest_from_wire(many).entries.len(), core::node::MAX_DIGEST_ENTRIES);
     }
 }

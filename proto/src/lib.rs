@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 pub mod convert;
 
 /// Bumped on any change that an older peer would decode wrongly.
-pub const WIRE_VERSION: u16 = 1;
+pub const WIRE_VERSION: u16 = 2;
 
 /// Largest encoded message accepted by [`decode`]: a full gallery snapshot of 50 classes of 50
 /// 512-d members is ~5 MB; offers are bounded far below this by the exchange config.
@@ -79,14 +79,38 @@ pub struct ClassSummary {
     pub members: Vec<SharedSample>,
 }
 
-/// A gallery summary and unknown samples from one robot to one peer (paper III-C; `docs/algorithm.md`, "Exchange").
+/// What one chunk of an offer carries.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Item {
+    Class(ClassSummary),
+    Unknown(SharedSample),
+}
+
+/// One piece of an offer: its tier (0 new class, 1 header, 2 members, 3 unknowns), the stamp
+/// it continues from and its own (`docs/algorithm.md`, "Exchange").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Chunk {
+    pub tier: u8,
+    pub after: u64,
+    pub stamp: u64,
+    pub item: Item,
+}
+
+/// What one robot sends one peer in one message: chunks of an offer (paper III-C).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Offer {
     pub from: u32,
     pub created_at_us: u64,
-    pub classes: Vec<ClassSummary>,
-    pub unknowns: Vec<SharedSample>,
-    pub unknowns_high_water: u64,
+    pub epoch: u64,
+    pub chunks: Vec<Chunk>,
+}
+
+/// What a robot holds of one sender's offers: per tier, the stamp through which it has all.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DigestEntry {
+    pub robot: u32,
+    pub epoch: u64,
+    pub through: [u64; 4],
 }
 
 /// World -> robot: one lockstep step.
@@ -108,15 +132,8 @@ pub enum MeetingEvent {
     Ended { peer: u32, started_us: u64, at_us: u64 },
 }
 
-/// Cumulative radio counters of one robot (what it received).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Traffic {
-    pub offers_delivered: u64,
-    pub offers_lost: u64,
-    pub offer_bytes: u64,
-    pub beacons_delivered: u64,
-    pub beacons_lost: u64,
-}
+/// Cumulative radio counters of one robot: the core's own type, on the wire as it is.
+pub use swarm_reid_core::Traffic;
 
 /// Robot -> world: the step is done (observations ingested, exchanges of the step merged).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -129,13 +146,16 @@ pub struct Ack {
     pub peers_missed: Vec<u32>,
 }
 
-/// Robot -> robots: presence and pose, once per step (or per period outside the lockstep).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+/// Robot -> robots: presence, pose and digest, once per step (or per period outside the
+/// lockstep).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Beacon {
     pub from: u32,
     pub step: u64,
     pub now_us: u64,
     pub pose: Pose,
+    /// What the sender holds of each robot's offers (anti-entropy).
+    pub digest: Vec<DigestEntry>,
 }
 
 /// Robot -> one peer: this step's exchange, an offer or nothing (the empty message tells the
@@ -375,15 +395,27 @@ mod tests {
             offer: Some(Offer {
                 from: 2,
                 created_at_us: 1_000_000,
-                classes: vec![ClassSummary {
-                    key: ClassKey { origin: 2, counter: 1 },
-                    swarm_id: ClassKey { origin: 0, counter: 4 },
-                    size: 1,
-                    centroid: Embedding::F16(vec![0x3c00, 0]),
-                    members: vec![SharedSample { meta, embedding: Embedding::F32(vec![1.0, 0.0]) }],
-                }],
-                unknowns: vec![],
-                unknowns_high_water: 9,
+                epoch: 11,
+                chunks: vec![
+                    Chunk {
+                        tier: 0,
+                        after: 3,
+                        stamp: 4,
+                        item: Item::Class(ClassSummary {
+                            key: ClassKey { origin: 2, counter: 1 },
+                            swarm_id: ClassKey { origin: 0, counter: 4 },
+                            size: 1,
+                            centroid: Embedding::F16(vec![0x3c00, 0]),
+                            members: vec![SharedSample { meta, embedding: Embedding::F32(vec![1.0, 0.0]) }],
+                        }),
+                    },
+                    Chunk {
+                        tier: 3,
+                        after: 8,
+                        stamp: 9,
+                        item: Item::Unknown(SharedSample { meta, embedding: Embedding::F32(vec![0.0, 1.0]) }),
+                    },
+                ],
             }),
         })
     }
@@ -397,6 +429,7 @@ mod tests {
                 step: 2,
                 now_us: 400_000,
                 pose: Pose { x_m: 1.5, y_m: -2.0, heading_rad: 0.1 },
+                digest: vec![DigestEntry { robot: 2, epoch: 11, through: [4, 0, 7, 9] }],
             }),
             Message::Ack(Ack {
                 robot: 1,
@@ -414,17 +447,22 @@ mod tests {
     /// Field and variant order are the protocol: these bytes change only with WIRE_VERSION.
     #[test]
     fn golden_bytes() {
-        let beacon = Message::Beacon(Beacon { from: 3, step: 2, now_us: 400, pose: Pose::default() });
+        let beacon = Message::Beacon(Beacon { from: 3, step: 2, now_us: 400, pose: Pose::default(), digest: vec![] });
         let bytes = encode(&beacon);
         let mut want = vec![WIRE_VERSION as u8, 2, 3, 2, 0x90, 0x03];
         want.extend([0u8; 24]);
+        want.push(0); // the empty digest
         assert_eq!(bytes, want);
         let offer = encode(&sample_offer());
         assert_eq!(
             offer,
             [
-                1, 3, 2, 1, 5, 1, 2, 0xc0, 0x84, 0x3d, 1, 2, 1, 0, 4, 1, 1, 2, 0x80, 0x78, 0, 1, 7, 2, 17, 0xc0, 0x84,
-                0x3d, 1, 3, 0, 2, 0, 0, 0x80, 0x3f, 0, 0, 0, 0, 0, 9
+                // version, Exchange, from, to, step, Some, from, created_at, epoch, 2 chunks
+                2, 3, 2, 1, 5, 1, 2, 0xc0, 0x84, 0x3d, 11, 2,
+                // tier 0, after 3, stamp 4, Class: key, swarm id, size, f16 centroid, 1 member
+                0, 3, 4, 0, 2, 1, 0, 4, 1, 1, 2, 0x80, 0x78, 0, 1, 7, 2, 17, 0xc0, 0x84, 0x3d, 1, 3, 0, 2, 0, 0, 0x80,
+                0x3f, 0, 0, 0, 0, // tier 3, after 8, stamp 9, Unknown
+                3, 8, 9, 1, 7, 2, 17, 0xc0, 0x84, 0x3d, 1, 3, 0, 2, 0, 0, 0, 0, 0, 0, 0x80, 0x3f
             ]
         );
     }
@@ -471,8 +509,11 @@ mod tests {
         assert_eq!(decode_with_limit(&good, 10), Err(DecodeError::Oversized { len: good.len(), limit: 10 }));
         // A variant index past the end and a huge length prefix are malformed, not a panic or
         // an allocation of the claimed size.
-        assert!(matches!(decode(&[1, 200]), Err(DecodeError::Malformed(_))));
-        assert!(matches!(decode(&[1, 0, 0, 0, 0xff, 0xff, 0xff, 0xff, 0x0f]), Err(DecodeError::Malformed(_))));
+        assert!(matches!(decode(&[WIRE_VERSION as u8, 200]), Err(DecodeError::Malformed(_))));
+        assert!(matches!(
+            decode(&[WIRE_VERSION as u8, 0, 0, 0, 0xff, 0xff, 0xff, 0xff, 0x0f]),
+            Err(DecodeError::Malformed(_))
+        ));
     }
 
     #[test]

@@ -24,12 +24,20 @@ pub enum Grid {
     Quick,
     /// Packet loss 0 / 10 / 30 / 50% at R_c = 10 m.
     Loss,
+    /// Link capacity 25 kB/s, 250 kB/s, 2.5 MB/s and unlimited, at R_c = 1.5 and 10 m
+    /// (Swarm-ReID, random walk, both exchanged).
+    Bandwidth,
 }
+
+/// The link capacities of the bandwidth grid (bytes/s; `None`: unlimited).
+pub const CAPACITIES: [Option<f64>; 4] = [Some(25e3), Some(250e3), Some(2.5e6), None];
 
 const RADII: [f64; 3] = [1.5, 5.0, 10.0];
 
 fn base(people: usize, robots: usize, obstacles: bool, duration: f64, seed: u64) -> RunConfig {
     let mut c = RunConfig { duration_secs: duration, seed, ..RunConfig::default() };
+    // The paper's radio has no capacity limit; only the bandwidth grid sets one.
+    c.radio.link_bytes_per_sec = None;
     c.world.people = people;
     c.world.robots = robots;
     c.world.obstacles = obstacles;
@@ -67,8 +75,7 @@ pub fn grid(kind: Grid, seeds: u64) -> Vec<RunConfig> {
             }
             v
         }
-        Grid::Quick => vec![(25, 4, false, 1200.0)],
-        Grid::Loss => vec![(25, 4, false, 1200.0)],
+        Grid::Quick | Grid::Loss | Grid::Bandwidth => vec![(25, 4, false, 1200.0)],
     };
     let mut runs = Vec::new();
     for seed in 1..=seeds {
@@ -79,6 +86,16 @@ pub fn grid(kind: Grid, seeds: u64) -> Vec<RunConfig> {
                     for method in [Method::SwarmReid, Method::Baseline] {
                         let mut c = variant(&b, method, Behaviour::RandomWalk, Strategy::Both, 10.0, false);
                         c.radio.packet_loss = loss;
+                        runs.push(c);
+                    }
+                }
+                continue;
+            }
+            if kind == Grid::Bandwidth {
+                for r in [1.5, 10.0] {
+                    for cap in CAPACITIES {
+                        let mut c = variant(&b, Method::SwarmReid, Behaviour::RandomWalk, Strategy::Both, r, false);
+                        c.radio.link_bytes_per_sec = cap;
                         runs.push(c);
                     }
                 }
@@ -147,14 +164,14 @@ pub fn csv(reports: &[RunReport]) -> String {
     let mut s = String::from(
         "method,people,robots,obstacles,behaviour,comm,radius,optimize,f16,seed,loss,cmc1,cmc5,cmc10,map,strict_cmc1,\
          strict_map,skipped_fraction,classes,identities,purity,fragmentation,queries,observations,meetings,meetings_per_sec,\
-         mean_meeting_secs,offers,bytes_total,bytes_per_meeting,swarm_id_agreement\n",
+         mean_meeting_secs,offers,bytes_total,bytes_per_meeting,swarm_id_agreement,capacity,complete_fraction,bytes_dropped\n",
     );
     for r in reports {
         let radius =
             if r.comm == Strategy::None { String::new() } else { r.radius.map_or("inf".into(), |v| v.to_string()) };
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3},{:.3},{:.6},{:.6},{},{},{},{:.6},{:.3},{},{},{:.1},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3},{:.3},{:.6},{:.6},{},{},{},{:.6},{:.3},{},{},{:.1},{},{},{},{}",
             r.method,
             r.people,
             r.robots,
@@ -185,7 +202,10 @@ pub fn csv(reports: &[RunReport]) -> String {
             r.offers,
             r.bytes_total,
             r.bytes_per_meeting,
-            r.swarm_id_agreement.map_or(String::new(), |a| format!("{a:.6}"))
+            r.swarm_id_agreement.map_or(String::new(), |a| format!("{a:.6}")),
+            r.capacity.map_or("unlimited".into(), |c| c.to_string()),
+            r.complete_fraction.map_or(String::new(), |f| format!("{f:.6}")),
+            r.bytes_dropped,
         );
     }
     s
@@ -203,6 +223,8 @@ struct Mean {
     bytes_meeting: f64,
     agreement: f64,
     agreement_n: f64,
+    complete: f64,
+    complete_n: f64,
 }
 
 impl Mean {
@@ -218,6 +240,10 @@ impl Mean {
         if let Some(a) = r.swarm_id_agreement {
             self.agreement += a;
             self.agreement_n += 1.0;
+        }
+        if let Some(f) = r.complete_fraction {
+            self.complete += f;
+            self.complete_n += 1.0;
         }
     }
     fn get(&self, v: f64) -> f64 {
@@ -266,6 +292,14 @@ pub fn tables(reports: &[RunReport]) -> String {
     let mut t4: BTreeMap<&str, Mean> = BTreeMap::new();
     let mut meet: BTreeMap<&str, Mean> = BTreeMap::new();
     let mut loss: BTreeMap<(&str, u64), Mean> = BTreeMap::new();
+    // Capacity-limited runs are the bandwidth grid's alone.
+    let mut bandwidth: BTreeMap<(u64, u64), Mean> = BTreeMap::new();
+    for r in reports.iter().filter(|r| r.capacity.is_some()) {
+        let cap = r.capacity.map_or(u64::MAX, |c| c as u64);
+        bandwidth.entry((cap, r.radius.map_or(0, |x| (x * 10.0) as u64))).or_default().add(r);
+    }
+    let reports: Vec<&RunReport> = reports.iter().filter(|r| r.capacity.is_none()).collect();
+    let reports = &reports[..];
     for r in reports.iter().filter(|r| r.loss > 0.0 || r.f16) {
         if r.f16 {
             t4.entry("Comm Both, f16 offers").or_default().add(r);
@@ -359,6 +393,37 @@ pub fn tables(reports: &[RunReport]) -> String {
             cell(&|m| if m.agreement_n > 0.0 { format!("{:.3}", m.agreement / m.agreement_n) } else { "-".into() }),
         );
     }
+    if !bandwidth.is_empty() {
+        // The unlimited runs of the same scenario, as the last row.
+        for r in reports.iter().filter(|r| {
+            r.method == "swarm-reid"
+                && r.comm == Strategy::Both
+                && r.behaviour == "random-walk"
+                && !r.optimize
+                && !r.f16
+                && r.loss == 0.0
+                && matches!(r.radius, Some(x) if x == 1.5 || x == 10.0)
+        }) {
+            bandwidth.entry((u64::MAX, r.radius.map_or(0, |x| (x * 10.0) as u64))).or_default().add(r);
+        }
+        let _ = write!(
+            s,
+            "\n## Link capacity (Swarm-ReID, random walk, comm both)\n\nEach cell: CMC@1 / mAP (strict CMC@1 / strict mAP), \
+             bytes per meeting, share of offers that arrived complete.\n\n| capacity | R_c = 1.5 m | R_c = 10 m |\n|---|---|---|\n"
+        );
+        let caps: std::collections::BTreeSet<u64> = bandwidth.keys().map(|k| k.0).collect();
+        for cap in caps {
+            let cell = |r: u64| {
+                bandwidth.get(&(cap, r)).map_or("-".into(), |m| {
+                    let complete =
+                        if m.complete_n > 0.0 { format!("{:.2}", m.complete / m.complete_n) } else { "-".into() };
+                    format!("{}, {:.0} B, {complete}", m.pair(), m.get(m.bytes_meeting))
+                })
+            };
+            let name = if cap == u64::MAX { "unlimited".into() } else { format!("{} kB/s", cap / 1000) };
+            let _ = writeln!(s, "| {name} | {} | {} |", cell(15), cell(100));
+        }
+    }
     if loss.keys().any(|k| k.1 > 0) {
         let _ = write!(
             s,
@@ -371,6 +436,41 @@ pub fn tables(reports: &[RunReport]) -> String {
         }
     }
     s
+}
+
+/// Strict CMC@1 against link capacity (the bandwidth grid), one line per radius; unlimited is
+/// drawn at 10^8 B/s.
+fn capacity_figure(dir: &Path, reports: &[RunReport]) -> std::io::Result<()> {
+    if !reports.iter().any(|r| r.capacity.is_some()) {
+        return Ok(());
+    }
+    let mut series = Vec::new();
+    for radius in [1.5, 10.0] {
+        let mut by_cap: BTreeMap<u64, Mean> = BTreeMap::new();
+        for r in reports.iter().filter(|r| {
+            r.method == "swarm-reid"
+                && r.comm == Strategy::Both
+                && r.behaviour == "random-walk"
+                && !r.optimize
+                && !r.f16
+                && r.loss == 0.0
+                && r.radius == Some(radius)
+        }) {
+            by_cap.entry(r.capacity.map_or(100_000_000, |c| c as u64)).or_default().add(r);
+        }
+        let pts = by_cap.iter().map(|(&c, m)| ((c as f64).log10(), m.get(m.strict_cmc1))).collect();
+        series.push((format!("R_c = {radius} m"), pts));
+    }
+    std::fs::write(
+        dir.join("fig_capacity_strict_cmc1.svg"),
+        svg::lines(
+            "Strict CMC@1 against link capacity (unlimited drawn at 10^8)",
+            "log10 capacity (B/s)",
+            "strict CMC@1",
+            &series,
+            Some(1.0),
+        ),
+    )
 }
 
 /// Write runs.csv, timing.csv, tables.md and the figures.
@@ -387,6 +487,9 @@ pub fn write_outputs(dir: &Path, reports: &[RunReport]) -> std::io::Result<()> {
 }
 
 fn figures(dir: &Path, reports: &[RunReport]) -> std::io::Result<()> {
+    capacity_figure(dir, reports)?;
+    let reports: Vec<RunReport> = reports.iter().filter(|r| r.capacity.is_none()).cloned().collect();
+    let reports = &reports[..];
     // The largest scenario of the grid, first seed, no obstacles (the paper: 50 people, 8 robots).
     let Some(top) = reports.iter().max_by_key(|r| (r.people * r.robots, std::cmp::Reverse(r.seed), !r.obstacles))
     else {

@@ -12,13 +12,14 @@
 //! every daemon gets its own loopback port and dials the world and every robot below it: the
 //! harness builds the full mesh itself (see `start`).
 
-use crate::swarm::{Fleet, MeetingRecord, RobotStep, RunConfig, Traffic, close_meetings};
+use crate::swarm::{Fleet, MeetingRecord, RobotStep, RunConfig, close_meetings, node_config};
 use anyhow::Context;
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
+use swarm_reid_core::Traffic;
 use swarm_reid_core::{GallerySnapshot, Pose, RobotId, SimTime};
 use swarm_reid_proto::{self as wire, Message, convert, keys};
 use zenoh::qos::CongestionControl;
@@ -164,14 +165,7 @@ pub fn daemon_config(
     t.insert("metrics_listen".into(), toml::Value::String("127.0.0.1:0".into()));
     t.insert("snapshot_dir".into(), toml::Value::String(snapshots.display().to_string()));
     t.insert("snapshot_every_secs".into(), toml::Value::Float(opts.snapshot_every_secs));
-    let node = swarm_reid_core::NodeConfig {
-        strategy: cfg.strategy,
-        // The radio gate decides who is in range, as in the in-process swarm.
-        radius_m: None,
-        exchange_period_secs: cfg.exchange_period_secs,
-        peer_timeout_secs: cfg.peer_timeout_secs,
-    };
-    t.insert("node".into(), v(&node)?);
+    t.insert("node".into(), v(&node_config(cfg))?);
     let mut gate = toml::Table::new();
     gate.insert("enabled".into(), toml::Value::Boolean(true));
     gate.insert("seed".into(), toml::Value::Integer(cfg.seed as i64));
@@ -600,11 +594,7 @@ impl Fleet for SocketFleet {
     fn traffic(&self) -> Traffic {
         let mut t = Traffic::default();
         for r in &self.robots {
-            t.offers_delivered += r.traffic.offers_delivered;
-            t.offers_lost += r.traffic.offers_lost;
-            t.offer_bytes += r.traffic.offer_bytes;
-            t.beacons_delivered += r.traffic.beacons_delivered;
-            t.beacons_lost += r.traffic.beacons_lost;
+            t.add(&r.traffic);
         }
         t
     }

@@ -11,11 +11,11 @@ use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use swarm_reid_core::config::Checker;
 use swarm_reid_core::eval::{self, LabelledGallery};
-use swarm_reid_core::radio::{Kind, Link, Radio, RadioConfig};
+use swarm_reid_core::radio::{Radio, RadioConfig};
 use swarm_reid_core::synth::SplitMix64;
 use swarm_reid_core::{
     BaselineConfig, ConfigErrors, ExchangeConfig, GalleryConfig, GallerySnapshot, Node, NodeConfig, Observation,
-    ObservationId, Outgoing, Pose, RobotId, SimTime, Strategy,
+    ObservationId, Outgoing, Pose, RobotId, SimTime, Strategy, Traffic,
 };
 
 /// Everything a swarm run needs.
@@ -111,16 +111,6 @@ pub struct MeetingRecord {
     pub ended: f64,
 }
 
-/// Bytes and messages of the exchange.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
-pub struct Traffic {
-    pub offers_delivered: u64,
-    pub offers_lost: u64,
-    pub offer_bytes: u64,
-    pub beacons_delivered: u64,
-    pub beacons_lost: u64,
-}
-
 /// The meetings still open (by robot pair, start in seconds), closed at `now`.
 pub fn close_meetings(open: &mut BTreeMap<(u32, u32), f64>, now: SimTime) -> Vec<MeetingRecord> {
     std::mem::take(open)
@@ -140,62 +130,50 @@ pub trait Fleet {
     fn traffic(&self) -> Traffic;
 }
 
-/// N nodes in this process, messages through the [`Radio`].
+/// N nodes in this process: every beacon and offer is handed to its addressee, whose node (with
+/// the run's [`Radio`]) decides what gets through, exactly as a daemon's does.
 #[derive(Debug)]
 pub struct InProcessFleet {
     nodes: Vec<Node>,
-    radio: Radio,
-    poses: Vec<Pose>,
     open: BTreeMap<(u32, u32), f64>,
-    traffic: Traffic,
+}
+
+/// The node settings of a run (both modes).
+pub fn node_config(cfg: &RunConfig) -> NodeConfig {
+    NodeConfig {
+        strategy: cfg.strategy,
+        exchange_period_secs: cfg.exchange_period_secs,
+        peer_timeout_secs: cfg.peer_timeout_secs,
+    }
 }
 
 impl InProcessFleet {
     pub fn new(cfg: &RunConfig, poses: Vec<Pose>) -> InProcessFleet {
-        let node_cfg = NodeConfig {
-            strategy: cfg.strategy,
-            // The radio is the gate here: a peer is in range while its beacons arrive.
-            radius_m: None,
-            exchange_period_secs: cfg.exchange_period_secs,
-            peer_timeout_secs: cfg.peer_timeout_secs,
-        };
         let nodes = (0..poses.len())
             .map(|r| {
                 Node::new(
-                    node_cfg.clone(),
+                    node_config(cfg),
                     cfg.method.engine(RobotId(r as u32), cfg.world.dim, &cfg.gallery, &cfg.baseline, &cfg.exchange),
                     poses[r],
+                    Some(Radio::new(cfg.radio.clone(), cfg.seed)),
                 )
             })
             .collect();
-        InProcessFleet {
-            nodes,
-            radio: Radio::new(cfg.radio.clone(), cfg.seed),
-            poses,
-            open: BTreeMap::new(),
-            traffic: Traffic::default(),
-        }
+        InProcessFleet { nodes, open: BTreeMap::new() }
     }
 }
 
 impl Fleet for InProcessFleet {
     fn step(&mut self, now: SimTime, steps: Vec<RobotStep>) -> Vec<MeetingRecord> {
         for s in &steps {
-            self.poses[s.robot.0 as usize] = s.pose;
+            self.nodes[s.robot.0 as usize].set_pose(s.pose);
         }
-        // Beacons: every robot's pose to every other robot the radio reaches.
+        // Beacons: every robot's to every other robot; the receivers' radios gate them.
+        let beacons: Vec<_> = self.nodes.iter().map(Node::beacon).collect();
         let n = self.nodes.len();
-        for a in 0..n {
-            for b in 0..n {
-                if a != b {
-                    let link = Link { kind: Kind::Beacon, from: RobotId(a as u32), to: RobotId(b as u32), at: now };
-                    if self.radio.delivers(link, &self.poses[a], &self.poses[b]) {
-                        self.traffic.beacons_delivered += 1;
-                        self.nodes[b].on_peer(now, RobotId(a as u32), Some(self.poses[a]));
-                    } else {
-                        self.traffic.beacons_lost += 1;
-                    }
-                }
+        for (a, beacon) in beacons.into_iter().enumerate() {
+            for b in (0..n).filter(|&b| b != a) {
+                self.nodes[b].on_peer(now, RobotId(a as u32), Some(beacon.clone()));
             }
         }
         let mut ended = Vec::new();
@@ -205,7 +183,7 @@ impl Fleet for InProcessFleet {
             let (_, out) = self.nodes[r].on_step(now, s.pose, s.observations);
             for o in out {
                 match o {
-                    Outgoing::Offer { to, offer } => offers.push((r, to, offer)),
+                    Outgoing::Offer { to, offer } => offers.push((to, offer)),
                     Outgoing::MeetingStarted { peer, at } if (r as u32) < peer.0 => {
                         self.open.insert((r as u32, peer.0), at.as_secs_f64());
                     }
@@ -218,16 +196,9 @@ impl Fleet for InProcessFleet {
                 }
             }
         }
-        for (from, to, offer) in offers {
-            let t = to.0 as usize;
-            let link = Link { kind: Kind::Offer, from: RobotId(from as u32), to, at: now };
-            if self.radio.delivers(link, &self.poses[from], &self.poses[t]) {
-                self.traffic.offers_delivered += 1;
-                self.traffic.offer_bytes += offer.payload_bytes() as u64;
-                self.nodes[t].on_offer(now, &offer);
-            } else {
-                self.traffic.offers_lost += 1;
-            }
+        // Sender order, as the daemons merge them.
+        for (to, offer) in offers {
+            self.nodes[to.0 as usize].on_offer(now, &offer);
         }
         ended
     }
@@ -241,7 +212,11 @@ impl Fleet for InProcessFleet {
     }
 
     fn traffic(&self) -> Traffic {
-        self.traffic
+        let mut t = Traffic::default();
+        for n in &self.nodes {
+            t.add(&n.stats().traffic);
+        }
+        t
     }
 }
 
@@ -280,6 +255,9 @@ pub struct RunReport {
     pub f16: bool,
     /// Packet loss of the radio.
     pub loss: f64,
+    /// Link capacity of the radio (bytes/s; `None`: unlimited).
+    #[serde(default)]
+    pub capacity: Option<f64>,
     pub seed: u64,
     pub duration_secs: f64,
     /// Means over robots.
@@ -306,6 +284,12 @@ pub struct RunReport {
     pub offers: u64,
     pub bytes_total: u64,
     pub bytes_per_meeting: f64,
+    /// Offers every chunk of which arrived, of the offers built (`None`: none built).
+    #[serde(default)]
+    pub complete_fraction: Option<f64>,
+    /// Bytes still queued on a link when its meeting ended.
+    #[serde(default)]
+    pub bytes_dropped: u64,
     /// For each person whose classes two robots both hold: the share of such robot pairs whose
     /// classes for that person share a swarm id. `None` when no person is held by two robots.
     pub swarm_id_agreement: Option<f64>,
@@ -511,6 +495,7 @@ pub fn drive(cfg: &RunConfig, world: &mut World, fleet: &mut dyn Fleet, progress
         optimize: cfg.gallery.optimize,
         f16: cfg.exchange.quantize_f16,
         loss: cfg.radio.packet_loss,
+        capacity: cfg.radio.link_bytes_per_sec,
         seed: cfg.seed,
         duration_secs: duration,
         cmc1: s.cmc_at(1),
@@ -537,6 +522,9 @@ pub fn drive(cfg: &RunConfig, world: &mut World, fleet: &mut dyn Fleet, progress
         offers: traffic.offers_delivered,
         bytes_total: traffic.offer_bytes,
         bytes_per_meeting: if meetings.is_empty() { 0.0 } else { traffic.offer_bytes as f64 / meetings.len() as f64 },
+        complete_fraction: (traffic.offers_built > 0)
+            .then(|| traffic.offers_complete as f64 / traffic.offers_built as f64),
+        bytes_dropped: traffic.bytes_dropped,
         swarm_id_agreement: swarm_id_agreement(&snaps, &galleries),
         curve,
         meeting_log: meetings,

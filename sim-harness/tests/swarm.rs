@@ -141,12 +141,20 @@ fn run_json_has_the_promised_fields() {
 fn experiment_outputs_are_complete_and_rows_repeat() {
     use swarm_reid_sim::experiment;
     let mut a = short(Strategy::Both);
-    a.duration_secs = 120.0;
     a.gallery.optimize = false;
+    // The paper's radio (the grids' runs): no capacity limit.
+    a.radio.link_bytes_per_sec = None;
     let b = RunConfig { method: swarm_reid_sim::replay::Method::Baseline, ..a.clone() };
-    let cfgs = vec![a.clone(), b];
+    // And one of the bandwidth grid: a slow link.
+    let mut slow = a.clone();
+    slow.radio.link_bytes_per_sec = Some(25e3);
+    let cfgs = vec![a.clone(), b, slow];
     let reports = experiment::run_all(&cfgs, 2, |_| {});
-    assert_eq!(reports.len(), 2);
+    assert_eq!(reports.len(), 3);
+    // A link carries at most its capacity while the meeting lasts, in each direction.
+    let met: f64 = reports[2].meeting_log.iter().map(|m| m.ended - m.started).sum();
+    assert!(reports[2].bytes_total > 0 && reports[2].bytes_total as f64 <= 2.0 * 25e3 * met, "{met}");
+    assert!(reports[2].complete_fraction.is_some_and(|f| f > 0.0 && f <= 1.0));
     let again = experiment::run_all(&cfgs[..1], 1, |_| {});
     let rows = experiment::csv(&reports);
     let row_again = experiment::csv(&again);
@@ -165,6 +173,8 @@ fn experiment_outputs_are_complete_and_rows_repeat() {
         "cmc1",
         "map",
         "meetings_per_sec",
+        "capacity",
+        "complete_fraction",
     ] {
         assert!(header.split(',').any(|c| c == col), "missing column {col}");
     }
@@ -178,12 +188,14 @@ fn experiment_outputs_are_complete_and_rows_repeat() {
         "cmc_curve.svg",
         "fig4_graph_10m.svg",
         "fig4_timeline_10m.svg",
+        "fig_capacity_strict_cmc1.svg",
     ] {
         let text = std::fs::read_to_string(dir.path().join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
         assert!(!text.is_empty());
     }
     let tables = std::fs::read_to_string(dir.path().join("tables.md")).unwrap();
     assert!(tables.contains("Table II") && tables.contains("0.859 / 0.784"));
+    assert!(tables.contains("Link capacity") && tables.contains("| 25 kB/s |"), "{tables}");
 }
 
 /// `experiment --shard I/N` slices, joined by `experiment merge` from several folders, write

@@ -10,8 +10,9 @@
 //! the first of a tie in list order; the insertion stamp is that order.
 
 use crate::ids::ClassKey;
+use crate::ids::RobotId;
 use crate::kernels;
-use crate::offer::Freshness;
+use crate::offer::Published;
 use crate::sample::SampleMeta;
 
 #[derive(Clone, Debug)]
@@ -21,8 +22,10 @@ pub(crate) struct Class {
     pub swarm_id: ClassKey,
     /// Gallery-unique stamp of the current centroid; changes whenever the centroid does.
     pub version: u64,
-    /// When it last changed, and from where (the gallery records it).
-    pub(crate) fresh: Freshness,
+    /// Its place in the gallery's publication sequences (offers).
+    pub(crate) published: Published,
+    /// The version whose diverse members were last published.
+    pub(crate) published_version: u64,
     dim: usize,
     data: Vec<f32>,
     weights: Vec<f32>,
@@ -30,6 +33,10 @@ pub(crate) struct Class {
     /// Arrival stamps (the gallery's sequence numbers): their order is the reference's list
     /// order.
     stamps: Vec<u64>,
+    /// Per member: the publication stamp of its first offer (0: never offered)...
+    shared: Vec<u64>,
+    /// ...and the peer it came from (`None`: our own observation or clustering).
+    via: Vec<Option<RobotId>>,
     wsum: Vec<f64>,
     centroid: Vec<f32>,
     /// Kept only when the optimisation is on.
@@ -49,12 +56,15 @@ impl Class {
             key,
             swarm_id,
             version: 0,
-            fresh: Freshness::default(),
+            published: Published::default(),
+            published_version: u64::MAX,
             dim,
             data: Vec::new(),
             weights: Vec::new(),
             metas: Vec::new(),
             stamps: Vec::new(),
+            shared: Vec::new(),
+            via: Vec::new(),
             wsum: vec![0.0; dim],
             centroid: vec![0.0; dim],
             gram: track_gram.then(Gram::default),
@@ -95,6 +105,27 @@ impl Class {
 
     pub fn stamp(&self, m: usize) -> u64 {
         self.stamps[m]
+    }
+
+    /// The publication stamp of member m's first offer (0: never offered).
+    pub fn shared(&self, m: usize) -> u64 {
+        self.shared[m]
+    }
+
+    pub fn set_shared(&mut self, m: usize, stamp: u64) {
+        self.shared[m] = stamp;
+    }
+
+    /// The peer member m came from (`None`: ours).
+    pub fn via(&self, m: usize) -> Option<RobotId> {
+        self.via[m]
+    }
+
+    /// Record that the member pushed last came from `peer`.
+    pub fn set_last_via(&mut self, peer: Option<RobotId>) {
+        if let Some(v) = self.via.last_mut() {
+            *v = peer;
+        }
     }
 
     /// Member indices in insertion order (the reference's list order).
@@ -141,6 +172,8 @@ impl Class {
         self.weights.push(weight);
         self.metas.push(meta);
         self.stamps.push(stamp);
+        self.shared.push(0);
+        self.via.push(None);
         self.cache.push_row();
         for (s, &v) in self.wsum.iter_mut().zip(x) {
             *s += f64::from(weight) * f64::from(v);
@@ -163,6 +196,8 @@ impl Class {
         self.data.truncate(last * self.dim);
         self.weights.swap_remove(m);
         self.stamps.swap_remove(m);
+        self.shared.swap_remove(m);
+        self.via.swap_remove(m);
         self.cache.swap_remove_row(m);
         if let Some(gram) = self.gram.as_mut() {
             gram.swap_remove(m);

@@ -183,11 +183,11 @@ impl SwarmReidGallery {
             .init_timeout()
             .is_some_and(|limit| self.first_seen.is_some_and(|t| now.saturating_since(t) >= limit));
         if promotable >= self.cfg.min_classes || (timed_out && promotable >= 1) {
-            self.finish_init(now);
+            self.finish_init();
         }
     }
 
-    fn finish_init(&mut self, now: SimTime) {
+    fn finish_init(&mut self) {
         self.phase = Phase::General;
         let direct = self.classes.is_empty();
         let candidates = std::mem::take(&mut self.candidates);
@@ -209,7 +209,6 @@ impl SwarmReidGallery {
                 if direct {
                     cand.class.key = key;
                     cand.class.swarm_id = key;
-                    cand.class.fresh.touch(None, now);
                     self.stats.classes_created += 1;
                     let i = self.adopt_class(cand.class);
                     // A no-op unless the budget is below min_class_size (the selection step
@@ -225,7 +224,7 @@ impl SwarmReidGallery {
                         Placement::Into(k) => Placement::Into(k),
                         Placement::New | Placement::NewKey(_) => Placement::NewKey(key),
                     };
-                    self.absorb_cluster(place, &rows, &metas, now);
+                    self.absorb_cluster(place, &rows, &metas);
                 }
             } else {
                 for m in cand.class.in_order() {

@@ -1,6 +1,12 @@
-//! The swarm exchange (paper III-C): the offer a robot builds for a peer (class summaries with
-//! their most diverse members, own unknowns after a sequence number), and the merge of a peer's
-//! offer. A remote class is placed like a new cluster (Eq. 5 against the local classes): into
+//! The swarm exchange (paper III-C): the offer a robot builds for a peer, and the merge of a
+//! peer's offer.
+//!
+//! An offer holds only what the peer lacks (anti-entropy): every publication (a class offered
+//! for the first time with its k most diverse members, a lowered swarm id, a member that joined
+//! the k most diverse later, an own unknown) carries a stamp of its tier, and the peer's digest
+//! says through which stamp it holds each tier. What came from the peer is never sent back.
+//!
+//! On merge, a remote class is placed like a new cluster (Eq. 5 against the local classes): into
 //! the matching local class, whose key is then an alias of it, or as a class of its own; a later
 //! offer of the same class updates rather than duplicates. Remote samples are validated like
 //! local ones and taken at most once (the seen set); remote unknowns join the unknown buffer.
@@ -9,53 +15,152 @@ use super::class::Class;
 use super::{Placement, SwarmReidGallery};
 use crate::ids::{ObservationId, RobotId, SimTime};
 use crate::kernels;
-use crate::offer::{ClassSummary, Embedding, MergeReport, Offer, OfferRequest, SharedSample};
+use crate::offer::{Chunk, ClassSummary, Embedding, Item, MergeReport, Offer, OfferRequest, SharedSample, Tier};
 use crate::sample::SampleMeta;
 
 impl SwarmReidGallery {
-    pub(super) fn build_offer(&mut self, now: SimTime, req: &OfferRequest) -> Offer {
-        self.stats.offers_built += 1;
-        let mut classes = Vec::new();
-        if let Some(since) = req.classes_since {
-            let mut picked: Vec<usize> =
-                (0..self.classes.len()).filter(|&i| self.classes[i].fresh.news_for(req.to, since)).collect();
-            let c = &self.classes;
-            picked.sort_by(|&a, &b| c[b].fresh.latest().cmp(&c[a].fresh.latest()).then(c[a].key.cmp(&c[b].key)));
-            picked.truncate(self.xcfg.max_classes_per_offer);
-            picked.sort_by_key(|&i| self.classes[i].key);
-            let k = self.xcfg.k_share;
-            for &i in &picked {
-                self.classes[i].refresh_diverse(k);
-            }
-            classes = picked.into_iter().map(|i| self.summary(&self.classes[i])).collect();
-        }
-        let mut unknowns = Vec::new();
-        let mut high_water = req.unknowns_after.unwrap_or(0);
-        if let Some(after) = req.unknowns_after {
-            for (x, meta, seq) in self.unknowns.iter().filter(|u| u.2 > after && u.1.origin == self.robot) {
-                if unknowns.len() >= self.xcfg.max_unknowns_per_offer {
-                    break;
+    /// Stamp what changed since the last offer: a class offered for the first time is born
+    /// (with its k most diverse members); a lowered swarm id is a header change; a member that
+    /// entered the k most diverse after birth is a new member. Every item gets its own stamp,
+    /// so each tier is one sequence a peer's digest can hold a prefix of.
+    fn publish(&mut self) {
+        let k = self.xcfg.k_share;
+        let mut next = self.next_pub;
+        let mut bump = || {
+            next += 1;
+            next
+        };
+        for c in self.classes.iter_mut().filter(|c| c.len() > 0) {
+            let was_born = c.published.born != 0;
+            c.published.publish(&mut bump);
+            if c.published_version != c.version {
+                c.refresh_diverse(k);
+                let born = c.published.born;
+                for j in 0..c.diverse_cached().len() {
+                    let m = c.diverse_cached()[j];
+                    if c.shared(m) == 0 {
+                        let stamp = if was_born { bump() } else { born };
+                        c.set_shared(m, stamp);
+                    }
                 }
-                unknowns.push(SharedSample { meta: *meta, embedding: Embedding::encode(x, self.xcfg.quantize_f16) });
-                high_water = seq;
+                c.published_version = c.version;
             }
         }
-        Offer { from: self.robot, created_at: now, classes, unknowns, unknowns_high_water: high_water }
+        self.next_pub = next;
     }
 
-    pub(super) fn merge_offer(&mut self, now: SimTime, offer: &Offer) -> MergeReport {
+    /// The highest stamp of each tier published so far (a peer claiming more is wrong).
+    pub(super) fn heads(&self) -> [u64; 4] {
+        [self.next_pub, self.next_pub, self.next_pub, self.next_seq]
+    }
+
+    pub(super) fn build_offer(&mut self, now: SimTime, req: &OfferRequest) -> Offer {
+        self.stats.offers_built += 1;
+        let mut chunks = Vec::new();
+        if req.galleries {
+            self.publish();
+            self.class_chunks(req, &mut chunks);
+        }
+        if req.unknowns {
+            let base = req.after[Tier::Unknowns.index()];
+            let mut after = base;
+            let own = self.unknowns.iter().filter(|u| u.2 > base && u.1.origin == self.robot);
+            for (x, meta, seq) in own.take(self.xcfg.max_unknowns_per_offer) {
+                let item = Item::Unknown(SharedSample {
+                    meta: *meta,
+                    embedding: Embedding::encode(x, self.xcfg.quantize_f16),
+                });
+                chunks.push(Chunk { tier: Tier::Unknowns, after, stamp: seq, item });
+                after = seq;
+            }
+        }
+        Offer { from: self.robot, created_at: now, epoch: 0, chunks }
+    }
+
+    /// The class tiers of an offer for a peer holding our stamps through `req.after`: classes
+    /// it lacks (whole), then changed headers, then new members of the classes it has; nothing
+    /// it gave us or holds already.
+    fn class_chunks(&self, req: &OfferRequest, chunks: &mut Vec<Chunk>) {
+        let to = req.to;
+        let from_peer =
+            |meta: &SampleMeta, via: Option<RobotId>| to.is_some_and(|p| meta.origin == p || via == Some(p));
+        let mut new = Vec::new();
+        let mut headers = Vec::new();
+        let mut members: Vec<(u64, usize, usize)> = Vec::new();
+        for (i, c) in self.classes.iter().enumerate().filter(|(_, c)| c.len() > 0 && c.published.born > 0) {
+            let (lacks_class, lacks_header) = c.published.lacks(to, &req.after);
+            if lacks_class {
+                new.push((c.published.born, i));
+                continue;
+            }
+            if lacks_header {
+                headers.push((c.published.summary, i));
+            }
+            let after = req.after[Tier::Members.index()];
+            for m in 0..c.len() {
+                let stamp = c.shared(m);
+                if stamp > after && stamp > c.published.born && !from_peer(&c.metas()[m], c.via(m)) {
+                    members.push((stamp, i, m));
+                }
+            }
+        }
+        let max = self.xcfg.max_classes_per_offer;
+        new.sort_unstable();
+        headers.sort_unstable();
+        members.sort_unstable();
+        let mut after = req.after[Tier::NewClass.index()];
+        for &(stamp, i) in new.iter().take(max) {
+            let c = &self.classes[i];
+            let item = Item::Class(self.summary(c, c.diverse_cached(), true));
+            chunks.push(Chunk { tier: Tier::NewClass, after, stamp, item });
+            after = stamp;
+        }
+        let mut after = req.after[Tier::Summary.index()];
+        for &(stamp, i) in headers.iter().take(max) {
+            let item = Item::Class(self.summary(&self.classes[i], &[], false));
+            chunks.push(Chunk { tier: Tier::Summary, after, stamp, item });
+            after = stamp;
+        }
+        // Runs of one class's members (a publication stamps them consecutively) share a chunk.
+        let mut after = req.after[Tier::Members.index()];
+        let mut groups = 0;
+        let mut k = 0;
+        while k < members.len() && groups < max {
+            let i = members[k].1;
+            let mut end = k;
+            while end < members.len() && members[end].1 == i {
+                end += 1;
+            }
+            let picked: Vec<usize> = members[k..end].iter().map(|e| e.2).collect();
+            let stamp = members[end - 1].0;
+            let item = Item::Class(self.summary(&self.classes[i], &picked, false));
+            chunks.push(Chunk { tier: Tier::Members, after, stamp, item });
+            after = stamp;
+            groups += 1;
+            k = end;
+        }
+    }
+
+    pub(super) fn merge_offer(&mut self, offer: &Offer) -> MergeReport {
         let mut report = MergeReport::default();
         if offer.from == self.robot {
             return report;
         }
-        let n = offer.classes.len().min(self.xcfg.max_classes_per_offer);
-        report.truncated += (offer.classes.len() - n) as u32;
-        for summary in &offer.classes[..n] {
-            self.merge_class(offer.from, summary, now, &mut report);
+        // Bounded: at most so many class items (three tiers) and unknowns from one offer.
+        let max_classes = self.xcfg.max_classes_per_offer.saturating_mul(3);
+        let mut classes = 0;
+        let mut unknowns = Vec::new();
+        for chunk in &offer.chunks {
+            match &chunk.item {
+                Item::Class(summary) if classes < max_classes => {
+                    classes += 1;
+                    self.merge_class(offer.from, summary, &mut report);
+                }
+                Item::Unknown(u) if unknowns.len() < self.xcfg.max_unknowns_per_offer => unknowns.push(u),
+                _ => report.truncated += 1,
+            }
         }
-        let n = offer.unknowns.len().min(self.xcfg.max_unknowns_per_offer);
-        report.truncated += (offer.unknowns.len() - n) as u32;
-        let (_, fresh, metas) = self.screen(&offer.unknowns[..n], false, &mut report);
+        let (_, fresh, metas) = self.screen(unknowns.iter().copied(), false, &mut report);
         let mut rows = Vec::with_capacity(fresh.len());
         let mut good = Vec::with_capacity(metas.len());
         for (row, meta) in fresh.chunks_exact(self.dim).zip(metas) {
@@ -69,7 +174,7 @@ impl SwarmReidGallery {
         report.samples_taken += good.len() as u32;
         if !good.is_empty() {
             self.buffer_unknown(&rows, &good);
-            self.maybe_cluster(now, ObservationId(u64::MAX));
+            self.maybe_cluster(ObservationId(u64::MAX));
         }
         self.stats.offers_merged += 1;
         self.stats.merge.add(&report);
@@ -79,18 +184,19 @@ impl SwarmReidGallery {
     /// Validate remote samples; split them into (all valid rows if `need_all`, fresh rows +
     /// metas). A sample already seen (or our own) is a duplicate; it is only decoded when
     /// `need_all` asks for every row (to place a class not known yet).
-    fn screen(
+    fn screen<'a>(
         &mut self,
-        samples: &[SharedSample],
+        samples: impl ExactSizeIterator<Item = &'a SharedSample>,
         need_all: bool,
         report: &mut MergeReport,
     ) -> (Vec<f32>, Vec<f32>, Vec<SampleMeta>) {
         // Sized once: growing these row by row copied them over and over (a first-contact
         // offer decodes ~500 rows).
         let d = self.dim;
-        let mut all = Vec::with_capacity(if need_all { samples.len() * d } else { 0 });
-        let mut fresh = Vec::with_capacity(samples.len() * d);
-        let mut metas = Vec::with_capacity(samples.len());
+        let n = samples.len();
+        let mut all = Vec::with_capacity(if need_all { n * d } else { 0 });
+        let mut fresh = Vec::with_capacity(n * d);
+        let mut metas = Vec::with_capacity(n);
         for s in samples {
             let key = (s.meta.origin, s.meta.id);
             let duplicate = s.meta.origin == self.robot || self.seen.contains(&key);
@@ -117,15 +223,19 @@ impl SwarmReidGallery {
         (all, fresh, metas)
     }
 
-    fn merge_class(&mut self, from: RobotId, summary: &ClassSummary, now: SimTime, report: &mut MergeReport) {
+    fn merge_class(&mut self, from: RobotId, summary: &ClassSummary, report: &mut MergeReport) {
         let cap = self.xcfg.k_share.max(self.cfg.memory_per_class);
         if summary.members.len() > cap {
             report.truncated += (summary.members.len() - cap) as u32;
         }
         let members = &summary.members[..summary.members.len().min(cap)];
         let known = self.by_key.get(&summary.key).or_else(|| self.aliases.get(&summary.key)).copied();
-        let (all, fresh, metas) = self.screen(members, known.is_none(), report);
-        report.samples_taken += metas.len() as u32;
+        if known.is_none() && members.is_empty() && summary.centroid.is_empty() {
+            // A header of a class we do not hold (forgotten, or never placed): nothing to place.
+            report.headers_orphaned += 1;
+            return;
+        }
+        let (all, fresh, metas) = self.screen(members.iter(), known.is_none(), report);
         let target = match known {
             Some(i) => {
                 report.classes_updated += 1;
@@ -151,7 +261,9 @@ impl SwarmReidGallery {
                     }
                     Placement::New | Placement::NewKey(_) if !metas.is_empty() => {
                         report.classes_added += 1;
-                        Some(self.new_class(summary.key, summary.swarm_id))
+                        let i = self.new_class(summary.key, summary.swarm_id);
+                        self.classes[i].published.born_via = Some(from);
+                        Some(i)
                     }
                     Placement::New | Placement::NewKey(_) => None,
                 }
@@ -161,17 +273,19 @@ impl SwarmReidGallery {
             let class = &mut self.classes[i];
             if summary.swarm_id < class.swarm_id {
                 class.swarm_id = summary.swarm_id;
-                class.fresh.touch(Some(from), now);
+                class.published.touch(Some(from));
             }
             let merged = known.is_some() || self.classes[i].len() > 0;
-            self.extend_class(i, &fresh, &metas, Some(from), now, merged);
+            let refused = self.extend_class(i, &fresh, &metas, Some(from), merged);
+            report.samples_taken += metas.len() as u32 - refused;
+            report.samples_not_diverse += refused;
         }
     }
 
-    fn summary(&self, class: &Class) -> ClassSummary {
+    /// Class `class` with the members `picked` (indices), with its centroid if `whole`.
+    fn summary(&self, class: &Class, picked: &[usize], whole: bool) -> ClassSummary {
         let q = self.xcfg.quantize_f16;
-        let members = class
-            .diverse_cached()
+        let members = picked
             .iter()
             .map(|&m| SharedSample { meta: class.metas()[m], embedding: Embedding::encode(class.member(m), q) })
             .collect();
@@ -179,7 +293,7 @@ impl SwarmReidGallery {
             key: class.key,
             swarm_id: class.swarm_id,
             size: class.len() as u32,
-            centroid: Embedding::encode(class.centroid(), q),
+            centroid: if whole { Embedding::encode(class.centroid(), q) } else { Embedding::F32(Vec::new()) },
             members,
         }
     }

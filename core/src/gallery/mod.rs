@@ -82,6 +82,8 @@ pub struct SwarmReidGallery {
     next_seq: u64,
     next_counter: u32,
     next_version: u64,
+    /// The last publication stamp (classes, headers and members of offers; see [`merge`]).
+    next_pub: u64,
     stats: Stats,
     /// Reused across calls: member dot products, centroid similarities.
     scratch: Vec<f32>,
@@ -113,6 +115,7 @@ impl SwarmReidGallery {
             next_seq: 0,
             next_counter: 0,
             next_version: 0,
+            next_pub: 0,
             stats: Stats::default(),
             scratch: Vec::new(),
             sims: Vec::new(),
@@ -194,7 +197,7 @@ impl SwarmReidGallery {
             }
             Phase::General => match self.classify(sample.embedding(), now) {
                 Verdict::Accept(i) => {
-                    let stored = self.insert_accepted(i, sample, now);
+                    let stored = self.insert_accepted(i, sample);
                     let class = self.classes[i].key;
                     self.note_outcome(RowOutcome::Accepted { class });
                     Decision::Accepted { class, stored }
@@ -204,7 +207,7 @@ impl SwarmReidGallery {
                     let (x, meta) = sample.into_parts();
                     self.note_outcome(RowOutcome::Unknown);
                     self.buffer_unknown(&x, &[meta]);
-                    self.maybe_cluster(now, id);
+                    self.maybe_cluster(id);
                     Decision::Unknown { buffered: true }
                 }
                 Verdict::Unknown => {
@@ -253,7 +256,7 @@ impl SwarmReidGallery {
 
     /// Put a cluster's samples into a new class or into an existing one; then bound the class.
     /// Returns the class index.
-    fn absorb_cluster(&mut self, place: Placement, data: &[f32], metas: &[SampleMeta], now: SimTime) -> usize {
+    fn absorb_cluster(&mut self, place: Placement, data: &[f32], metas: &[SampleMeta]) -> usize {
         let i = match place {
             Placement::Into(k) => {
                 self.stats.clusters_merged += 1;
@@ -271,7 +274,7 @@ impl SwarmReidGallery {
                 self.new_class(key, key)
             }
         };
-        self.extend_class(i, data, metas, None, now, matches!(place, Placement::Into(_)));
+        self.extend_class(i, data, metas, None, matches!(place, Placement::Into(_)));
         i
     }
 }
@@ -306,8 +309,12 @@ impl Engine for SwarmReidGallery {
         self.build_offer(now, req)
     }
 
-    fn merge(&mut self, now: SimTime, offer: &Offer) -> MergeReport {
-        self.merge_offer(now, offer)
+    fn tier_heads(&self) -> [u64; 4] {
+        self.heads()
+    }
+
+    fn merge(&mut self, _now: SimTime, offer: &Offer) -> MergeReport {
+        self.merge_offer(offer)
     }
 
     fn snapshot(&self) -> GallerySnapshot {

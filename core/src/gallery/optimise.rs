@@ -6,13 +6,13 @@
 
 use super::SwarmReidGallery;
 use super::trace::{ClassEventTrace, Selection};
-use crate::ids::{ObservationId, RobotId, SimTime};
+use crate::ids::{ObservationId, RobotId};
 use crate::sample::{Sample, SampleMeta};
 
 impl SwarmReidGallery {
     /// The optimisation step for a sample accepted into class i (its similarities to every
     /// centroid are in `self.sims`). Returns whether it is stored.
-    pub(super) fn insert_accepted(&mut self, i: usize, sample: Sample, now: SimTime) -> bool {
+    pub(super) fn insert_accepted(&mut self, i: usize, sample: Sample) -> bool {
         let w = self.cfg.joint_fraction(sample.meta.joints_visible);
         let (x, meta) = sample.into_parts();
         if self.cfg.optimize {
@@ -39,7 +39,6 @@ impl SwarmReidGallery {
             let stamp = self.bump_seq();
             self.classes[i].push(&x, meta, w, None, stamp);
         }
-        self.classes[i].fresh.touch(None, now);
         self.refresh_row(i);
         let evicted = self.bound_class(i);
         let selection = match evicted.first() {
@@ -76,28 +75,40 @@ impl SwarmReidGallery {
         gone
     }
 
-    /// Add samples to class i (no diversity gate: a cluster or a peer's members), bound it, and
-    /// record the change as ours (`source = None`) or as news from a peer. `merged` says
-    /// whether the class existed before (for the trace).
+    /// Add samples to class i, bound it, and record where they came from (`source = None`: a
+    /// cluster of ours, no diversity gate, as in the reference; `Some(peer)`: a peer's members,
+    /// which pass the diversity gate like a local sample when the optimisation is on and the
+    /// class already has members). `merged` says whether the class existed before (for the
+    /// trace). Returns how many the diversity gate refused.
     pub(super) fn extend_class(
         &mut self,
         i: usize,
         data: &[f32],
         metas: &[SampleMeta],
         source: Option<RobotId>,
-        now: SimTime,
         merged: bool,
-    ) {
+    ) -> u32 {
         if metas.is_empty() {
-            return;
+            return 0;
         }
+        let gated = source.is_some() && self.cfg.optimize;
+        let mut refused = 0;
         let before = self.trace.is_some().then(|| self.member_ids(i));
         for (row, meta) in data.chunks_exact(self.dim).zip(metas) {
+            if gated && self.classes[i].len() > 0 {
+                // D_i(x) > D(C), as for a local sample (Eq. 8).
+                self.classes[i].member_dots(row, &mut self.scratch);
+                let query_div = 1.0 - self.scratch.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                if self.classes[i].diversity().is_some_and(|cd| query_div <= cd) {
+                    refused += 1;
+                    continue;
+                }
+            }
             let w = self.cfg.joint_fraction(meta.joints_visible);
             let stamp = self.bump_seq();
             self.classes[i].push(row, *meta, w, None, stamp);
+            self.classes[i].set_last_via(source);
         }
-        self.classes[i].fresh.touch(source, now);
         self.refresh_row(i);
         let evicted = self.bound_class(i);
         if let Some(before) = before {
@@ -114,6 +125,7 @@ impl SwarmReidGallery {
                 t.trace.class_events.push(event);
             }
         }
+        refused
     }
 
     fn member_ids(&self, i: usize) -> Vec<ObservationId> {

@@ -105,7 +105,7 @@ impl SwarmReidGallery {
                     self.seen.insert((meta.origin, meta.id));
                 }
             }
-            self.extend_class(i, &rows, &c.members, None, now, false);
+            self.extend_class(i, &rows, &c.members, None, false);
         }
         if self.classes.is_empty() {
             for s in pending {

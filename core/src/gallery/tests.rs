@@ -4,7 +4,7 @@
 
 use super::*;
 use crate::kernels;
-use crate::offer::{ClassSummary, Embedding, SharedSample};
+use crate::offer::{Chunk, ClassSummary, Embedding, Item, SharedSample, Tier};
 use crate::sample::RejectReason;
 
 pub(crate) fn meta(id: u64, origin: u32, joints: u8) -> SampleMeta {
@@ -187,7 +187,7 @@ fn eviction_with_one_class_drops_the_oldest_member() {
         data.extend(at(4, 0, 1, deg));
         metas.push(meta(k as u64, 1, 17));
     }
-    g.extend_class(i, &data, &metas, None, SimTime(1), false);
+    g.extend_class(i, &data, &metas, None, false);
     let mut kept: Vec<u64> = g.snapshot().classes[0].members.iter().map(|m| m.id.0).collect();
     kept.sort();
     assert_eq!(kept, vec![1, 2, 3]);
@@ -258,7 +258,7 @@ fn eviction_matches_the_literal_rule() {
             data.extend(v);
             metas.push(meta(u64::from(c) * 100 + m, 1, 9 + (m as u8)));
         }
-        g.extend_class(i, &data, &metas, None, SimTime(0), false);
+        g.extend_class(i, &data, &metas, None, false);
     }
     for i in 0..3 {
         assert_eq!(g.eviction_victim(i), oracle_victim(&g, i), "class {i}");
@@ -266,7 +266,19 @@ fn eviction_matches_the_literal_rule() {
 }
 
 fn offer_all(g: &mut SwarmReidGallery) -> Offer {
-    g.offer(SimTime(1000), &OfferRequest { to: None, classes_since: Some(SimTime::ZERO), unknowns_after: Some(0) })
+    g.offer(SimTime(1000), &OfferRequest::all(true, true))
+}
+
+/// The k-th class summary of an offer, to spoil it.
+fn class_mut(o: &mut Offer, k: usize) -> &mut ClassSummary {
+    o.chunks
+        .iter_mut()
+        .filter_map(|c| match &mut c.item {
+            Item::Class(s) => Some(s),
+            Item::Unknown(_) => None,
+        })
+        .nth(k)
+        .unwrap()
 }
 
 #[test]
@@ -277,8 +289,8 @@ fn merging_the_same_offer_twice_changes_nothing() {
     kernels::normalize(&mut half);
     a.observe(SimTime(60), obs(half, 60));
     let offer = offer_all(&mut a);
-    assert_eq!(offer.classes.len(), 2);
-    assert_eq!(offer.unknowns.len(), 1);
+    assert_eq!(offer.classes().count(), 2);
+    assert_eq!(offer.unknowns().count(), 1);
 
     let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
     let first = b.merge(SimTime(2000), &offer);
@@ -323,9 +335,9 @@ fn invalid_remote_samples_are_refused_and_counted() {
     let mut a = gallery(small_cfg());
     two_people(&mut a);
     let mut offer = offer_all(&mut a);
-    offer.classes[0].members[0].embedding = Embedding::F32(vec![f32::NAN; 4]);
-    offer.classes[1].members[0].embedding = Embedding::F32(vec![1.0; 3]);
-    offer.classes[1].centroid = Embedding::F32(vec![0.0; 4]);
+    class_mut(&mut offer, 0).members[0].embedding = Embedding::F32(vec![f32::NAN; 4]);
+    class_mut(&mut offer, 1).members[0].embedding = Embedding::F32(vec![1.0; 3]);
+    class_mut(&mut offer, 1).centroid = Embedding::F32(vec![0.0; 4]);
     let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
     let r = b.merge(SimTime(1), &offer);
     assert_eq!(r.samples_rejected, 2);
@@ -342,8 +354,10 @@ fn f16_offers_round_trip_closely() {
     );
     two_people(&mut a);
     let offer = offer_all(&mut a);
-    assert!(matches!(offer.classes[0].centroid, Embedding::F16(_)));
-    let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
+    assert!(matches!(offer.classes().next().unwrap().centroid, Embedding::F16(_)));
+    // Without the optimisation every member is taken (no diversity gate).
+    let plain = GalleryConfig { optimize: false, ..small_cfg() };
+    let mut b = SwarmReidGallery::new(RobotId(2), 4, plain, ExchangeConfig::default());
     b.merge(SimTime(1), &offer);
     let sa = a.snapshot();
     let sb = b.snapshot();
@@ -364,14 +378,18 @@ fn unknowns_are_offered_once_per_high_water_mark() {
     let mut half = vec![1.0, 1.0, 0.0, 0.0];
     kernels::normalize(&mut half);
     a.observe(SimTime(60), obs(half.clone(), 60));
-    let o1 = a.offer(SimTime(61), &OfferRequest { to: None, classes_since: None, unknowns_after: Some(0) });
-    assert_eq!(o1.unknowns.len(), 1);
-    let o2 = a.offer(
-        SimTime(62),
-        &OfferRequest { to: None, classes_since: None, unknowns_after: Some(o1.unknowns_high_water) },
-    );
-    assert!(o2.unknowns.is_empty());
-    assert_eq!(o2.unknowns_high_water, o1.unknowns_high_water);
+    let o1 = a.offer(SimTime(61), &OfferRequest::all(false, true));
+    assert_eq!(o1.unknowns().count(), 1);
+    let last = o1.chunks.last().unwrap();
+    assert_eq!((last.tier, last.after), (Tier::Unknowns, 0));
+    let mut after = [0; 4];
+    after[Tier::Unknowns.index()] = last.stamp;
+    let o2 = a.offer(SimTime(62), &OfferRequest { after, ..OfferRequest::all(false, true) });
+    assert!(o2.is_empty());
+    // A peer holding an earlier stamp gets it again.
+    after[Tier::Unknowns.index()] = last.stamp - 1;
+    let o3 = a.offer(SimTime(63), &OfferRequest { after, ..OfferRequest::all(false, true) });
+    assert_eq!(o3.unknowns().count(), 1);
 }
 
 /// Eq. 5 without pruning: every pair of every candidate class.
@@ -428,7 +446,7 @@ fn pruned_placement_equals_brute_force() {
         let i = g.new_class(key, key);
         let data: Vec<f32> = (0..10).flat_map(|_| noisy(&mut rng, centre, 0.35)).collect();
         let metas: Vec<SampleMeta> = (0..10).map(|m| meta(c as u64 * 100 + m, 1, 17)).collect();
-        g.extend_class(i, &data, &metas, None, SimTime(0), false);
+        g.extend_class(i, &data, &metas, None, false);
     }
     let mut placed = [0, 0];
     for trial in 0..200 {
@@ -459,18 +477,27 @@ fn a_later_summary_sees_classes_added_earlier_in_the_same_offer() {
             })
             .collect(),
     };
+    let chunk =
+        |stamp: u64, s: ClassSummary| Chunk { tier: Tier::NewClass, after: stamp - 1, stamp, item: Item::Class(s) };
     let offer = Offer {
         from: RobotId(3),
         created_at: SimTime(0),
-        classes: vec![summary(0, 0..3, 0.0), summary(1, 3..6, 1.0)],
-        unknowns: vec![],
-        unknowns_high_water: 0,
+        epoch: 0,
+        chunks: vec![chunk(1, summary(0, 0..3, 0.0)), chunk(2, summary(1, 3..6, 1.0))],
     };
-    let mut g = gallery(small_cfg());
+    let mut g = gallery(GalleryConfig { optimize: false, ..small_cfg() });
     let r = g.merge(SimTime(1), &offer);
     assert_eq!((r.classes_added, r.classes_merged), (1, 1), "{r:?}");
     assert_eq!(g.class_count(), 1);
     assert_eq!(g.snapshot().classes[0].members.len(), 6);
+    // With the optimisation, the second summary's members pass the receiver's diversity gate
+    // like local samples: those adding no diversity are refused, and counted.
+    let mut g = gallery(small_cfg());
+    let r = g.merge(SimTime(1), &offer);
+    assert_eq!((r.classes_added, r.classes_merged), (1, 1), "{r:?}");
+    assert!(r.samples_not_diverse > 0, "{r:?}");
+    assert_eq!(r.samples_taken + r.samples_not_diverse, 6, "{r:?}");
+    assert_eq!(g.snapshot().classes[0].members.len() as u32, r.samples_taken);
 }
 
 #[test]
@@ -480,11 +507,11 @@ fn an_offer_to_a_peer_leaves_out_what_came_only_from_it() {
     let offer = offer_all(&mut a);
     let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
     b.merge(SimTime(2000), &offer);
-    let all = |to| OfferRequest { to, classes_since: Some(SimTime(1500)), unknowns_after: None };
+    let all = |to| OfferRequest { to, ..OfferRequest::all(true, false) };
     // Everything b holds came from robot 1: nothing is news to robot 1, all of it to robot 3.
-    assert!(b.offer(SimTime(2100), &all(Some(RobotId(1)))).classes.is_empty());
-    assert_eq!(b.offer(SimTime(2100), &all(Some(RobotId(3)))).classes.len(), 2);
-    assert_eq!(b.offer(SimTime(2100), &all(None)).classes.len(), 2);
+    assert!(b.offer(SimTime(2100), &all(Some(RobotId(1)))).is_empty());
+    assert_eq!(b.offer(SimTime(2100), &all(Some(RobotId(3)))).classes().count(), 2);
+    assert_eq!(b.offer(SimTime(2100), &all(None)).classes().count(), 2);
 }
 
 #[test]

@@ -16,7 +16,7 @@ use super::trace::{ClusterTrace, ClusteringTrace, Placed};
 use super::{Placement, SwarmReidGallery};
 use crate::config::Profile;
 use crate::dbscan::{self, Labels};
-use crate::ids::{ObservationId, SimTime};
+use crate::ids::ObservationId;
 use crate::kernels;
 use crate::sample::SampleMeta;
 use std::collections::VecDeque;
@@ -268,15 +268,15 @@ impl SwarmReidGallery {
         self.stats.unknown_overflow += dropped as u64;
     }
 
-    pub(super) fn maybe_cluster(&mut self, now: SimTime, trigger: ObservationId) {
+    pub(super) fn maybe_cluster(&mut self, trigger: ObservationId) {
         if self.since_cluster >= self.cfg.cluster_every {
-            self.run_unknown_manager(now, trigger);
+            self.run_unknown_manager(trigger);
         }
     }
 
     /// DBSCAN over the whole buffer; noise is deleted, large clusters become or join classes,
     /// small clusters wait.
-    fn run_unknown_manager(&mut self, now: SimTime, trigger: ObservationId) {
+    fn run_unknown_manager(&mut self, trigger: ObservationId) {
         self.since_cluster = 0;
         self.stats.clustering_runs += 1;
         let d = self.dim;
@@ -322,7 +322,7 @@ impl SwarmReidGallery {
         self.unknowns.retain(&keep);
         for (label, rows, metas) in clusters {
             let (place, info) = self.place_cluster(&rows);
-            let i = self.absorb_cluster(place, &rows, &metas, now);
+            let i = self.absorb_cluster(place, &rows, &metas);
             if let Some(t) = trace.as_mut() {
                 let key = |k: usize| self.classes[k].key;
                 t.clusters.push(ClusterTrace {
