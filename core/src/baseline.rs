@@ -318,13 +318,22 @@ impl Engine for BaselineGallery {
                     continue;
                 }
                 let c = &self.clusters[i];
-                // New members only, unless the class itself is new; never the peer's own.
+                // A new class: its most recent members, none of the peer's own. A change: our
+                // own new members only (another robot's reach the peer from their origin).
                 let since = if tier == Tier::NewClass { 0 } else { req.after[Tier::Summary.index()] };
+                let me = self.robot;
                 let members: Vec<SharedSample> = c
                     .members
                     .iter()
                     .rev()
-                    .filter(|m| m.shared > since && !to.is_some_and(|p| m.meta.origin == p || m.via == Some(p)))
+                    .filter(|m| {
+                        let wanted = if tier == Tier::NewClass {
+                            !to.is_some_and(|p| m.meta.origin == p || m.via == Some(p))
+                        } else {
+                            m.meta.origin == me
+                        };
+                        m.shared > since && wanted
+                    })
                     .take(self.xcfg.k_share)
                     .map(|m| SharedSample { meta: m.meta, embedding: Embedding::encode(&m.x, q) })
                     .collect();

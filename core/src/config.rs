@@ -317,8 +317,13 @@ pub struct ExchangeConfig {
     pub max_classes_per_offer: usize,
     /// At most this many unknowns in one offer (the oldest unsent first).
     pub max_unknowns_per_offer: usize,
-    /// Quantise offered vectors to f16.
+    /// *chosen*: quantise offered vectors to IEEE half precision (half the bytes; similarities
+    /// move by ~1e-3, and the measured scores did not move: README, "The exchange").
     pub quantize_f16: bool,
+    /// *chosen*: a class's new diverse members are offered once at least this share of its
+    /// `k_share` most diverse are new to its peers (a material change, not the churn of one
+    /// member in and out); 0: every new diverse member at the next offer.
+    pub republish_fraction: f64,
     /// Remote class ids remembered for idempotent re-merges (oldest forgotten first).
     pub max_aliases: usize,
     /// Remote observations remembered so a re-offered sample is not taken twice (oldest
@@ -332,7 +337,8 @@ impl Default for ExchangeConfig {
             k_share: 10,
             max_classes_per_offer: 256,
             max_unknowns_per_offer: 256,
-            quantize_f16: false,
+            quantize_f16: true,
+            republish_fraction: 0.5,
             max_aliases: 8192,
             max_seen: 262_144,
         }
@@ -348,6 +354,7 @@ impl ExchangeConfig {
     pub fn check(&self, c: &mut Checker) {
         c.at_least("k_share", self.k_share, 1);
         c.at_least("max_classes_per_offer", self.max_classes_per_offer, 1);
+        c.range("republish_fraction", self.republish_fraction, 0.0, 1.0);
         c.at_least("max_aliases", self.max_aliases, 1);
         c.at_least("max_seen", self.max_seen, 1);
     }

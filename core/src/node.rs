@@ -151,6 +151,8 @@ pub struct Traffic {
     pub bytes_dropped: u64,
     /// Digests about us not believed (claimed more than we published, or another epoch).
     pub digests_refused: u64,
+    /// Of `offer_bytes`, per tier (new classes, headers, members, unknowns).
+    pub bytes_by_tier: [u64; 4],
 }
 
 impl Traffic {
@@ -165,6 +167,9 @@ impl Traffic {
         self.chunks_dropped += o.chunks_dropped;
         self.bytes_dropped += o.bytes_dropped;
         self.digests_refused += o.digests_refused;
+        for (a, b) in self.bytes_by_tier.iter_mut().zip(&o.bytes_by_tier) {
+            *a += b;
+        }
     }
 }
 
@@ -436,6 +441,9 @@ impl Node {
         let report = self.engine.merge(now, offer);
         self.stats.traffic.offers_delivered += 1;
         self.stats.traffic.offer_bytes += offer.payload_bytes() as u64;
+        for c in &offer.chunks {
+            self.stats.traffic.bytes_by_tier[c.tier.index()] += c.cost_bytes() as u64;
+        }
         self.note_received(offer);
         Some(report)
     }
@@ -861,9 +869,9 @@ mod tests {
     #[test]
     fn what_is_queued_when_a_meeting_ends_is_lost_and_counted() {
         let mut rng = SplitMix64::new(15);
-        let radio = RadioConfig { link_bytes_per_sec: Some(200.0), ..open_radio() };
+        let radio = RadioConfig { link_bytes_per_sec: Some(120.0), ..open_radio() };
         let (mut a, mut b, _) = one_knows_two(&mut rng, radio);
-        // Together for 1 s: 200 B cross, the rest of the offer waits (and what goes out after
+        // Together for 1 s: 120 B accrue, the offer waits (and what goes out after
         // the peer left is lost on the air).
         for k in 0..5 {
             step_keeping(&mut a, &mut b, 10.0 + 0.2 * k as f64, (vec![], vec![]), &mut |_| true);

@@ -178,6 +178,9 @@ pub struct RunArgs {
     /// Packet loss probability of every message.
     #[arg(long)]
     pub loss: Option<f64>,
+    /// Link capacity for offers in bytes/s per direction, or "unlimited".
+    #[arg(long)]
+    pub capacity: Option<String>,
     /// Quantise offers to f16.
     #[arg(long)]
     pub f16: bool,
@@ -383,6 +386,18 @@ pub fn run_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
     if let Some(s) = args.seed {
         cfg.seed = s;
     }
+    if let Some(c) = &args.capacity {
+        cfg.radio.link_bytes_per_sec = match c.as_str() {
+            "unlimited" => None,
+            v => match v.parse::<f64>() {
+                Ok(x) => Some(x),
+                Err(_) => {
+                    bad.push(format!("--capacity: {v:?} is neither a number of bytes/s nor \"unlimited\""));
+                    None
+                }
+            },
+        };
+    }
     if let Some(l) = args.loss {
         cfg.radio.packet_loss = l;
     }
@@ -452,9 +467,10 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let radius = r.radius.map_or("none".to_owned(), |v| format!("{v} m"));
+    let capacity = r.capacity.map_or("unlimited".to_owned(), |v| format!("{:.0} kB/s", v / 1e3));
     writeln!(
         stdout,
-        "scenario          {} people, {} robots, obstacles {}, {}, R_c {radius}",
+        "scenario          {} people, {} robots, obstacles {}, {}, R_c {radius}, link {capacity}",
         r.people, r.robots, r.obstacles, r.behaviour
     )?;
     writeln!(stdout, "method            {} (comm {:?}, optimize {})", r.method, r.comm, r.optimize)?;
@@ -481,8 +497,12 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
     )?;
     writeln!(
         stdout,
-        "exchange          {} offers, {} bytes ({:.0} per meeting)",
-        r.offers, r.bytes_total, r.bytes_per_meeting
+        "exchange          {} offers, {} bytes ({:.0} per meeting), {} complete, {} bytes dropped",
+        r.offers,
+        r.bytes_total,
+        r.bytes_per_meeting,
+        r.complete_fraction.map_or("-".to_owned(), |f| format!("{:.0}%", 100.0 * f)),
+        r.bytes_dropped
     )?;
     match r.swarm_id_agreement {
         Some(a) => writeln!(stdout, "swarm-id agreement {a:.3}")?,

@@ -36,8 +36,10 @@ const RADII: [f64; 3] = [1.5, 5.0, 10.0];
 
 fn base(people: usize, robots: usize, obstacles: bool, duration: f64, seed: u64) -> RunConfig {
     let mut c = RunConfig { duration_secs: duration, seed, ..RunConfig::default() };
-    // The paper's radio has no capacity limit; only the bandwidth grid sets one.
+    // The paper's radio has no capacity limit (only the bandwidth grid sets one), and its
+    // offers are full precision (Table IV's f16 row is the variant).
     c.radio.link_bytes_per_sec = None;
+    c.exchange.quantize_f16 = false;
     c.world.people = people;
     c.world.robots = robots;
     c.world.obstacles = obstacles;

@@ -290,6 +290,9 @@ pub struct RunReport {
     /// Bytes still queued on a link when its meeting ended.
     #[serde(default)]
     pub bytes_dropped: u64,
+    /// Of `bytes_total`, per tier: new classes, headers, members, unknowns.
+    #[serde(default)]
+    pub bytes_by_tier: [u64; 4],
     /// For each person whose classes two robots both hold: the share of such robot pairs whose
     /// classes for that person share a swarm id. `None` when no person is held by two robots.
     pub swarm_id_agreement: Option<f64>,
@@ -525,6 +528,7 @@ pub fn drive(cfg: &RunConfig, world: &mut World, fleet: &mut dyn Fleet, progress
         complete_fraction: (traffic.offers_built > 0)
             .then(|| traffic.offers_complete as f64 / traffic.offers_built as f64),
         bytes_dropped: traffic.bytes_dropped,
+        bytes_by_tier: traffic.bytes_by_tier,
         swarm_id_agreement: swarm_id_agreement(&snaps, &galleries),
         curve,
         meeting_log: meetings,

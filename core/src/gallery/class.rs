@@ -10,7 +10,6 @@
 //! the first of a tie in list order; the insertion stamp is that order.
 
 use crate::ids::ClassKey;
-use crate::ids::RobotId;
 use crate::kernels;
 use crate::offer::Published;
 use crate::sample::SampleMeta;
@@ -33,10 +32,8 @@ pub(crate) struct Class {
     /// Arrival stamps (the gallery's sequence numbers): their order is the reference's list
     /// order.
     stamps: Vec<u64>,
-    /// Per member: the publication stamp of its first offer (0: never offered)...
+    /// Per member: the publication stamp of its first offer (0: never offered).
     shared: Vec<u64>,
-    /// ...and the peer it came from (`None`: our own observation or clustering).
-    via: Vec<Option<RobotId>>,
     wsum: Vec<f64>,
     centroid: Vec<f32>,
     /// Kept only when the optimisation is on.
@@ -64,7 +61,6 @@ impl Class {
             metas: Vec::new(),
             stamps: Vec::new(),
             shared: Vec::new(),
-            via: Vec::new(),
             wsum: vec![0.0; dim],
             centroid: vec![0.0; dim],
             gram: track_gram.then(Gram::default),
@@ -116,18 +112,6 @@ impl Class {
         self.shared[m] = stamp;
     }
 
-    /// The peer member m came from (`None`: ours).
-    pub fn via(&self, m: usize) -> Option<RobotId> {
-        self.via[m]
-    }
-
-    /// Record that the member pushed last came from `peer`.
-    pub fn set_last_via(&mut self, peer: Option<RobotId>) {
-        if let Some(v) = self.via.last_mut() {
-            *v = peer;
-        }
-    }
-
     /// Member indices in insertion order (the reference's list order).
     pub fn in_order(&self) -> Vec<usize> {
         let mut idx: Vec<usize> = (0..self.len()).collect();
@@ -173,7 +157,6 @@ impl Class {
         self.metas.push(meta);
         self.stamps.push(stamp);
         self.shared.push(0);
-        self.via.push(None);
         self.cache.push_row();
         for (s, &v) in self.wsum.iter_mut().zip(x) {
             *s += f64::from(weight) * f64::from(v);
@@ -197,7 +180,6 @@ impl Class {
         self.weights.swap_remove(m);
         self.stamps.swap_remove(m);
         self.shared.swap_remove(m);
-        self.via.swap_remove(m);
         self.cache.swap_remove_row(m);
         if let Some(gram) = self.gram.as_mut() {
             gram.swap_remove(m);

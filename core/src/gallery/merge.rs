@@ -25,6 +25,8 @@ impl SwarmReidGallery {
     /// so each tier is one sequence a peer's digest can hold a prefix of.
     fn publish(&mut self) {
         let k = self.xcfg.k_share;
+        // New diverse members wait until they are a material share of the k (at least one).
+        let needed = ((self.xcfg.republish_fraction * k as f64).ceil() as usize).max(1);
         let mut next = self.next_pub;
         let mut bump = || {
             next += 1;
@@ -36,14 +38,17 @@ impl SwarmReidGallery {
             if c.published_version != c.version {
                 c.refresh_diverse(k);
                 let born = c.published.born;
-                for j in 0..c.diverse_cached().len() {
-                    let m = c.diverse_cached()[j];
-                    if c.shared(m) == 0 {
-                        let stamp = if was_born { bump() } else { born };
-                        c.set_shared(m, stamp);
+                let fresh = c.diverse_cached().iter().filter(|&&m| c.shared(m) == 0).count();
+                if !was_born || fresh >= needed.min(c.diverse_cached().len()) {
+                    for j in 0..c.diverse_cached().len() {
+                        let m = c.diverse_cached()[j];
+                        if c.shared(m) == 0 {
+                            let stamp = if was_born { bump() } else { born };
+                            c.set_shared(m, stamp);
+                        }
                     }
+                    c.published_version = c.version;
                 }
-                c.published_version = c.version;
             }
         }
         self.next_pub = next;
@@ -82,8 +87,6 @@ impl SwarmReidGallery {
     /// it gave us or holds already.
     fn class_chunks(&self, req: &OfferRequest, chunks: &mut Vec<Chunk>) {
         let to = req.to;
-        let from_peer =
-            |meta: &SampleMeta, via: Option<RobotId>| to.is_some_and(|p| meta.origin == p || via == Some(p));
         let mut new = Vec::new();
         let mut headers = Vec::new();
         let mut members: Vec<(u64, usize, usize)> = Vec::new();
@@ -99,7 +102,10 @@ impl SwarmReidGallery {
             let after = req.after[Tier::Members.index()];
             for m in 0..c.len() {
                 let stamp = c.shared(m);
-                if stamp > after && stamp > c.published.born && !from_peer(&c.metas()[m], c.via(m)) {
+                // Later members: our own observations only. A member another robot observed
+                // reaches the peer from its origin (or with a class it lacks); forwarded, it
+                // was a duplicate there 7 times in 10 (8 robots, 50 people, 10 m).
+                if stamp > after && stamp > c.published.born && c.metas()[m].origin == self.robot {
                     members.push((stamp, i, m));
                 }
             }

@@ -107,7 +107,6 @@ impl SwarmReidGallery {
             let w = self.cfg.joint_fraction(meta.joints_visible);
             let stamp = self.bump_seq();
             self.classes[i].push(row, *meta, w, None, stamp);
-            self.classes[i].set_last_via(source);
         }
         self.refresh_row(i);
         let evicted = self.bound_class(i);
