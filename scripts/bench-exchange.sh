@@ -19,13 +19,18 @@ root=$(pwd)
 out=$root/target/bench-exchange
 mkdir -p "$out/base" "$out/head"
 
-src=$root/target/bench-base-src
-if [ ! -d "$src" ]; then git worktree add --detach "$src" "$base_rev" >/dev/null; fi
-git -C "$src" checkout --quiet --detach "$base_rev"
-(cd "$src" && CARGO_TARGET_DIR=$root/target cargo build --release -p swarm-reid-sim >/dev/null 2>&1)
-cp "$root/target/release/swarm-sim" "$out/base/swarm-sim"
-cargo build --release -p swarm-reid-sim >/dev/null 2>&1
-cp target/release/swarm-sim "$out/head/swarm-sim"
+if [ -z "${SKIP_BUILD:-}" ]; then # SKIP_BUILD=1: reuse the binaries of the last run
+    src=$root/target/bench-base-src
+    if [ ! -d "$src" ]; then git worktree add --detach "$src" "$base_rev" >/dev/null; fi
+    git -C "$src" checkout --quiet --detach "$base_rev"
+    (cd "$src" && CARGO_TARGET_DIR=$root/target cargo build --release -p swarm-reid-sim >/dev/null 2>&1)
+    cp "$root/target/release/swarm-sim" "$out/base/swarm-sim"
+    # The worktree's crates have the same unit names as ours and their fingerprints name the
+    # same relative paths, so cargo would take them for fresh: rebuild our three crates.
+    cargo clean --release -p swarm-reid-sim -p swarm-reid-core -p swarm-reid-proto >/dev/null 2>&1
+    cargo build --release -p swarm-reid-sim >/dev/null 2>&1
+    cp target/release/swarm-sim "$out/head/swarm-sim"
+fi
 printf '[world]\narena_w_m = 40.0\narena_h_m = 40.0\n' >"$out/arena40.toml"
 
 python3 - "$out" <<'PY'

@@ -9,30 +9,52 @@ use swarm_reid_sim::swarm::{self, Fleet, InProcessFleet, RunConfig};
 use swarm_reid_sim::world::World;
 
 /// Four daemons compute exactly what the in-process swarm computes: the same galleries, the
-/// same meetings, the same bytes, the same figures.
+/// same meetings, the same bytes, the same figures (here with the default radio: a link of
+/// 250 kB/s).
 #[test]
 fn four_daemons_equal_the_in_process_swarm() {
     let cfg = short(4, 240.0);
+    let (sockets, local) = both_modes(&cfg, "equal");
+    assert!(local.meetings > 0 && local.offers > 0, "{local:?}");
+    assert_eq!(sockets, local);
+}
+
+/// The same under packet loss and a slow link, where offers are lost, split over steps and cut
+/// off by the end of a meeting: the node's radio makes the same decisions in both modes.
+#[test]
+fn daemons_equal_the_in_process_swarm_under_loss_and_a_slow_link() {
+    let mut cfg = short(4, 240.0);
+    cfg.radio.packet_loss = 0.2;
+    cfg.radio.link_bytes_per_sec = Some(20e3);
+    let (sockets, local) = both_modes(&cfg, "lossy");
+    assert!(local.offers > 0 && local.bytes_dropped > 0, "{local:?}");
+    assert!(local.complete_fraction.is_some_and(|f| f < 1.0), "{local:?}");
+    assert_eq!(sockets, local);
+}
+
+/// One run over daemons and one in process; their reports (timing aside), after checking that
+/// the galleries and meeting logs are equal.
+fn both_modes(cfg: &RunConfig, tag: &str) -> (swarm::RunReport, swarm::RunReport) {
     let mut world = World::new(cfg.world.clone(), cfg.seed);
     let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
-    let mut fleet = SocketFleet::start(&cfg, &poses, options("equal")).unwrap();
-    let mut over_sockets = swarm::drive(&cfg, &mut world, &mut fleet, &mut |_| {});
+    let mut fleet = SocketFleet::start(cfg, &poses, options(tag)).unwrap();
+    let mut over_sockets = swarm::drive(cfg, &mut world, &mut fleet, &mut |_| {});
     let socket_galleries = fleet.snapshots();
     let stats = fleet.shutdown();
     assert!(stats.dead.is_empty(), "{stats:?}");
 
     let mut world = World::new(cfg.world.clone(), cfg.seed);
-    let mut local = InProcessFleet::new(&cfg, poses);
-    let mut in_process = swarm::drive(&cfg, &mut world, &mut local, &mut |_| {});
+    let mut local = InProcessFleet::new(cfg, poses);
+    let mut in_process = swarm::drive(cfg, &mut world, &mut local, &mut |_| {});
     let local_galleries = local.snapshots();
 
-    assert!(in_process.meetings > 0 && in_process.offers > 0, "{in_process:?}");
     assert!(local_galleries.iter().all(|g| !g.classes.is_empty()));
     assert_eq!(socket_galleries, local_galleries);
     assert_eq!(over_sockets.meeting_log, in_process.meeting_log);
     over_sockets.wall_secs = 0.0;
     in_process.wall_secs = 0.0;
-    assert_eq!(over_sockets, in_process);
+    over_sockets.sockets = None;
+    (over_sockets, in_process)
 }
 
 /// `--attach`: the world drives daemons it did not start (as in a compose or Kubernetes swarm)
