@@ -276,22 +276,32 @@ fn two_camera_daemons_meet_and_exchange_on_the_wall_clock() {
     let pages: Vec<String> = urls
         .iter()
         .map(|u| {
+            // Met, and either offered something or merged something: a robot whose gallery
+            // holds only what the other sent it has nothing the other lacks, and sends nothing.
             wait_page(u, Duration::from_secs(60), |p| {
                 metric(p, "swarmreid_frames_ingested_total", "") >= 5.0
-                    && metric(p, "swarmreid_merged_samples_total", "") >= 1.0
+                    && metric(p, "swarmreid_meetings_total", "") >= 1.0
+                    && metric(p, "swarmreid_gallery_classes", "") == 1.0
+                    && (metric(p, "swarmreid_merged_samples_total", "") >= 1.0
+                        || metric(
+                            p,
+                            "swarmreid_exchange_messages_total",
+                            "direction=\"out\",kind=\"offer\",result=\"ok\"",
+                        ) >= 1.0)
             })
         })
         .collect();
     for (child, _) in started {
         stop(child);
     }
+    let offered: f64 = pages
+        .iter()
+        .map(|p| metric(p, "swarmreid_exchange_messages_total", "direction=\"out\",kind=\"offer\",result=\"ok\""))
+        .sum();
+    let merged: f64 = pages.iter().map(|p| metric(p, "swarmreid_merged_samples_total", "")).sum();
+    assert!(offered >= 1.0 && merged >= 1.0, "offers {offered}, merged {merged}:\n{}", pages.join("\n"));
     for (robot, page) in [3, 4].iter().zip(&pages) {
         assert!(metric(page, "swarmreid_meetings_total", "") >= 1.0, "robot {robot} met no one:\n{page}");
-        assert!(
-            metric(page, "swarmreid_exchange_messages_total", "kind=\"offer\",result=\"ok\"") >= 1.0,
-            "robot {robot}"
-        );
-        assert!(metric(page, "swarmreid_merged_samples_total", "") >= 1.0, "robot {robot} merged nothing");
         assert_eq!(
             metric(page, "swarmreid_gallery_classes", ""),
             1.0,

@@ -25,7 +25,7 @@ fn four_daemons_equal_the_in_process_swarm() {
 fn daemons_equal_the_in_process_swarm_under_loss_and_a_slow_link() {
     let mut cfg = short(4, 240.0);
     cfg.radio.packet_loss = 0.2;
-    cfg.radio.link_bytes_per_sec = Some(20e3);
+    cfg.radio.link_bytes_per_sec = Some(5e3);
     let (sockets, local) = both_modes(&cfg, "lossy");
     assert!(local.offers > 0 && local.bytes_dropped > 0, "{local:?}");
     assert!(local.complete_fraction.is_some_and(|f| f < 1.0), "{local:?}");

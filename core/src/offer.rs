@@ -310,6 +310,14 @@ impl Published {
     pub fn publish(&mut self, next: &mut impl FnMut() -> u64) -> bool {
         if self.born == 0 {
             self.born = next();
+            // Adopted from a peer, which is never offered it as new: a header change of ours
+            // (or a third robot's) made before birth goes to that peer as a change.
+            if let (Some(via), Some(source)) = (self.born_via, self.pending)
+                && source != Some(via)
+            {
+                self.summary = next();
+                self.summary_via = source;
+            }
             self.pending = None;
             return true;
         }

@@ -963,9 +963,12 @@ impl Daemon {
             self.metrics.message("in", "offer", "out_of_range", 0);
         }
         if let Some(r) = merged {
-            for (result, n) in
-                [("taken", r.samples_taken), ("duplicate", r.samples_duplicate), ("rejected", r.samples_rejected)]
-            {
+            for (result, n) in [
+                ("taken", r.samples_taken),
+                ("duplicate", r.samples_duplicate),
+                ("rejected", r.samples_rejected),
+                ("not_diverse", r.samples_not_diverse),
+            ] {
                 self.metrics.merged_samples.get_or_create(&ResultLabel { result }).inc_by(n.into());
             }
         }

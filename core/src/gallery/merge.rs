@@ -43,7 +43,10 @@ impl SwarmReidGallery {
                     for j in 0..c.diverse_cached().len() {
                         let m = c.diverse_cached()[j];
                         if c.shared(m) == 0 {
-                            let stamp = if was_born { bump() } else { born };
+                            // Birth members travel with the class, except in a class adopted
+                            // from a peer (never offered to it as new): those get stamps of their
+                            // own, so that ours in it reach that peer as new members.
+                            let stamp = if was_born || c.published.born_via.is_some() { bump() } else { born };
                             c.set_shared(m, stamp);
                         }
                     }
