@@ -402,7 +402,6 @@ pub fn tables(reports: &[RunReport]) -> String {
                 && r.comm == Strategy::Both
                 && r.behaviour == "random-walk"
                 && !r.optimize
-                && !r.f16
                 && r.loss == 0.0
                 && matches!(r.radius, Some(x) if x == 1.5 || x == 10.0)
         }) {

@@ -196,6 +196,7 @@ fn experiment_outputs_are_complete_and_rows_repeat() {
     let tables = std::fs::read_to_string(dir.path().join("tables.md")).unwrap();
     assert!(tables.contains("Table II") && tables.contains("0.859 / 0.784"));
     assert!(tables.contains("Link capacity") && tables.contains("| 25 kB/s |"), "{tables}");
+    assert!(tables.contains("| unlimited |"), "the unlimited runs are the last row:\n{tables}");
 }
 
 /// `experiment --shard I/N` slices, joined by `experiment merge` from several folders, write
