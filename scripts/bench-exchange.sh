@@ -34,40 +34,27 @@ fi
 printf '[world]\narena_w_m = 40.0\narena_h_m = 40.0\n' >"$out/arena40.toml"
 
 python3 - "$out" <<'PY'
-import json, os, statistics, subprocess, sys, time
+import json, statistics, subprocess, sys, time
 from concurrent.futures import ThreadPoolExecutor
 out = sys.argv[1]
 
 def run(which, robots, people, radius, seed, extra=()):
+    # Peak RSS from the kernel (GNU time's %M, in kB); the base has no --capacity flag (and no
+    # capacity limit).
     args = [f"{out}/{which}/swarm-sim", "run", "--inprocess", "--json", "--robots", str(robots),
             "--people", str(people), "--radius", str(radius), "--seed", str(seed), *extra]
     if which == "head":
         args += ["--capacity", "unlimited"]
-    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t0 = time.monotonic()
-    stdout, stderr = p.communicate()
+    p = subprocess.run(["/usr/bin/time", "-f", "%M", *args], capture_output=True, text=True)
     wall = time.monotonic() - t0
     if p.returncode != 0:
-        sys.exit(f"{which} {args}: {stderr}")
-    r = json.loads(stdout)
+        sys.exit(f"{which} {args}: {p.stderr}")
+    r = json.loads(p.stdout)
     return {"which": which, "robots": robots, "people": people, "radius": radius, "seed": seed,
             "strict_cmc1": r["strict_cmc1"], "strict_map": r["strict_map"], "cmc1": r["cmc1"], "map": r["map"],
             "bytes_per_meeting": r["bytes_per_meeting"], "bytes_total": r["bytes_total"],
-            "meetings": r["meetings"], "wall": wall}
-
-def run_rss(which, robots, people, radius, seed, extra=()):
-    # One run at a time, with its peak RSS from the kernel (GNU time's %M, in kB).
-    args = [f"{out}/{which}/swarm-sim", "run", "--inprocess", "--json", "--robots", str(robots),
-            "--people", str(people), "--radius", str(radius), "--seed", str(seed), *extra]
-    if which == "head":
-        args += ["--capacity", "unlimited"]
-    t0 = time.monotonic()
-    p = subprocess.run(["/usr/bin/time", "-f", "%M", *args], capture_output=True, text=True, check=True)
-    wall = time.monotonic() - t0
-    rss_mb = int(p.stderr.strip().splitlines()[-1]) / 1024
-    r = json.loads(p.stdout)
-    return {"which": which, "robots": robots, "people": people, "wall": wall, "rss_mb": rss_mb,
-            "bytes_per_meeting": r["bytes_per_meeting"], "strict_cmc1": r["strict_cmc1"]}
+            "meetings": r["meetings"], "wall": wall, "rss_mb": int(p.stderr.strip().splitlines()[-1]) / 1024}
 
 jobs = [(w, ro, pe, ra, s) for (ro, pe) in [(4, 25), (8, 50)] for ra in [1.5, 10] for s in [1, 2, 3]
         for w in ["base", "head"]]
@@ -76,9 +63,9 @@ with ThreadPoolExecutor(2) as ex:
 speed = []
 for _ in range(3):
     for w in ["base", "head"]:
-        speed.append(run_rss(w, 8, 50, 10, 1))
-scale = [run_rss("head", 4, 25, 10, 1), run_rss("head", 8, 50, 10, 1),
-         run_rss("head", 16, 100, 10, 1, ("--config", f"{out}/arena40.toml"))]
+        speed.append(run(w, 8, 50, 10, 1))
+scale = [run("head", 4, 25, 10, 1), run("head", 8, 50, 10, 1),
+         run("head", 16, 100, 10, 1, ("--config", f"{out}/arena40.toml"))]
 json.dump({"grid": grid, "speed": speed, "scale": scale}, open(f"{out}/runs.json", "w"), indent=1)
 
 lines = ["| scenario | R_c | bytes/meeting base | head | ratio | strict CMC@1 base / head | strict mAP base / head |",

@@ -349,16 +349,7 @@ pub fn run_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
         cfg.world.robots = v;
     }
     if let Some(r) = &args.radius {
-        cfg.radio.radius_m = match r.as_str() {
-            "none" => None,
-            v => match v.parse::<f64>() {
-                Ok(x) => Some(x),
-                Err(_) => {
-                    bad.push(format!("--radius: {v:?} is neither a number of metres nor \"none\""));
-                    None
-                }
-            },
-        };
+        cfg.radio.radius_m = number_or_word("--radius", r, "metres", "none", &mut bad);
     }
     if args.obstacles {
         cfg.world.obstacles = true;
@@ -387,16 +378,7 @@ pub fn run_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
         cfg.seed = s;
     }
     if let Some(c) = &args.capacity {
-        cfg.radio.link_bytes_per_sec = match c.as_str() {
-            "unlimited" => None,
-            v => match v.parse::<f64>() {
-                Ok(x) => Some(x),
-                Err(_) => {
-                    bad.push(format!("--capacity: {v:?} is neither a number of bytes/s nor \"unlimited\""));
-                    None
-                }
-            },
-        };
+        cfg.radio.link_bytes_per_sec = number_or_word("--capacity", c, "bytes/s", "unlimited", &mut bad);
     }
     if let Some(l) = args.loss {
         cfg.radio.packet_loss = l;
@@ -624,4 +606,13 @@ fn oracle_cmd(args: OracleArgs) -> anyhow::Result<()> {
         writeln!(stdout, "{cmp}")?;
     }
     Ok(())
+}
+
+/// A flag that takes a number or one word for "no limit" (`None`); anything else is named in
+/// `bad`.
+fn number_or_word(flag: &str, v: &str, unit: &str, word: &str, bad: &mut Vec<String>) -> Option<f64> {
+    if v == word {
+        return None;
+    }
+    v.parse::<f64>().map_err(|_| bad.push(format!("{flag}: {v:?} is neither a number of {unit} nor \"{word}\""))).ok()
 }
