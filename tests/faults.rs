@@ -11,8 +11,9 @@ use std::time::{Duration, Instant};
 use swarm_reid_core::Pose;
 use swarm_reid_e2e::{daemon, http_get, metric, options, promtool_check, scratch, short};
 use swarm_reid_proto::{self as wire, Message, keys};
-use swarm_reid_sim::socket::SocketFleet;
-use swarm_reid_sim::swarm::{self, Fleet, InProcessFleet};
+use swarm_reid_sim::fleet::SocketFleet;
+use swarm_reid_sim::fleet::{Fleet, InProcessFleet};
+use swarm_reid_sim::swarm;
 use swarm_reid_sim::world::World;
 
 fn sigterm(pid: u32) {

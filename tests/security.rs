@@ -16,8 +16,9 @@ use std::time::Duration;
 use swarm_reid_core::Pose;
 use swarm_reid_e2e::{http_get, metric, options, scratch, short};
 use swarm_reid_proto::keys;
-use swarm_reid_sim::socket::{SocketFleet, SocketOptions};
-use swarm_reid_sim::swarm::{self, Fleet, InProcessFleet};
+use swarm_reid_sim::fleet::{Fleet, InProcessFleet};
+use swarm_reid_sim::fleet::{SocketFleet, SocketOptions};
+use swarm_reid_sim::swarm;
 use swarm_reid_sim::world::World;
 
 fn write(dir: &Path, name: &str, text: &str) -> PathBuf {

@@ -4,8 +4,10 @@
 
 use swarm_reid_core::Pose;
 use swarm_reid_e2e::{options, short};
-use swarm_reid_sim::socket::SocketFleet;
-use swarm_reid_sim::swarm::{self, Fleet, InProcessFleet, RunConfig};
+use swarm_reid_sim::fleet::SocketFleet;
+use swarm_reid_sim::fleet::{Fleet, InProcessFleet};
+use swarm_reid_sim::run_config::RunConfig;
+use swarm_reid_sim::swarm;
 use swarm_reid_sim::world::World;
 
 /// Four daemons compute exactly what the in-process swarm computes: the same galleries, the
@@ -34,7 +36,7 @@ fn daemons_equal_the_in_process_swarm_under_loss_and_a_slow_link() {
 
 /// One run over daemons and one in process; their reports (timing aside), after checking that
 /// the galleries and meeting logs are equal.
-fn both_modes(cfg: &RunConfig, tag: &str) -> (swarm::RunReport, swarm::RunReport) {
+fn both_modes(cfg: &RunConfig, tag: &str) -> (swarm_reid_sim::report::RunReport, swarm_reid_sim::report::RunReport) {
     let mut world = World::new(cfg.world.clone(), cfg.seed);
     let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
     let mut fleet = SocketFleet::start(cfg, &poses, options(tag)).unwrap();
@@ -69,11 +71,11 @@ fn the_world_attaches_to_daemons_it_did_not_start() {
     let mut children = Vec::new();
     for r in 0..2u32 {
         let file = dir.join(format!("robot-{r}.toml"));
-        let text = swarm_reid_sim::socket::daemon_config(
+        let text = swarm_reid_sim::fleet::sockets::daemon_config(
             &cfg,
             r,
             &seed,
-            &swarm_reid_sim::socket::Mesh::gossip("tcp"),
+            &swarm_reid_sim::fleet::sockets::Mesh::gossip("tcp"),
             &dir.join("snapshots"),
             &options("attach-opts"),
         )
@@ -90,7 +92,7 @@ fn the_world_attaches_to_daemons_it_did_not_start() {
         assert!(line.contains("ready"), "{line}");
         children.push(child);
     }
-    let opts = swarm_reid_sim::socket::SocketOptions { attach: Some(vec![seed]), ..options("attach-world") };
+    let opts = swarm_reid_sim::fleet::sockets::SocketOptions { attach: Some(vec![seed]), ..options("attach-world") };
     let mut world = World::new(cfg.world.clone(), cfg.seed);
     let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
     let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
@@ -100,7 +102,7 @@ fn the_world_attaches_to_daemons_it_did_not_start() {
     drop(fleet);
     // A second run of a world against the same daemons: their step numbers start again (the
     // probe tells them), and the run completes with every robot alive.
-    let opts = swarm_reid_sim::socket::SocketOptions {
+    let opts = swarm_reid_sim::fleet::sockets::SocketOptions {
         attach: Some(vec![format!("tcp/127.0.0.1:{port}")]),
         ..options("attach-again")
     };

@@ -2,8 +2,8 @@
 //! scratch folder per test.
 
 use std::path::PathBuf;
-use swarm_reid_sim::socket::SocketOptions;
-use swarm_reid_sim::swarm::RunConfig;
+use swarm_reid_sim::fleet::SocketOptions;
+use swarm_reid_sim::run_config::RunConfig;
 
 /// The target folder the tests were built into (`target/<profile>`).
 pub fn target_dir() -> PathBuf {
@@ -35,7 +35,8 @@ pub fn options(name: &str) -> SocketOptions {
 
 /// A short scenario in which galleries form and robots meet and exchange.
 pub fn short(robots: usize, duration_secs: f64) -> RunConfig {
-    let mut cfg = RunConfig { duration_secs, seed: 11, eval_every_secs: 60.0, ..RunConfig::default() };
+    // Short runs have few detections: the protocol's 1,000-query minimum would withhold most.
+    let mut cfg = RunConfig { duration_secs, seed: 11, eval_every_secs: 60.0, min_queries: 50, ..RunConfig::default() };
     cfg.world.dim = 64;
     cfg.world.people = 15;
     cfg.world.robots = robots;

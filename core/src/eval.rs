@@ -88,9 +88,42 @@ pub struct Scores {
     pub skipped_fraction: f64,
     pub queries: usize,
     pub evaluated: usize,
+    /// Each query's outcome, in query order: what paired comparisons of two galleries on the
+    /// same queries need.
+    pub per_query: Vec<Outcome>,
+}
+
+/// One query against one gallery.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Outcome {
+    /// 0-based rank of the first sample of the query's identity; `None`: skipped (no sample).
+    pub first_rank: Option<u32>,
+    /// Average precision (0 when skipped).
+    pub ap: f32,
+}
+
+impl Outcome {
+    /// A strict rank-1 hit.
+    pub fn hit(&self) -> bool {
+        self.first_rank == Some(0)
+    }
 }
 
 impl Scores {
+    /// The scores of an empty gallery: every query skipped.
+    pub fn all_skipped(queries: usize, max_rank: usize) -> Scores {
+        Scores {
+            cmc: vec![0.0; max_rank],
+            map: 0.0,
+            strict_cmc1: 0.0,
+            strict_map: 0.0,
+            skipped_fraction: if queries == 0 { 0.0 } else { 1.0 },
+            queries,
+            evaluated: 0,
+            per_query: vec![Outcome { first_rank: None, ap: 0.0 }; queries],
+        }
+    }
+
     /// CMC@k (1-based); 0 if k is beyond the computed ranks or nothing was evaluated.
     pub fn cmc_at(&self, k: usize) -> f64 {
         if k == 0 { 0.0 } else { self.cmc.get(k - 1).copied().unwrap_or(0.0) }
@@ -116,6 +149,7 @@ pub fn evaluate(
     const BLOCK: usize = 128;
     let mut sims = Vec::new();
     let mut order: Vec<u32> = Vec::with_capacity(ng);
+    let mut per_query = Vec::with_capacity(nq);
     for start in (0..nq).step_by(BLOCK) {
         let end = (start + BLOCK).min(nq);
         sims.clear();
@@ -167,9 +201,14 @@ pub fn evaluate(
                 first_hit.get_or_insert(rank);
             }
             let hits = order.len();
-            let Some(first) = first_hit else { continue };
+            let Some(first) = first_hit else {
+                per_query.push(Outcome { first_rank: None, ap: 0.0 });
+                continue;
+            };
             evaluated += 1;
-            ap_sum += precision_sum / hits as f64;
+            let ap = precision_sum / hits as f64;
+            ap_sum += ap;
+            per_query.push(Outcome { first_rank: Some(first as u32), ap: ap as f32 });
             if first == 0 {
                 strict_hits += 1;
             }
@@ -187,6 +226,7 @@ pub fn evaluate(
         skipped_fraction: frac((nq - evaluated) as f64, nq),
         queries: nq,
         evaluated,
+        per_query,
     }
 }
 
@@ -258,6 +298,10 @@ mod tests {
         assert!((s.strict_cmc1 - 1.0 / 3.0).abs() < 1e-12);
         assert!((s.strict_map - (5.0 / 6.0 + 0.5) / 3.0).abs() < 1e-12);
         assert!((s.skipped_fraction - 1.0 / 3.0).abs() < 1e-12);
+        let ranks: Vec<Option<u32>> = s.per_query.iter().map(|o| o.first_rank).collect();
+        assert_eq!(ranks, [Some(0), Some(1), None]);
+        assert!((s.per_query[0].ap - 5.0 / 6.0).abs() < 1e-6 && s.per_query[2].ap == 0.0);
+        assert_eq!(s.per_query.iter().filter(|o| o.hit()).count(), 1);
     }
 
     #[test]

@@ -1,8 +1,9 @@
 //! Command-line interface of `swarm-sim`.
 
 use crate::replay::{self, Method, ReplayConfig};
+use crate::run_config::RunConfig;
 use crate::stream;
-use crate::swarm::{self, RunConfig};
+use crate::swarm;
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use std::io::Write;
@@ -412,14 +413,14 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
             Some(d) => d.clone(),
             None => std::env::temp_dir().join(format!("swarm-sim-{}", std::process::id())),
         };
-        let opts = crate::socket::SocketOptions {
+        let opts = crate::fleet::SocketOptions {
             realtime: args.realtime,
             ack_timeout: std::time::Duration::from_secs_f64(args.ack_timeout),
             zenoh_config: args.zenoh_config.clone(),
             scheme: args.scheme.clone(),
             attach: (!args.attach.is_empty()).then(|| args.attach.clone()),
-            ..crate::socket::SocketOptions::new(
-                args.daemon.clone().unwrap_or_else(crate::socket::SocketOptions::default_daemon),
+            ..crate::fleet::SocketOptions::new(
+                args.daemon.clone().unwrap_or_else(crate::fleet::SocketOptions::default_daemon),
                 run_dir.clone(),
             )
         };

@@ -21,7 +21,40 @@ pub fn lines(
     series: &[(String, Vec<(f64, f64)>)],
     y_max: Option<f64>,
 ) -> String {
-    let pts = series.iter().flat_map(|(_, p)| p.iter());
+    let styled: Vec<Line<'_>> =
+        series.iter().enumerate().map(|(i, (n, p))| Line { legend: n, points: p, colour: i, dashed: false }).collect();
+    chart(title, x_label, y_label, &styled, y_max)
+}
+
+/// A line chart of pairs: each (name, solid points, dashed points) in one colour, e.g. a
+/// figure and its strict twin.
+pub fn line_pairs(title: &str, x_label: &str, y_label: &str, series: &[Pair], y_max: Option<f64>) -> String {
+    let styled: Vec<Line<'_>> = series
+        .iter()
+        .enumerate()
+        .flat_map(|(i, (n, a, b))| {
+            [
+                Line { legend: n, points: a, colour: i, dashed: false },
+                Line { legend: "", points: b, colour: i, dashed: true },
+            ]
+        })
+        .collect();
+    chart(title, x_label, y_label, &styled, y_max)
+}
+
+/// (name, solid points, dashed points) for [`line_pairs`].
+pub type Pair = (String, Vec<(f64, f64)>, Vec<(f64, f64)>);
+
+/// One drawn line; an empty legend is not listed.
+struct Line<'a> {
+    legend: &'a str,
+    points: &'a [(f64, f64)],
+    colour: usize,
+    dashed: bool,
+}
+
+fn chart(title: &str, x_label: &str, y_label: &str, series: &[Line<'_>], y_max: Option<f64>) -> String {
+    let pts = series.iter().flat_map(|l| l.points.iter());
     let (mut x0, mut x1, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, 0.0f64);
     for &(x, y) in pts {
         x0 = x0.min(x);
@@ -39,17 +72,23 @@ pub fn lines(
     let sy = |y: f64| H - M - y / y1 * (H - 2.0 * M);
     let mut s = header(title);
     axes(&mut s, x_label, y_label, (x0, x1), (0.0, y1));
-    for (i, (name, p)) in series.iter().enumerate() {
-        let c = COLOURS[i % COLOURS.len()];
+    let mut legend = 0;
+    for &Line { legend: name, points: p, colour, dashed } in series {
+        let c = COLOURS[colour % COLOURS.len()];
         let path: Vec<String> = p.iter().map(|&(x, y)| format!("{:.1},{:.1}", sx(x), sy(y))).collect();
-        let _ = writeln!(s, r#"<polyline fill="none" stroke="{c}" stroke-width="2" points="{}"/>"#, path.join(" "));
-        let _ = writeln!(
-            s,
-            r#"<text x="{:.0}" y="{:.0}" fill="{c}" font-size="12">{}</text>"#,
-            W - M - 150.0,
-            M + 16.0 * i as f64,
-            esc(name)
-        );
+        let dash = if dashed { r#" stroke-dasharray="6,4""# } else { "" };
+        let _ =
+            writeln!(s, r#"<polyline fill="none" stroke="{c}" stroke-width="2"{dash} points="{}"/>"#, path.join(" "));
+        if !name.is_empty() {
+            let _ = writeln!(
+                s,
+                r#"<text x="{:.0}" y="{:.0}" fill="{c}" font-size="12">{}</text>"#,
+                W - M - 150.0,
+                M + 16.0 * legend as f64,
+                esc(name)
+            );
+            legend += 1;
+        }
     }
     s.push_str("</svg>\n");
     s

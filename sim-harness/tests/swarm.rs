@@ -5,11 +5,13 @@
 
 use std::process::Command;
 use swarm_reid_core::{Engine, Strategy, SwarmReidGallery};
-use swarm_reid_sim::swarm::{self, RunConfig};
+use swarm_reid_sim::run_config::RunConfig;
+use swarm_reid_sim::swarm;
 use swarm_reid_sim::world::World;
 
 fn short(strategy: Strategy) -> RunConfig {
-    let mut cfg = RunConfig { strategy, duration_secs: 240.0, seed: 11, ..RunConfig::default() };
+    // A short run has few detections: the protocol's 1,000-query minimum would withhold most.
+    let mut cfg = RunConfig { strategy, duration_secs: 240.0, seed: 11, min_queries: 50, ..RunConfig::default() };
     cfg.world.dim = 64;
     cfg.world.people = 15;
     cfg.world.robots = 3;
@@ -39,7 +41,7 @@ fn without_communication_every_robot_is_a_lone_robot() {
     let cfg = short(Strategy::None);
     let mut world = World::new(cfg.world.clone(), cfg.seed);
     let poses = world.robots.iter().map(|r| r.pose).collect();
-    let mut fleet = swarm::InProcessFleet::new(&cfg, poses);
+    let mut fleet = swarm_reid_sim::fleet::InProcessFleet::new(&cfg, poses);
     let mut lone: Vec<SwarmReidGallery> = (0..cfg.world.robots)
         .map(|r| {
             SwarmReidGallery::new(
@@ -50,7 +52,7 @@ fn without_communication_every_robot_is_a_lone_robot() {
             )
         })
         .collect();
-    use swarm_reid_sim::swarm::{Fleet, RobotStep};
+    use swarm_reid_sim::fleet::{Fleet, RobotStep};
     for _ in 0..1000 {
         let frames = world.step();
         let now = world.now();
@@ -142,15 +144,17 @@ fn experiment_outputs_are_complete_and_rows_repeat() {
     use swarm_reid_sim::experiment;
     let mut a = short(Strategy::Both);
     a.gallery.optimize = false;
-    // The paper's radio (the grids' runs): no capacity limit.
+    // The paper's radio and offers (the grids' runs): no capacity limit, f32.
     a.radio.link_bytes_per_sec = None;
+    a.exchange.quantize_f16 = false;
     let b = RunConfig { method: swarm_reid_sim::replay::Method::Baseline, ..a.clone() };
     // And one of the bandwidth grid: a slow link.
     let mut slow = a.clone();
     slow.radio.link_bytes_per_sec = Some(25e3);
-    let cfgs = vec![a.clone(), b, slow];
+    let none = RunConfig { strategy: Strategy::None, ..a.clone() };
+    let cfgs = vec![a.clone(), b, slow, none];
     let reports = experiment::run_all(&cfgs, 2, |_| {});
-    assert_eq!(reports.len(), 3);
+    assert_eq!(reports.len(), 4);
     // A link carries at most its capacity while the meeting lasts, in each direction.
     let met: f64 = reports[2].meeting_log.iter().map(|m| m.ended - m.started).sum();
     assert!(reports[2].bytes_total > 0 && reports[2].bytes_total as f64 <= 2.0 * 25e3 * met, "{met}");
@@ -197,6 +201,41 @@ fn experiment_outputs_are_complete_and_rows_repeat() {
     assert!(tables.contains("Table II") && tables.contains("0.859 / 0.784"));
     assert!(tables.contains("Link capacity") && tables.contains("| 25 kB/s |"), "{tables}");
     assert!(tables.contains("| unlimited |"), "the unlimited runs are the last row:\n{tables}");
+    // The four runs share a world: the paired comparisons pair them.
+    assert!(tables.contains("## Paired comparisons"), "{tables}");
+    assert!(tables.contains("| Swarm-ReID - baseline, comm 10 m | F1 | 1 |"), "{tables}");
+    assert!(!tables.contains("comm 10 m - comm 5 m"), "no 5 m run, no row:\n{tables}");
+    assert!(!tables.contains("different query sets"), "every pair has one query set:\n{tables}");
+}
+
+/// The protocol's query draw: at least `min_queries` (while 90% of the detections allow it),
+/// `query_fraction` of them otherwise, and the same queries whatever the robots exchange.
+#[test]
+fn queries_meet_the_minimum_and_do_not_depend_on_the_exchange() {
+    use swarm_reid_sim::score::QueryPlan;
+    let mut cfg = short(Strategy::Both);
+    cfg.min_queries = 200;
+    let plan = QueryPlan::of(&cfg);
+    assert!(plan.true_detections > 500 && plan.true_detections < 2000, "{plan:?}");
+    assert_eq!(plan.queries, 200, "10% is fewer than the minimum: {plan:?}");
+    let both = swarm::run(&cfg, |_| {});
+    assert_eq!(both.queries, 200);
+    assert_eq!(both.true_detections, plan.true_detections);
+    assert!(both.observations + both.queries as u64 >= plan.true_detections);
+    let none = swarm::run(&RunConfig { strategy: Strategy::None, ..cfg.clone() }, |_| {});
+    let baseline = swarm::run(&RunConfig { method: swarm_reid_sim::replay::Method::Baseline, ..cfg.clone() }, |_| {});
+    assert_eq!(both.query_set, none.query_set);
+    assert_eq!(both.query_set, baseline.query_set);
+    assert_eq!(both.hits.len(), 3);
+    // Above the minimum: the fraction.
+    cfg.min_queries = 10;
+    assert_eq!(QueryPlan::of(&cfg).queries, (plan.true_detections as f64 * 0.1).round() as u64);
+    // A minimum beyond what the world holds: 90% of it.
+    cfg.min_queries = 5000;
+    assert_eq!(QueryPlan::of(&cfg).queries, plan.true_detections * 9 / 10);
+    // Another seed, another world, other queries.
+    let other = swarm::run(&RunConfig { seed: 12, ..cfg }, |_| {});
+    assert_ne!(other.query_set, both.query_set);
 }
 
 /// `experiment --shard I/N` slices, joined by `experiment merge` from several folders, write

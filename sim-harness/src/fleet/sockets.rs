@@ -12,7 +12,8 @@
 //! every daemon gets its own loopback port and dials the world and every robot below it: the
 //! harness builds the full mesh itself (see `start`).
 
-use crate::swarm::{Fleet, MeetingRecord, RobotStep, RunConfig, close_meetings, node_config};
+use super::{Fleet, MeetingRecord, RobotStep, close_meetings};
+use crate::run_config::{RunConfig, node_config};
 use anyhow::Context;
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::BufRead;

@@ -1,0 +1,88 @@
+//! N [`Node`]s in this process, over in-memory queues.
+
+use super::{Fleet, MeetingRecord, RobotStep, close_meetings};
+use crate::run_config::{RunConfig, node_config};
+use std::collections::BTreeMap;
+use swarm_reid_core::radio::Radio;
+use swarm_reid_core::{GallerySnapshot, Node, Outgoing, Pose, RobotId, SimTime, Traffic};
+
+/// N nodes in this process: every beacon and offer is handed to its addressee, whose node (with
+/// the run's [`Radio`]) decides what gets through, exactly as a daemon's does.
+#[derive(Debug)]
+pub struct InProcessFleet {
+    nodes: Vec<Node>,
+    open: BTreeMap<(u32, u32), f64>,
+}
+
+impl InProcessFleet {
+    pub fn new(cfg: &RunConfig, poses: Vec<Pose>) -> InProcessFleet {
+        let nodes = (0..poses.len())
+            .map(|r| {
+                Node::new(
+                    node_config(cfg),
+                    cfg.method.engine(RobotId(r as u32), cfg.world.dim, &cfg.gallery, &cfg.baseline, &cfg.exchange),
+                    poses[r],
+                    Some(Radio::new(cfg.radio.clone(), cfg.seed)),
+                )
+            })
+            .collect();
+        InProcessFleet { nodes, open: BTreeMap::new() }
+    }
+}
+
+impl Fleet for InProcessFleet {
+    fn step(&mut self, now: SimTime, steps: Vec<RobotStep>) -> Vec<MeetingRecord> {
+        for s in &steps {
+            self.nodes[s.robot.0 as usize].set_pose(s.pose);
+        }
+        // Beacons: every robot's to every other robot; the receivers' radios gate them.
+        let beacons: Vec<_> = self.nodes.iter().map(Node::beacon).collect();
+        let n = self.nodes.len();
+        for (a, beacon) in beacons.into_iter().enumerate() {
+            for b in (0..n).filter(|&b| b != a) {
+                self.nodes[b].on_peer(now, RobotId(a as u32), Some(beacon.clone()));
+            }
+        }
+        let mut ended = Vec::new();
+        let mut offers = Vec::new();
+        for s in steps {
+            let r = s.robot.0 as usize;
+            let (_, out) = self.nodes[r].on_step(now, s.pose, s.observations);
+            for o in out {
+                match o {
+                    Outgoing::Offer { to, offer } => offers.push((to, offer)),
+                    Outgoing::MeetingStarted { peer, at } if (r as u32) < peer.0 => {
+                        self.open.insert((r as u32, peer.0), at.as_secs_f64());
+                    }
+                    Outgoing::MeetingEnded { peer, at, .. } if (r as u32) < peer.0 => {
+                        if let Some(started) = self.open.remove(&(r as u32, peer.0)) {
+                            ended.push(MeetingRecord { a: r as u32, b: peer.0, started, ended: at.as_secs_f64() });
+                        }
+                    }
+                    _ => {}
+                }
+            }
+        }
+        // Sender order, as the daemons merge them.
+        for (to, offer) in offers {
+            self.nodes[to.0 as usize].on_offer(now, &offer);
+        }
+        ended
+    }
+
+    fn snapshots(&mut self) -> Vec<GallerySnapshot> {
+        self.nodes.iter().map(|n| n.engine().snapshot()).collect()
+    }
+
+    fn close(&mut self, now: SimTime) -> Vec<MeetingRecord> {
+        close_meetings(&mut self.open, now)
+    }
+
+    fn traffic(&self) -> Traffic {
+        let mut t = Traffic::default();
+        for n in &self.nodes {
+            t.add(&n.stats().traffic);
+        }
+        t
+    }
+}

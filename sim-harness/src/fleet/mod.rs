@@ -1,0 +1,49 @@
+//! The robots, as the world loop sees them: [`Fleet`] is the seam between the world loop
+//! ([`crate::swarm::drive`]) and the robots. [`InProcessFleet`] drives N nodes in this process;
+//! [`SocketFleet`] puts real daemons, each its own zenoh peer, behind the same trait.
+
+mod in_process;
+pub mod sockets;
+
+pub use in_process::InProcessFleet;
+pub use sockets::{Mesh, SocketFleet, SocketOptions, SocketStats};
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use swarm_reid_core::{GallerySnapshot, Observation, Pose, RobotId, SimTime, Traffic};
+
+/// One robot's input for one step.
+#[derive(Clone, Debug)]
+pub struct RobotStep {
+    pub robot: RobotId,
+    pub pose: Pose,
+    pub observations: Vec<Observation>,
+}
+
+/// A meeting between two robots (`a < b`), from `started` to `ended` (seconds).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MeetingRecord {
+    pub a: u32,
+    pub b: u32,
+    pub started: f64,
+    pub ended: f64,
+}
+
+/// The meetings still open (by robot pair, start in seconds), closed at `now`.
+pub fn close_meetings(open: &mut BTreeMap<(u32, u32), f64>, now: SimTime) -> Vec<MeetingRecord> {
+    std::mem::take(open)
+        .into_iter()
+        .map(|((a, b), started)| MeetingRecord { a, b, started, ended: now.as_secs_f64() })
+        .collect()
+}
+
+/// The robots, as the world loop sees them.
+pub trait Fleet {
+    /// Run one step on every robot; returns meetings that ended during it.
+    fn step(&mut self, now: SimTime, steps: Vec<RobotStep>) -> Vec<MeetingRecord>;
+    /// Every robot's gallery now, in robot order.
+    fn snapshots(&mut self) -> Vec<GallerySnapshot>;
+    /// Meetings still open at the end, closed at `now`.
+    fn close(&mut self, now: SimTime) -> Vec<MeetingRecord>;
+    fn traffic(&self) -> Traffic;
+}

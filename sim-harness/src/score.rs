@@ -1,0 +1,277 @@
+//! Scoring a swarm: which true detections the harness withholds as queries, and every robot's
+//! gallery, labelled by the harness's ground truth, scored against them.
+//!
+//! The protocol (`docs/algorithm.md`, "Evaluation"): a run withholds `query_fraction` of its
+//! true detections, at least `min_queries` and at most `max_queries`, chosen uniformly by
+//! selection sampling over a count of the run's true detections made beforehand (the world does
+//! not depend on the robots, so a second world of the same seed counts them). The same world
+//! and seed give the same queries whatever the exchange, which is what paired comparisons of two
+//! strategies stand on. The torchreid-style figures (CMC, mAP) skip the queries whose person has
+//! no class in a robot's gallery and are the mean over the robots with at least one query left
+//! (`robots_scored`); the strict figures count them as misses and are the mean over every robot.
+
+use crate::run_config::RunConfig;
+use crate::world::World;
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use swarm_reid_core::eval::{self, LabelledGallery};
+use swarm_reid_core::synth::SplitMix64;
+use swarm_reid_core::{GallerySnapshot, ObservationId, RobotId, SimTime};
+
+/// The ranks CMC is computed to.
+pub const MAX_RANK: usize = 20;
+
+/// A withheld query.
+#[derive(Clone, Debug)]
+pub struct Query {
+    pub embedding: Vec<f32>,
+    pub person: i64,
+    pub at: SimTime,
+}
+
+/// How many queries a run withholds, from how many true detections.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct QueryPlan {
+    /// True detections (of a person, not false positives) over the whole run.
+    pub true_detections: u64,
+    /// Queries to withhold: `query_fraction` of them, clamped to `[min_queries, max_queries]`,
+    /// and to at most 90% of them.
+    pub queries: u64,
+}
+
+impl QueryPlan {
+    /// Count the run's true detections on a world of its own (a pure function of the world
+    /// config, the seed and the duration).
+    pub fn of(cfg: &RunConfig) -> QueryPlan {
+        let mut world = World::new(cfg.world.clone(), cfg.seed);
+        let mut n = 0u64;
+        for _ in 0..steps(cfg) {
+            n += world.step().iter().flat_map(|f| &f.detections).filter(|d| d.person >= 0).count() as u64;
+        }
+        QueryPlan::from_count(cfg, n)
+    }
+
+    pub fn from_count(cfg: &RunConfig, true_detections: u64) -> QueryPlan {
+        let want = (cfg.query_fraction * true_detections as f64).round() as u64;
+        let k = want.clamp(cfg.min_queries as u64, cfg.max_queries.max(cfg.min_queries) as u64);
+        QueryPlan { true_detections, queries: k.min(true_detections * 9 / 10) }
+    }
+
+    /// The draw: call [`QueryDraw::is_query`] once per true detection, in the world's order.
+    pub fn draw(&self, seed: u64) -> QueryDraw {
+        QueryDraw { left: self.true_detections, wanted: self.queries, rng: SplitMix64::new(seed ^ 0x0009_0E21) }
+    }
+}
+
+/// The world steps of a run.
+pub fn steps(cfg: &RunConfig) -> u64 {
+    (cfg.duration_secs / cfg.world.dt_secs).round() as u64
+}
+
+/// Selection sampling (Knuth's Algorithm S): exactly `wanted` of `left` detections, uniformly.
+#[derive(Clone, Debug)]
+pub struct QueryDraw {
+    left: u64,
+    wanted: u64,
+    rng: SplitMix64,
+}
+
+impl QueryDraw {
+    /// Is the next true detection a query?
+    pub fn is_query(&mut self) -> bool {
+        let u = self.rng.next_f64();
+        if self.left == 0 {
+            return false;
+        }
+        let take = (self.left as f64) * u < self.wanted as f64;
+        self.left -= 1;
+        if take {
+            self.wanted -= 1;
+        }
+        take
+    }
+}
+
+/// Ground truth: the person of each stored observation.
+pub type Truth = HashMap<(RobotId, ObservationId), i64>;
+
+pub fn label(s: &GallerySnapshot, truth: &Truth) -> LabelledGallery {
+    eval::label_snapshot(s, |m| truth.get(&(m.origin, m.id)).copied().unwrap_or(-1))
+}
+
+/// A swarm's scores against one query set.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SwarmScores {
+    /// CMC@1..[`MAX_RANK`] and mAP, torchreid-style: means over the robots with at least one
+    /// evaluated query (0 when there is none).
+    pub cmc: Vec<f64>,
+    pub map: f64,
+    /// Robots with at least one evaluated query.
+    pub robots_scored: usize,
+    /// Strict CMC@1..[`MAX_RANK`] and strict mAP: skipped queries are misses; means over every
+    /// robot.
+    pub strict_cmc: Vec<f64>,
+    pub strict_map: f64,
+    /// Mean over every robot.
+    pub skipped_fraction: f64,
+    /// Per robot, its strict rank-1 hits: bit `q % 64` of word `q / 64` for query `q`.
+    pub hits: Vec<Vec<u64>>,
+    pub quality: Vec<eval::Quality>,
+}
+
+impl SwarmScores {
+    /// CMC@k (1-based), torchreid-style.
+    pub fn cmc_at(&self, k: usize) -> f64 {
+        self.cmc.get(k.wrapping_sub(1)).copied().unwrap_or(0.0)
+    }
+    pub fn strict_cmc1(&self) -> f64 {
+        self.strict_cmc.first().copied().unwrap_or(0.0)
+    }
+}
+
+/// Score every robot's gallery against `queries`.
+pub fn score(galleries: &[LabelledGallery], queries: &[&Query]) -> SwarmScores {
+    let q: Vec<f32> = queries.iter().flat_map(|q| q.embedding.iter().copied()).collect();
+    let labels: Vec<i64> = queries.iter().map(|q| q.person).collect();
+    let nq = labels.len();
+    let mut out = SwarmScores {
+        cmc: vec![0.0; MAX_RANK],
+        map: 0.0,
+        robots_scored: 0,
+        strict_cmc: vec![0.0; MAX_RANK],
+        strict_map: 0.0,
+        skipped_fraction: 0.0,
+        hits: Vec::with_capacity(galleries.len()),
+        quality: Vec::with_capacity(galleries.len()),
+    };
+    for g in galleries {
+        let s = if g.is_empty() {
+            eval::Scores::all_skipped(nq, MAX_RANK)
+        } else {
+            eval::evaluate(g, &q, &labels, None, MAX_RANK)
+        };
+        if s.evaluated > 0 {
+            out.robots_scored += 1;
+            for (m, v) in out.cmc.iter_mut().zip(&s.cmc) {
+                *m += v;
+            }
+            out.map += s.map;
+        }
+        // CMC@k over every query: the evaluated share of the queries hit by rank k.
+        let covered = if nq == 0 { 0.0 } else { s.evaluated as f64 / nq as f64 };
+        for (m, v) in out.strict_cmc.iter_mut().zip(&s.cmc) {
+            *m += v * covered;
+        }
+        out.strict_map += s.strict_map;
+        out.skipped_fraction += s.skipped_fraction;
+        let mut bits = vec![0u64; nq.div_ceil(64)];
+        for (i, o) in s.per_query.iter().enumerate() {
+            if o.hit() {
+                bits[i / 64] |= 1 << (i % 64);
+            }
+        }
+        out.hits.push(bits);
+        out.quality.push(eval::quality(g));
+    }
+    let scored = out.robots_scored.max(1) as f64;
+    out.cmc.iter_mut().for_each(|v| *v /= scored);
+    out.map /= scored;
+    let n = galleries.len().max(1) as f64;
+    out.strict_cmc.iter_mut().for_each(|v| *v /= n);
+    out.strict_map /= n;
+    out.skipped_fraction /= n;
+    out
+}
+
+/// A fingerprint of a query set (person and time of each, in order, FNV-1a): two runs whose
+/// fingerprints agree scored the same queries, so their per-query outcomes pair.
+pub fn fingerprint(queries: &[&Query]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for q in queries {
+        for b in q.person.to_le_bytes().into_iter().chain(q.at.0.to_le_bytes()) {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01B3);
+        }
+    }
+    h
+}
+
+/// Swarm-id agreement (see [`crate::report::RunReport::swarm_id_agreement`]).
+pub fn swarm_id_agreement(snapshots: &[GallerySnapshot], galleries: &[LabelledGallery]) -> Option<f64> {
+    // person -> robot -> swarm ids of that robot's classes labelled with the person
+    let mut by_person: BTreeMap<i64, BTreeMap<usize, BTreeSet<swarm_reid_core::ClassKey>>> = BTreeMap::new();
+    for (r, (s, g)) in snapshots.iter().zip(galleries).enumerate() {
+        let mut offset = 0;
+        for class in &s.classes {
+            if let Some(&label) = g.labels.get(offset)
+                && label >= 0
+            {
+                by_person.entry(label).or_default().entry(r).or_default().insert(class.swarm_id);
+            }
+            offset += class.members.len();
+        }
+    }
+    let (mut pairs, mut agree) = (0u64, 0u64);
+    for robots in by_person.values() {
+        let sets: Vec<&BTreeSet<_>> = robots.values().collect();
+        for i in 0..sets.len() {
+            for j in i + 1..sets.len() {
+                pairs += 1;
+                if !sets[i].is_disjoint(sets[j]) {
+                    agree += 1;
+                }
+            }
+        }
+    }
+    (pairs > 0).then(|| agree as f64 / pairs as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gallery(rows: &[([f32; 2], i64)]) -> LabelledGallery {
+        LabelledGallery {
+            dim: 2,
+            features: rows.iter().flat_map(|(f, _)| *f).collect(),
+            labels: rows.iter().map(|r| r.1).collect(),
+            truths: rows.iter().map(|r| r.1).collect(),
+            class_of: rows.iter().map(|r| r.1 as usize).collect(),
+            n_classes: 2,
+            cams: None,
+        }
+    }
+
+    fn query(e: [f32; 2], person: i64) -> Query {
+        Query { embedding: e.to_vec(), person, at: SimTime(0) }
+    }
+
+    /// A robot with nothing to score counts in the strict means (as misses) and is left out
+    /// of the torchreid-style ones, in every figure alike.
+    #[test]
+    fn a_robot_without_evaluable_queries_is_left_out_of_cmc_and_map_and_a_miss_in_strict() {
+        let covers = gallery(&[([1.0, 0.0], 1), ([0.0, 1.0], 2)]);
+        let empty = gallery(&[]);
+        let other_people = gallery(&[([1.0, 0.0], 7)]);
+        let qs = [query([1.0, 0.0], 1), query([0.0, 1.0], 2)];
+        let refs: Vec<&Query> = qs.iter().collect();
+        let s = score(&[covers.clone(), empty, other_people], &refs);
+        assert_eq!(s.robots_scored, 1);
+        assert_eq!((s.cmc_at(1), s.map), (1.0, 1.0), "the mean over the one robot that scored");
+        assert!((s.strict_cmc1() - 1.0 / 3.0).abs() < 1e-12 && (s.strict_map - 1.0 / 3.0).abs() < 1e-12);
+        assert!((s.skipped_fraction - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(s.hits, vec![vec![0b11], vec![0], vec![0]]);
+        // Strict CMC@k is CMC@k times the share evaluated, per robot.
+        assert!((s.strict_cmc[19] - 1.0 / 3.0).abs() < 1e-12);
+        let nobody = score(&[gallery(&[])], &refs);
+        assert_eq!((nobody.robots_scored, nobody.cmc_at(1), nobody.strict_cmc1()), (0, 0.0, 0.0));
+        assert_eq!(score(&[covers], &refs).cmc_at(1), 1.0);
+    }
+
+    #[test]
+    fn the_draw_takes_exactly_the_planned_queries() {
+        for (n, k) in [(0, 0), (10, 0), (10, 10), (1000, 137)] {
+            let mut d = QueryPlan { true_detections: n, queries: k }.draw(5);
+            let taken = (0..n + 5).filter(|_| d.is_query()).count() as u64;
+            assert_eq!(taken, k, "{k} of {n}");
+        }
+    }
+}
