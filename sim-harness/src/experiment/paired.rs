@@ -24,10 +24,13 @@ struct Side {
     radius: f64,
     optimize: bool,
     f16: bool,
+    loss: f64,
+    /// Bytes/s; `None`: unlimited.
+    capacity: Option<f64>,
 }
 
 const fn side(method: &'static str, comm: Strategy, radius: f64) -> Side {
-    Side { method, comm, radius, optimize: false, f16: false }
+    Side { method, comm, radius, optimize: false, f16: false, loss: 0.0, capacity: None }
 }
 
 impl Side {
@@ -37,8 +40,8 @@ impl Side {
             && (self.comm == Strategy::None || r.radius == Some(self.radius))
             && r.optimize == self.optimize
             && r.f16 == self.f16
-            && r.loss == 0.0
-            && r.capacity.is_none()
+            && r.loss == self.loss
+            && r.capacity == self.capacity
     }
 }
 
@@ -180,6 +183,33 @@ pub(crate) fn section(reports: &[&RunReport]) -> String {
         at_radii(&opt, &|r| side(SR, Both, r)),
     ));
     rows.push(("comm both, f16 offers - f32 (per radius)".into(), "", at_radii(&f16, &|r| side(SR, Both, r))));
+    // The loss and bandwidth grids: against the lossless, unlimited radio of the same world.
+    let mut losses: Vec<f64> = reports.iter().map(|r| r.loss).filter(|&l| l > 0.0).collect();
+    losses.sort_by(f64::total_cmp);
+    losses.dedup();
+    for l in losses {
+        for (name, m) in [("Swarm-ReID", SR), ("baseline", BL)] {
+            let lossy = Side { loss: l, ..side(m, Both, 10.0) };
+            rows.push((
+                format!("{name}: {:.0}% loss - none, comm 10 m", l * 100.0),
+                "",
+                vec![(lossy, side(m, Both, 10.0))],
+            ));
+        }
+    }
+    let mut caps: Vec<f64> = reports.iter().filter_map(|r| r.capacity).collect();
+    caps.sort_by(f64::total_cmp);
+    caps.dedup();
+    for c in caps {
+        for r in [1.5, 10.0] {
+            let slow = Side { capacity: Some(c), ..side(SR, Both, r) };
+            rows.push((
+                format!("Swarm-ReID: {:.0} kB/s - unlimited, comm {r} m", c / 1000.0),
+                "",
+                vec![(slow, side(SR, Both, r))],
+            ));
+        }
+    }
 
     let mut s = String::new();
     let mut body = String::new();

@@ -113,6 +113,8 @@ pub fn tables(reports: &[RunReport]) -> String {
         let cap = r.capacity.map_or(u64::MAX, |c| c as u64);
         bandwidth.entry((cap, r.radius.map_or(0, |x| (x * 10.0) as u64))).or_default().add(r);
     }
+    // Every run, for the paired comparisons; the tables below leave the bandwidth grid's out.
+    let kept: Vec<&RunReport> = reports.iter().collect();
     let reports: Vec<&RunReport> = reports.iter().filter(|r| r.capacity.is_none()).collect();
     let reports = &reports[..];
     for r in reports.iter().filter(|r| r.loss > 0.0 || r.f16) {
@@ -249,6 +251,6 @@ pub fn tables(reports: &[RunReport]) -> String {
             let _ = writeln!(s, "| {l}% | {} | {} |", cell("swarm-reid"), cell("baseline"));
         }
     }
-    s.push_str(&super::paired::section(reports));
+    s.push_str(&super::paired::section(&kept));
     s
 }
