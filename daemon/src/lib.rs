@@ -7,7 +7,9 @@
 //! **Architecture Invariant:** the daemon makes no re-id decision of its own: every decision is
 //! the node's, so a swarm of daemons computes what the in-process swarm computes.
 
+pub mod cli;
 pub mod config;
+pub mod detect;
 pub mod ingest;
 pub mod metrics;
 pub mod perception;
