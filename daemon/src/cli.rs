@@ -118,6 +118,15 @@ fn tidy_floats(v: &mut toml::Value) {
     }
 }
 
+/// The daemon is up: one JSON line on stdout, which is how the harness (or an operator) finds
+/// it, and a log line.
+pub fn announce(ready: &crate::Ready) {
+    if let Ok(line) = serde_json::to_string(&serde_json::json!({ "ready": ready })) {
+        println!("{line}");
+    }
+    tracing::info!(robot = ready.robot, metrics = %ready.metrics_url, "ready");
+}
+
 /// Log to stderr, plain or as JSON lines, at the config's filter.
 pub fn init_logging(cfg: &DaemonConfig) {
     let filter = tracing_subscriber::EnvFilter::new(&cfg.log);

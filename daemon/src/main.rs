@@ -38,14 +38,7 @@ fn main() -> ExitCode {
             cli::wait_for_signal().await;
             signal.cancel();
         });
-        swarm_reid_daemon::run(cfg, shutdown, |ready| {
-            // One JSON line on stdout: how the harness (or an operator) finds the daemon.
-            if let Ok(line) = serde_json::to_string(&serde_json::json!({ "ready": ready })) {
-                println!("{line}");
-            }
-            tracing::info!(robot = ready.robot, metrics = %ready.metrics_url, "ready");
-        })
-        .await
+        swarm_reid_daemon::run(cfg, shutdown, cli::announce).await
     });
     match result {
         Ok(()) => ExitCode::SUCCESS,
