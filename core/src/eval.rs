@@ -130,6 +130,9 @@ impl Scores {
     }
 }
 
+/// Queries are ranked in blocks of this many (one similarity product per block).
+pub const BLOCK: usize = 128;
+
 /// Score `queries` (row-major `labels.len() x dim`, unit rows) against `gallery`, CMC up to
 /// `max_rank`.
 pub fn evaluate(
@@ -142,14 +145,8 @@ pub fn evaluate(
     let nq = query_labels.len();
     let ng = gallery.len();
     let d = gallery.dim;
-    let mut cmc_hits = vec![0u64; max_rank];
-    let mut ap_sum = 0.0;
-    let mut evaluated = 0usize;
-    let mut strict_hits = 0usize;
-    const BLOCK: usize = 128;
+    let mut ranker = Ranker::new(gallery, query_labels, query_cams, max_rank);
     let mut sims = Vec::new();
-    let mut order: Vec<u32> = Vec::with_capacity(ng);
-    let mut per_query = Vec::with_capacity(nq);
     for start in (0..nq).step_by(BLOCK) {
         let end = (start + BLOCK).min(nq);
         sims.clear();
@@ -157,10 +154,56 @@ pub fn evaluate(
         if ng > 0 {
             kernels::gemm_nt(&queries[start * d..end * d], &gallery.features, d, &mut sims);
         }
-        for q in start..end {
-            let row = &sims[(q - start) * ng..(q - start + 1) * ng];
-            let ql = query_labels[q];
-            let qc = query_cams.map(|c| c[q]);
+        ranker.block(start, &sims);
+    }
+    ranker.finish()
+}
+
+/// [`evaluate`] one block of queries at a time, from similarities computed by the caller (who
+/// may compute them once for several galleries that share samples).
+#[derive(Debug)]
+pub struct Ranker<'a> {
+    gallery: &'a LabelledGallery,
+    query_labels: &'a [i64],
+    query_cams: Option<&'a [i64]>,
+    cmc_hits: Vec<u64>,
+    ap_sum: f64,
+    evaluated: usize,
+    strict_hits: usize,
+    order: Vec<u32>,
+    per_query: Vec<Outcome>,
+}
+
+impl<'a> Ranker<'a> {
+    pub fn new(
+        gallery: &'a LabelledGallery,
+        query_labels: &'a [i64],
+        query_cams: Option<&'a [i64]>,
+        max_rank: usize,
+    ) -> Ranker<'a> {
+        Ranker {
+            gallery,
+            query_labels,
+            query_cams,
+            cmc_hits: vec![0; max_rank],
+            ap_sum: 0.0,
+            evaluated: 0,
+            strict_hits: 0,
+            order: Vec::with_capacity(gallery.len()),
+            per_query: Vec::with_capacity(query_labels.len()),
+        }
+    }
+
+    /// Queries `start..start + n`, with `sims` their `n x gallery.len()` similarities
+    /// (row-major); blocks come in query order.
+    pub fn block(&mut self, start: usize, sims: &[f32]) {
+        let gallery = self.gallery;
+        let ng = gallery.len();
+        let n = sims.len().checked_div(ng).unwrap_or_else(|| BLOCK.min(self.query_labels.len() - start));
+        for q in start..start + n {
+            let row = if ng == 0 { &[][..] } else { &sims[(q - start) * ng..(q - start + 1) * ng] };
+            let ql = self.query_labels[q];
+            let qc = self.query_cams.map(|c| c[q]);
             // Ranking order: higher similarity first, ties by gallery index. Rather than sort
             // the whole gallery, sort the relevant samples and count, for each, the irrelevant
             // ones ranked before it (binary search): O(M log R) instead of O(M log M).
@@ -170,6 +213,7 @@ pub fn evaluate(
             };
             let before =
                 |a: u32, b: u32| row[a as usize] > row[b as usize] || (row[a as usize] == row[b as usize] && a < b);
+            let order = &mut self.order;
             order.clear();
             order.extend((0..ng as u32).filter(|&g| keep(g as usize) && gallery.labels[g as usize] == ql));
             order.sort_unstable_by(|&a, &b| row[b as usize].total_cmp(&row[a as usize]).then(a.cmp(&b)));
@@ -202,31 +246,36 @@ pub fn evaluate(
             }
             let hits = order.len();
             let Some(first) = first_hit else {
-                per_query.push(Outcome { first_rank: None, ap: 0.0 });
+                self.per_query.push(Outcome { first_rank: None, ap: 0.0 });
                 continue;
             };
-            evaluated += 1;
+            self.evaluated += 1;
             let ap = precision_sum / hits as f64;
-            ap_sum += ap;
-            per_query.push(Outcome { first_rank: Some(first as u32), ap: ap as f32 });
+            self.ap_sum += ap;
+            self.per_query.push(Outcome { first_rank: Some(first as u32), ap: ap as f32 });
             if first == 0 {
-                strict_hits += 1;
+                self.strict_hits += 1;
             }
-            for h in cmc_hits.iter_mut().skip(first) {
+            for h in self.cmc_hits.iter_mut().skip(first) {
                 *h += 1;
             }
         }
     }
-    let frac = |x: f64, n: usize| if n == 0 { 0.0 } else { x / n as f64 };
-    Scores {
-        cmc: cmc_hits.iter().map(|&h| frac(h as f64, evaluated)).collect(),
-        map: frac(ap_sum, evaluated),
-        strict_cmc1: frac(strict_hits as f64, nq),
-        strict_map: frac(ap_sum, nq),
-        skipped_fraction: frac((nq - evaluated) as f64, nq),
-        queries: nq,
-        evaluated,
-        per_query,
+
+    pub fn finish(self) -> Scores {
+        let nq = self.query_labels.len();
+        let evaluated = self.evaluated;
+        let frac = |x: f64, n: usize| if n == 0 { 0.0 } else { x / n as f64 };
+        Scores {
+            cmc: self.cmc_hits.iter().map(|&h| frac(h as f64, evaluated)).collect(),
+            map: frac(self.ap_sum, evaluated),
+            strict_cmc1: frac(self.strict_hits as f64, nq),
+            strict_map: frac(self.ap_sum, nq),
+            skipped_fraction: frac((nq - evaluated) as f64, nq),
+            queries: nq,
+            evaluated,
+            per_query: self.per_query,
+        }
     }
 }
 

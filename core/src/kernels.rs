@@ -27,7 +27,7 @@ const LANES: usize = 16;
 /// A product with a side at most this wide runs one SIMD pass per row of the other side (no
 /// packing); wider ones go to `matrixmultiply`. Below `SMALL` rows nalgebra's own loops would
 /// take it (see [`gemm_nt`]).
-const THIN: usize = 96;
+pub const THIN: usize = 96;
 const SMALL: usize = 8;
 
 /// The vector unit, detected once.

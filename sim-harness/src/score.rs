@@ -143,12 +143,8 @@ pub fn score(galleries: &[LabelledGallery], queries: &[&Query]) -> SwarmScores {
         hits: Vec::with_capacity(galleries.len()),
         quality: Vec::with_capacity(galleries.len()),
     };
-    for g in galleries {
-        let s = if g.is_empty() {
-            eval::Scores::all_skipped(nq, MAX_RANK)
-        } else {
-            eval::evaluate(g, &q, &labels, None, MAX_RANK)
-        };
+    let per_robot = evaluate_all(galleries, &q, &labels);
+    for (g, s) in galleries.iter().zip(per_robot) {
         if s.evaluated > 0 {
             out.robots_scored += 1;
             for (m, v) in out.cmc.iter_mut().zip(&s.cmc) {
@@ -180,6 +176,81 @@ pub fn score(galleries: &[LabelledGallery], queries: &[&Query]) -> SwarmScores {
     out.strict_map /= n;
     out.skipped_fraction /= n;
     out
+}
+
+/// Every gallery against the queries, as [`eval::evaluate`] scores each, with the similarities
+/// of a sample that several robots hold computed once. The robots of a swarm that exchanges hold
+/// mostly the same samples, so the product of the queries with the distinct samples is a
+/// fraction of the per-robot products, which were most of a run's time. The numbers are the
+/// same bits: each similarity comes from the same kind of product (`matrixmultiply`, whose entry
+/// does not depend on the other rows and columns), and a gallery thin enough that
+/// [`eval::evaluate`] would take the thin kernel is scored by it directly.
+fn evaluate_all(galleries: &[LabelledGallery], queries: &[f32], labels: &[i64]) -> Vec<eval::Scores> {
+    let nq = labels.len();
+    let dim = galleries.first().map_or(0, |g| g.dim);
+    // The distinct rows (by their bits) and, per gallery, where each of its rows is.
+    let mut rows: Vec<f32> = Vec::new();
+    let mut index: HashMap<u64, Vec<u32>> = HashMap::new();
+    let shared = |g: &LabelledGallery| g.len() > swarm_reid_core::kernels::THIN && g.dim == dim;
+    let mut maps: Vec<Vec<u32>> = Vec::with_capacity(galleries.len());
+    for g in galleries {
+        if !shared(g) {
+            maps.push(Vec::new());
+            continue;
+        }
+        let map = g
+            .features
+            .chunks_exact(dim)
+            .map(|row| {
+                let mut h = 0xcbf2_9ce4_8422_2325u64;
+                for v in row {
+                    h = (h ^ u64::from(v.to_bits())).wrapping_mul(0x0000_0100_0000_01B3);
+                }
+                let slot = index.entry(h).or_default();
+                let found = slot.iter().copied().find(|&u| {
+                    let u = u as usize;
+                    rows[u * dim..(u + 1) * dim].iter().zip(row).all(|(a, b)| a.to_bits() == b.to_bits())
+                });
+                found.unwrap_or_else(|| {
+                    let u = (rows.len() / dim) as u32;
+                    rows.extend_from_slice(row);
+                    slot.push(u);
+                    u
+                })
+            })
+            .collect();
+        maps.push(map);
+    }
+    let distinct = rows.len().checked_div(dim).unwrap_or(0);
+    let mut rankers: Vec<Option<eval::Ranker<'_>>> =
+        galleries.iter().map(|g| shared(g).then(|| eval::Ranker::new(g, labels, None, MAX_RANK))).collect();
+    let (mut all, mut own) = (Vec::new(), Vec::new());
+    for start in (0..nq).step_by(eval::BLOCK) {
+        let end = (start + eval::BLOCK).min(nq);
+        if distinct == 0 {
+            break;
+        }
+        all.clear();
+        all.resize((end - start) * distinct, 0.0);
+        swarm_reid_core::kernels::gemm_nt(&queries[start * dim..end * dim], &rows, dim, &mut all);
+        for (ranker, map) in rankers.iter_mut().zip(&maps) {
+            let Some(ranker) = ranker else { continue };
+            own.clear();
+            for q in 0..end - start {
+                own.extend(map.iter().map(|&u| all[q * distinct + u as usize]));
+            }
+            ranker.block(start, &own);
+        }
+    }
+    galleries
+        .iter()
+        .zip(rankers)
+        .map(|(g, ranker)| match ranker {
+            Some(r) => r.finish(),
+            None if g.is_empty() => eval::Scores::all_skipped(nq, MAX_RANK),
+            None => eval::evaluate(g, queries, labels, None, MAX_RANK),
+        })
+        .collect()
 }
 
 /// A fingerprint of a query set (person and time of each, in order, FNV-1a): two runs whose
@@ -264,6 +335,51 @@ mod tests {
         let nobody = score(&[gallery(&[])], &refs);
         assert_eq!((nobody.robots_scored, nobody.cmc_at(1), nobody.strict_cmc1()), (0, 0.0, 0.0));
         assert_eq!(score(&[covers], &refs).cmc_at(1), 1.0);
+    }
+
+    /// Galleries that share rows, in other orders: scored through the distinct rows, every
+    /// figure and every query's outcome is the same bits as scoring each gallery alone.
+    #[test]
+    fn scoring_shared_samples_once_gives_the_same_bits_as_each_gallery_alone() {
+        let dim = 64;
+        let mut rng = SplitMix64::new(3);
+        let unit = |rng: &mut SplitMix64| {
+            let mut v: Vec<f32> = (0..dim).map(|_| rng.next_f64() as f32 - 0.5).collect();
+            swarm_reid_core::kernels::normalize(&mut v);
+            v
+        };
+        let pool: Vec<(Vec<f32>, i64)> = (0..400).map(|i| (unit(&mut rng), (i % 23) as i64)).collect();
+        let make = |picks: &mut dyn Iterator<Item = usize>| {
+            let rows: Vec<&(Vec<f32>, i64)> = picks.map(|i| &pool[i]).collect();
+            LabelledGallery {
+                dim,
+                features: rows.iter().flat_map(|r| r.0.iter().copied()).collect(),
+                labels: rows.iter().map(|r| r.1).collect(),
+                truths: rows.iter().map(|r| r.1).collect(),
+                class_of: rows.iter().map(|r| r.1 as usize).collect(),
+                n_classes: 23,
+                cams: None,
+            }
+        };
+        let galleries = vec![
+            make(&mut (0..300)),
+            make(&mut (100..400).rev()),
+            make(&mut (0..400).step_by(3)),
+            make(&mut (0..50)), // thin: scored alone
+            make(&mut (0..0)),
+        ];
+        let queries: Vec<f32> = (0..300).flat_map(|_| unit(&mut rng)).collect();
+        let labels: Vec<i64> = (0..300).map(|i| (i % 29) as i64).collect();
+        let together = evaluate_all(&galleries, &queries, &labels);
+        for (g, t) in galleries.iter().zip(&together) {
+            let alone = if g.is_empty() {
+                eval::Scores::all_skipped(labels.len(), MAX_RANK)
+            } else {
+                eval::evaluate(g, &queries, &labels, None, MAX_RANK)
+            };
+            assert_eq!(&alone, t);
+        }
+        assert!(together[0].evaluated > 100 && together[0].per_query.iter().any(|o| o.hit()));
     }
 
     #[test]
