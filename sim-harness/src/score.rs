@@ -191,7 +191,7 @@ fn evaluate_all(galleries: &[LabelledGallery], queries: &[f32], labels: &[i64]) 
     // The distinct rows (by their bits) and, per gallery, where each of its rows is.
     let mut rows: Vec<f32> = Vec::new();
     let mut index: HashMap<u64, Vec<u32>> = HashMap::new();
-    let shared = |g: &LabelledGallery| g.len() > swarm_reid_core::kernels::THIN && g.dim == dim;
+    let shared = |g: &LabelledGallery| dim > 0 && g.len() > swarm_reid_core::kernels::THIN && g.dim == dim;
     let mut maps: Vec<Vec<u32>> = Vec::with_capacity(galleries.len());
     for g in galleries {
         if !shared(g) {
@@ -202,11 +202,7 @@ fn evaluate_all(galleries: &[LabelledGallery], queries: &[f32], labels: &[i64]) 
             .features
             .chunks_exact(dim)
             .map(|row| {
-                let mut h = 0xcbf2_9ce4_8422_2325u64;
-                for v in row {
-                    h = (h ^ u64::from(v.to_bits())).wrapping_mul(0x0000_0100_0000_01B3);
-                }
-                let slot = index.entry(h).or_default();
+                let slot = index.entry(fnv1a(row.iter().map(|v| u64::from(v.to_bits())))).or_default();
                 let found = slot.iter().copied().find(|&u| {
                     let u = u as usize;
                     rows[u * dim..(u + 1) * dim].iter().zip(row).all(|(a, b)| a.to_bits() == b.to_bits())
@@ -256,13 +252,12 @@ fn evaluate_all(galleries: &[LabelledGallery], queries: &[f32], labels: &[i64]) 
 /// A fingerprint of a query set (person and time of each, in order, FNV-1a): two runs whose
 /// fingerprints agree scored the same queries, so their per-query outcomes pair.
 pub fn fingerprint(queries: &[&Query]) -> u64 {
-    let mut h = 0xcbf2_9ce4_8422_2325u64;
-    for q in queries {
-        for b in q.person.to_le_bytes().into_iter().chain(q.at.0.to_le_bytes()) {
-            h = (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01B3);
-        }
-    }
-    h
+    fnv1a(queries.iter().flat_map(|q| q.person.to_le_bytes().into_iter().chain(q.at.0.to_le_bytes())).map(u64::from))
+}
+
+/// FNV-1a over a sequence of values (bytes, or whole words).
+fn fnv1a(values: impl Iterator<Item = u64>) -> u64 {
+    values.fold(0xcbf2_9ce4_8422_2325, |h, v| (h ^ v).wrapping_mul(0x0000_0100_0000_01B3))
 }
 
 /// Swarm-id agreement (see [`crate::report::RunReport::swarm_id_agreement`]).
