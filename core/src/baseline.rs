@@ -119,14 +119,15 @@ impl BaselineGallery {
     }
 
     /// The nearest cluster to `x` if its centroid distance is below theta.
-    fn nearest(&self, x: &[f32]) -> Option<usize> {
+    /// The nearest cluster within `theta`, with its cosine similarity.
+    fn nearest(&self, x: &[f32]) -> Option<(usize, f32)> {
         if self.clusters.is_empty() {
             return None;
         }
         let mut sims = vec![0.0f32; self.clusters.len()];
         kernels::dots_rows(&self.centroids, x, &mut sims);
         let best = kernels::argmax(&sims);
-        (1.0 - sims[best] < self.cfg.theta).then_some(best)
+        (1.0 - sims[best] < self.cfg.theta).then_some((best, sims[best]))
     }
 
     fn new_cluster(&mut self, key: ClassKey, swarm_id: ClassKey) -> usize {
@@ -211,7 +212,7 @@ impl BaselineGallery {
                 k
             }
             None => match self.nearest(&centroid) {
-                Some(i) => {
+                Some((i, _)) => {
                     report.classes_merged += 1;
                     (i, 0)
                 }
@@ -277,18 +278,21 @@ impl Engine for BaselineGallery {
             Ok(s) if s.meta.joints_visible == 0 => Decision::Filtered,
             Ok(s) => {
                 let track = s.meta.track.filter(|_| self.cfg.use_tracks).map(|t| (s.meta.origin, t));
-                let bound = track.and_then(|t| self.tracks.get(&t).copied());
-                let i = match bound.or_else(|| self.nearest(s.embedding())) {
-                    Some(i) => i,
-                    None => self.own_cluster(),
+                let bound = track.and_then(|t| self.tracks.get(&t).copied()).map(|i| {
+                    let d = self.dim;
+                    (i, kernels::dot(&self.centroids[i * d..(i + 1) * d], s.embedding()))
+                });
+                let (i, sim) = match bound.or_else(|| self.nearest(s.embedding())) {
+                    Some(found) => found,
+                    None => (self.own_cluster(), 1.0),
                 };
                 if let Some(t) = track {
                     self.tracks.insert(t, i);
                 }
-                let key = self.clusters[i].key;
+                let (class, swarm_id) = (self.clusters[i].key, self.clusters[i].swarm_id);
                 let (v, meta) = s.into_parts();
                 self.add_member(i, v, meta, true, None);
-                Decision::Accepted { class: key, stored: true }
+                Decision::Accepted { class, swarm_id, confidence: sim.clamp(0.0, 1.0), stored: true }
             }
         };
         self.stats.count(&decision);

@@ -6,7 +6,7 @@ use crate::offer::{MergeReport, Offer, OfferRequest};
 use crate::sample::{Observation, RejectReason, Rejections, SampleMeta};
 
 /// What happened to one observation.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Decision {
     /// Invalid input, refused and counted.
     Rejected(RejectReason),
@@ -16,9 +16,14 @@ pub enum Decision {
     Candidate,
     /// Initialisation: too few joints to seed a candidate; dropped.
     CandidateRefused,
-    /// Confidently classified into `class`; `stored` is false when the optimisation's diversity
-    /// gate kept it out of the class.
-    Accepted { class: ClassKey, stored: bool },
+    /// Confidently classified into `class`, which carries `swarm_id` (the identity the swarm
+    /// agrees on) at that moment; `stored` is false when the optimisation's diversity gate kept
+    /// it out of the class. `confidence` is the method's own score of the choice, in [0, 1]:
+    /// for Swarm-ReID the top class's share of the two highest softmax probabilities,
+    /// `r / (1 + r)` for the paper's ratio `r` (accepted from `tau / (1 + tau)`; 1 with a single
+    /// class), for the baseline the cosine similarity to the cluster's centroid, floored at 0
+    /// (1 for a sample that opened a cluster).
+    Accepted { class: ClassKey, swarm_id: ClassKey, confidence: f32, stored: bool },
     /// Not confidently classified; `buffered` is false when too few joints were visible for the
     /// unknown buffer.
     Unknown { buffered: bool },

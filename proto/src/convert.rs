@@ -41,11 +41,11 @@ pub fn observation_from_wire(o: wire::Observation) -> core::Observation {
     core::Observation { meta: meta_from_wire(&o.meta), embedding: o.embedding }
 }
 
-fn key_to_wire(k: core::ClassKey) -> wire::ClassKey {
+pub fn key_to_wire(k: core::ClassKey) -> wire::ClassKey {
     wire::ClassKey { origin: k.origin.0, counter: k.counter }
 }
 
-fn key_from_wire(k: wire::ClassKey) -> core::ClassKey {
+pub fn key_from_wire(k: wire::ClassKey) -> core::ClassKey {
     core::ClassKey { origin: core::RobotId(k.origin), counter: k.counter }
 }
 
@@ -88,6 +88,23 @@ fn summary_from_wire(c: wire::ClassSummary) -> core::ClassSummary {
         size: c.size,
         centroid: embedding_from_wire(c.centroid),
         members: c.members.into_iter().map(shared_from_wire).collect(),
+    }
+}
+
+/// A gallery decision as the robot's software sees it.
+pub fn decision_to_wire(d: &core::Decision) -> wire::PersonDecision {
+    match *d {
+        core::Decision::Accepted { class, swarm_id, confidence, stored } => wire::PersonDecision::Accepted {
+            class: key_to_wire(class),
+            swarm_id: key_to_wire(swarm_id),
+            confidence,
+            stored,
+        },
+        core::Decision::Unknown { buffered } => wire::PersonDecision::Unknown { buffered },
+        core::Decision::Candidate => wire::PersonDecision::Initialising { taken: true },
+        core::Decision::CandidateRefused => wire::PersonDecision::Initialising { taken: false },
+        core::Decision::Filtered => wire::PersonDecision::Filtered,
+        core::Decision::Rejected(r) => wire::PersonDecision::Rejected { reason: r.as_str().to_string() },
     }
 }
 

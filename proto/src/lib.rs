@@ -15,8 +15,12 @@
 
 use serde::{Deserialize, Serialize};
 
+pub mod contract;
 #[cfg(feature = "core")]
 pub mod convert;
+pub mod people;
+
+pub use people::{PeopleFrame, Person, PersonDecision, Sighting};
 
 /// Bumped on any change that an older peer would decode wrongly.
 pub const WIRE_VERSION: u16 = 2;
@@ -201,6 +205,10 @@ pub enum Message {
     Beacon(Beacon),
     Exchange(Exchange),
     Snapshot(Snapshot),
+    /// Robot -> its own software: one processed frame's people and decisions.
+    People(PeopleFrame),
+    /// Robot -> its own software: the answer of an identity query.
+    Sighting(Sighting),
 }
 
 impl Message {
@@ -212,6 +220,8 @@ impl Message {
             Message::Beacon(_) => "beacon",
             Message::Exchange(_) => "exchange",
             Message::Snapshot(_) => "snapshot",
+            Message::People(_) => "people",
+            Message::Sighting(_) => "sighting",
         }
     }
 }
@@ -373,6 +383,23 @@ pub mod keys {
         format!("{ROOT}/{robot}/alive")
     }
     pub const ALIVE_ALL: &str = "swarm/*/alive";
+    /// A robot's people frames (postcard).
+    pub fn people(robot: u32) -> String {
+        format!("{ROOT}/{robot}/people")
+    }
+    /// The JSON twin of [`people`].
+    pub fn people_json(robot: u32) -> String {
+        format!("{ROOT}/{robot}/people/json")
+    }
+    pub const PEOPLE_ALL: &str = "swarm/*/people";
+    /// Where `robot` last saw identity `swarm_id` (`r<origin>c<counter>`).
+    pub fn identity(robot: u32, swarm_id: crate::ClassKey) -> String {
+        format!("{ROOT}/{robot}/identity/{swarm_id}")
+    }
+    /// Every identity query addressed to `robot`.
+    pub fn identity_all(robot: u32) -> String {
+        format!("{ROOT}/{robot}/identity/*")
+    }
 
     /// The robot id in `swarm/<robot>/...`.
     pub fn robot_of(key: &str) -> Option<u32> {
@@ -465,6 +492,50 @@ mod tests {
                 3, 8, 9, 1, 7, 2, 17, 0xc0, 0x84, 0x3d, 1, 3, 0, 2, 0, 0, 0, 0, 0, 0, 0x80, 0x3f
             ]
         );
+    }
+
+    #[test]
+    fn people_frames_have_golden_bytes_and_round_trip() {
+        let frame = Message::People(PeopleFrame {
+            robot: 2,
+            seq: 1,
+            now_us: 300,
+            pose: Pose::default(),
+            people: vec![Person {
+                observation: 9,
+                bbox: Some([0.0, 0.0, 2.0, 4.0]),
+                keypoints: vec![],
+                joints_visible: 3,
+                track: Some(5),
+                decision: PersonDecision::Accepted {
+                    class: ClassKey { origin: 2, counter: 1 },
+                    swarm_id: ClassKey { origin: 1, counter: 0 },
+                    confidence: 1.0,
+                    stored: true,
+                },
+            }],
+        });
+        let bytes = encode(&frame);
+        let mut want = vec![WIRE_VERSION as u8, 5, 2, 1, 0xac, 0x02];
+        want.extend([0u8; 24]); // the pose
+        want.extend([1, 9, 1]); // one person, observation 9, Some(bbox)
+        want.extend([0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x40, 0, 0, 0x80, 0x40]);
+        want.extend([0, 3, 1, 5]); // no keypoints, 3 joints, Some(track 5)
+        want.extend([0, 2, 1, 1, 0, 0, 0, 0x80, 0x3f, 1]); // Accepted r2c1 as r1c0, 1.0, stored
+        assert_eq!(bytes, want);
+        assert_eq!(decode(&bytes), Ok(frame));
+        let sighting = Message::Sighting(Sighting {
+            robot: 1,
+            swarm_id: ClassKey { origin: 1, counter: 0 },
+            class: ClassKey { origin: 1, counter: 0 },
+            seen_at_us: 5,
+            pose: Pose::default(),
+            bbox: None,
+            confidence: 0.5,
+            sightings: 2,
+            class_size: 3,
+        });
+        assert_eq!(decode(&encode(&sighting)), Ok(sighting));
     }
 
     #[test]

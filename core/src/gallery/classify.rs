@@ -10,10 +10,11 @@ use crate::ids::SimTime;
 use crate::kernels;
 
 /// What classification decided.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub(super) enum Verdict {
-    /// Accepted into the class at this index.
-    Accept(usize),
+    /// Accepted into the class at this index, with the top class's share of the two highest
+    /// softmax probabilities (1 with a single class).
+    Accept(usize, f32),
     Unknown,
 }
 
@@ -29,8 +30,8 @@ impl SwarmReidGallery {
         }
         kernels::dots_rows(&self.centroids, x, &mut self.sims);
         let sims = &self.sims;
-        let (top, accept) = if n == 1 {
-            (0, 1.0 - sims[0] <= self.cfg.eps_init)
+        let (top, accept, share) = if n == 1 {
+            (0, 1.0 - sims[0] <= self.cfg.eps_init, 1.0)
         } else {
             let (mut t1, mut t2) = (0, 1);
             if sims[t2] > sims[t1] {
@@ -48,10 +49,12 @@ impl SwarmReidGallery {
             if let Some(t) = self.trace.as_mut() {
                 t.row.top = Some((self.classes[t1].key, self.classes[t2].key, log_ratio.exp()));
             }
-            (t1, log_ratio >= f64::from(self.cfg.tau).ln())
+            // r / (1 + r) = 1 / (1 + exp(-ln r)): bounded, and finite for any gap.
+            let share = 1.0 / (1.0 + (-log_ratio).exp());
+            (t1, log_ratio >= f64::from(self.cfg.tau).ln(), share as f32)
         };
         let distance = f64::from(1.0 - sims[top]);
         let near_enough = self.cfg.accept_gate().is_none_or(|m| distance <= m);
-        if accept && near_enough { Verdict::Accept(top) } else { Verdict::Unknown }
+        if accept && near_enough { Verdict::Accept(top, share) } else { Verdict::Unknown }
     }
 }

@@ -196,11 +196,11 @@ impl SwarmReidGallery {
                 d
             }
             Phase::General => match self.classify(sample.embedding(), now) {
-                Verdict::Accept(i) => {
+                Verdict::Accept(i, confidence) => {
                     let stored = self.insert_accepted(i, sample);
-                    let class = self.classes[i].key;
+                    let (class, swarm_id) = (self.classes[i].key, self.classes[i].swarm_id);
                     self.note_outcome(RowOutcome::Accepted { class });
-                    Decision::Accepted { class, stored }
+                    Decision::Accepted { class, swarm_id, confidence, stored }
                 }
                 Verdict::Unknown if good => {
                     let id = sample.meta.id;
