@@ -118,12 +118,10 @@ fn tidy_floats(v: &mut toml::Value) {
     }
 }
 
-/// The daemon is up: one JSON line on stdout, which is how the harness (or an operator) finds
-/// it, and a log line.
+/// The daemon is up: one JSON line on stdout (`proto::contract::Ready`), which is how the
+/// harness (or an operator) finds it, and a log line.
 pub fn announce(ready: &crate::Ready) {
-    if let Ok(line) = serde_json::to_string(&serde_json::json!({ "ready": ready })) {
-        println!("{line}");
-    }
+    println!("{}", ready.to_line());
     tracing::info!(robot = ready.robot, metrics = %ready.metrics_url, "ready");
 }
 

@@ -82,6 +82,10 @@ pub struct Metrics {
     pub frames_dropped: Family<ReasonLabel, Counter>,
     pub detections: Counter,
     pub perception_stage: Family<StageLabel, Histogram, fn() -> Histogram>,
+    /// People frames to the robot's software: published, dropped (queue full) or error.
+    pub people_frames: Family<ResultLabel, Counter>,
+    /// Identity queries: answered, unknown_id (no reply) or malformed.
+    pub identity_queries: Family<ResultLabel, Counter>,
 }
 
 /// Why a frame never reached the gallery (a closed set: every one starts at zero).
@@ -145,7 +149,15 @@ impl Metrics {
             frames_dropped: Family::default(),
             detections: Counter::default(),
             perception_stage: Family::new_with_constructor(stage_histogram),
+            people_frames: Family::default(),
+            identity_queries: Family::default(),
         };
+        for result in ["published", "dropped", "error"] {
+            m.people_frames.get_or_create(&ResultLabel { result }).inc_by(0);
+        }
+        for result in ["answered", "unknown_id", "malformed"] {
+            m.identity_queries.get_or_create(&ResultLabel { result }).inc_by(0);
+        }
         for reason in FRAME_DROP_REASONS {
             m.frames_dropped.get_or_create(&ReasonLabel { reason }).inc_by(0);
         }
@@ -201,6 +213,16 @@ impl Metrics {
             "Wall time of each stage of a camera frame (decode .. embedder, then gallery)",
             Unit::Seconds,
             m.perception_stage.clone(),
+        );
+        r.register(
+            "people_frames",
+            "Frames of people and decisions for the robot's software, by result (dropped: the queue was full)",
+            m.people_frames.clone(),
+        );
+        r.register(
+            "identity_queries",
+            "Queries of where an identity was last seen, by result",
+            m.identity_queries.clone(),
         );
         // A gauge at 1 rather than an OpenMetrics `info` metric: Prometheus' own text parser
         // (promtool, older servers) does not know the `info` type.

@@ -23,9 +23,9 @@ pub enum PersistError {
     WrongRobot { path: PathBuf, found: u32, want: u32 },
 }
 
-/// The snapshot file of `robot` in `dir`.
+/// The snapshot file of `robot` in `dir` (the name is part of the contract, in `proto`).
 pub fn path_of(dir: &Path, robot: u32) -> PathBuf {
-    dir.join(format!("robot-{robot}.snapshot"))
+    wire::contract::snapshot_path(dir, robot)
 }
 
 /// Write `bytes` to `path` so that a crash at any point leaves either the old file or the new

@@ -294,10 +294,13 @@ impl SocketFleet {
             let out = child.stdout.take().context("daemon stdout")?;
             let mut line = String::new();
             std::io::BufReader::new(out).read_line(&mut line)?;
-            let ready: serde_json::Value = serde_json::from_str(&line).with_context(|| {
-                format!("robot {r} did not start; see {}", opts.run_dir.join(format!("robot-{r}.log")).display())
+            let ready = wire::contract::Ready::from_line(&line).map_err(|e| {
+                anyhow::anyhow!(
+                    "robot {r} did not start ({e}); see {}",
+                    opts.run_dir.join(format!("robot-{r}.log")).display()
+                )
             })?;
-            let metrics_url = ready["ready"]["metrics_url"].as_str().unwrap_or_default().to_string();
+            let metrics_url = ready.metrics_url;
             robots.push(Robot {
                 id: r,
                 child: Some(child),
@@ -450,7 +453,7 @@ impl SocketFleet {
         let robot = &self.robots[r];
         let empty = GallerySnapshot { robot: RobotId(robot.id), dim: self.dim, classes: Vec::new(), pending: 0 };
         let from_disk = || {
-            let path = self.opts.run_dir.join("snapshots").join(format!("robot-{}.snapshot", robot.id));
+            let path = wire::contract::snapshot_path(&self.opts.run_dir.join("snapshots"), robot.id);
             std::fs::read(path).ok().and_then(|b| match wire::decode(&b) {
                 Ok(Message::Snapshot(s)) => Some(convert::state_from_wire(s).snapshot),
                 _ => None,
