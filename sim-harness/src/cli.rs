@@ -491,6 +491,14 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         Some(a) => writeln!(stdout, "swarm-id agreement {a:.3}")?,
         None => writeln!(stdout, "swarm-id agreement - (no person held by two robots)")?,
     }
+    match r.swarm_id_correct {
+        Some(c) => {
+            let per: Vec<String> =
+                r.swarm_id_correct_by_robot.iter().map(|x| x.map_or("-".into(), |v| format!("{v:.3}"))).collect();
+            writeln!(stdout, "published swarm ids correct {c:.3} of {} (per robot {})", r.id_decisions, per.join(" "))?
+        }
+        None => writeln!(stdout, "published swarm ids correct - (no accepted decision)")?,
+    }
     writeln!(stdout, "queries           {} of {} observations", r.queries, r.observations + r.queries as u64)?;
     if let Some(s) = &r.sockets {
         writeln!(stdout, "step latency      p50 {:.2} ms, p99 {:.2} ms", s.step_p50_ms, s.step_p99_ms)?;

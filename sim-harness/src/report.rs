@@ -90,6 +90,17 @@ pub struct RunReport {
     /// For each person whose classes two robots both hold: the share of such robot pairs whose
     /// classes for that person share a swarm id. `None` when no person is held by two robots.
     pub swarm_id_agreement: Option<f64>,
+    /// Accepted decisions the robots published on true detections over the run (in socket mode
+    /// from the daemons' people frames).
+    #[serde(default)]
+    pub id_decisions: u64,
+    /// Of those, the fraction whose swarm id is the person's majority swarm id across the swarm
+    /// ([`crate::score::IdCorrectness`]); `None` without a decision.
+    #[serde(default)]
+    pub swarm_id_correct: Option<f64>,
+    /// The same per robot.
+    #[serde(default)]
+    pub swarm_id_correct_by_robot: Vec<Option<f64>>,
     pub curve: Vec<CurvePoint>,
     #[serde(skip)]
     pub meeting_log: Vec<MeetingRecord>,

@@ -260,6 +260,57 @@ fn fnv1a(values: impl Iterator<Item = u64>) -> u64 {
     values.fold(0xcbf2_9ce4_8422_2325, |h, v| (h ^ v).wrapping_mul(0x0000_0100_0000_01B3))
 }
 
+/// How often the swarm ids the robots hand out are the person's own: for each person, the
+/// swarm id most of the swarm's published accepted decisions on that person carry (ties: the
+/// smaller id) is its majority id; a decision is correct when it carries it.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct IdCorrectness {
+    /// Published accepted decisions on true detections, per robot, and how many were correct.
+    pub decisions: Vec<u64>,
+    pub correct: Vec<u64>,
+}
+
+impl IdCorrectness {
+    /// Over the whole swarm (`None` without a decision).
+    pub fn fraction(&self) -> Option<f64> {
+        let n: u64 = self.decisions.iter().sum();
+        (n > 0).then(|| self.correct.iter().sum::<u64>() as f64 / n as f64)
+    }
+
+    /// Per robot (`None` for a robot without a decision).
+    pub fn by_robot(&self) -> Vec<Option<f64>> {
+        self.decisions.iter().zip(&self.correct).map(|(&n, &c)| (n > 0).then(|| c as f64 / n as f64)).collect()
+    }
+}
+
+/// [`IdCorrectness`] of the decisions `ids` of `robots` robots; decisions on false positives
+/// (no person) are left out.
+pub fn id_correctness(ids: &[crate::fleet::Identified], truth: &Truth, robots: usize) -> IdCorrectness {
+    let person_of = |i: &crate::fleet::Identified| {
+        truth.get(&(RobotId(i.robot), ObservationId(i.observation))).copied().filter(|&p| p >= 0)
+    };
+    let mut votes: BTreeMap<i64, BTreeMap<swarm_reid_core::ClassKey, u64>> = BTreeMap::new();
+    for i in ids {
+        if let Some(p) = person_of(i) {
+            *votes.entry(p).or_default().entry(i.swarm_id).or_default() += 1;
+        }
+    }
+    // max_by_key keeps the last maximum: iterate keys in reverse so ties go to the smaller id.
+    let majority: BTreeMap<i64, swarm_reid_core::ClassKey> = votes
+        .into_iter()
+        .filter_map(|(p, v)| v.into_iter().rev().max_by_key(|&(_, n)| n).map(|(k, _)| (p, k)))
+        .collect();
+    let mut out = IdCorrectness { decisions: vec![0; robots], correct: vec![0; robots] };
+    for i in ids {
+        let (Some(p), Some(slot)) = (person_of(i), out.decisions.get_mut(i.robot as usize)) else { continue };
+        *slot += 1;
+        if majority.get(&p) == Some(&i.swarm_id) {
+            out.correct[i.robot as usize] += 1;
+        }
+    }
+    out
+}
+
 /// Swarm-id agreement (see [`crate::report::RunReport::swarm_id_agreement`]).
 pub fn swarm_id_agreement(snapshots: &[GallerySnapshot], galleries: &[LabelledGallery]) -> Option<f64> {
     // person -> robot -> swarm ids of that robot's classes labelled with the person

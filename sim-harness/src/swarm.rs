@@ -123,6 +123,7 @@ pub fn drive_planned(
     let n = quality.len().max(1) as f64;
     let mean = |f: &dyn Fn(&swarm_reid_core::eval::Quality) -> f64| quality.iter().map(f).sum::<f64>() / n;
     let traffic = fleet.traffic();
+    let ids = score::id_correctness(&fleet.identities(), &truth, cfg.world.robots);
     let duration = end.as_secs_f64().max(1e-9);
     RunReport {
         method: cfg.method.as_str().to_string(),
@@ -172,6 +173,9 @@ pub fn drive_planned(
         bytes_dropped: traffic.bytes_dropped,
         bytes_by_tier: traffic.bytes_by_tier,
         swarm_id_agreement: score::swarm_id_agreement(&snaps, &galleries),
+        id_decisions: ids.decisions.iter().sum(),
+        swarm_id_correct: ids.fraction(),
+        swarm_id_correct_by_robot: ids.by_robot(),
         curve,
         meeting_log: meetings,
         hits: s.hits.clone(),

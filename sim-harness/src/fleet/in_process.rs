@@ -1,6 +1,6 @@
 //! N [`Node`]s in this process, over in-memory queues.
 
-use super::{Fleet, MeetingRecord, RobotStep, close_meetings};
+use super::{Fleet, Identified, MeetingRecord, RobotStep, close_meetings, identified};
 use crate::run_config::{RunConfig, node_config};
 use std::collections::BTreeMap;
 use swarm_reid_core::radio::Radio;
@@ -12,6 +12,7 @@ use swarm_reid_core::{GallerySnapshot, Node, Outgoing, Pose, RobotId, SimTime, T
 pub struct InProcessFleet {
     nodes: Vec<Node>,
     open: BTreeMap<(u32, u32), f64>,
+    identities: Vec<Identified>,
 }
 
 impl InProcessFleet {
@@ -26,7 +27,7 @@ impl InProcessFleet {
                 )
             })
             .collect();
-        InProcessFleet { nodes, open: BTreeMap::new() }
+        InProcessFleet { nodes, open: BTreeMap::new(), identities: Vec::new() }
     }
 }
 
@@ -47,7 +48,9 @@ impl Fleet for InProcessFleet {
         let mut offers = Vec::new();
         for s in steps {
             let r = s.robot.0 as usize;
-            let (_, out) = self.nodes[r].on_step(now, s.pose, s.observations);
+            let ids: Vec<u64> = s.observations.iter().map(|o| o.meta.id.0).collect();
+            let (decisions, out) = self.nodes[r].on_step(now, s.pose, s.observations);
+            self.identities.extend(identified(r as u32, &ids, &decisions));
             for o in out {
                 match o {
                     Outgoing::Offer { to, offer } => offers.push((to, offer)),
@@ -76,6 +79,12 @@ impl Fleet for InProcessFleet {
 
     fn close(&mut self, now: SimTime) -> Vec<MeetingRecord> {
         close_meetings(&mut self.open, now)
+    }
+
+    fn identities(&mut self) -> Vec<Identified> {
+        let mut v = std::mem::take(&mut self.identities);
+        v.sort_unstable();
+        v
     }
 
     fn traffic(&self) -> Traffic {

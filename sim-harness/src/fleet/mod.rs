@@ -10,7 +10,7 @@ pub use sockets::{Mesh, SocketFleet, SocketOptions, SocketStats};
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use swarm_reid_core::{GallerySnapshot, Observation, Pose, RobotId, SimTime, Traffic};
+use swarm_reid_core::{ClassKey, Decision, GallerySnapshot, Observation, Pose, RobotId, SimTime, Traffic};
 
 /// One robot's input for one step.
 #[derive(Clone, Debug)]
@@ -37,6 +37,23 @@ pub fn close_meetings(open: &mut BTreeMap<(u32, u32), f64>, now: SimTime) -> Vec
         .collect()
 }
 
+/// One accepted decision a robot published (in process: returned by its node): the swarm id it
+/// gave its own observation `observation`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub struct Identified {
+    pub robot: u32,
+    pub observation: u64,
+    pub swarm_id: ClassKey,
+}
+
+/// The accepted decisions among `decisions`, of robot `robot`'s observations with ids `ids`.
+pub fn identified(robot: u32, ids: &[u64], decisions: &[Decision]) -> impl Iterator<Item = Identified> {
+    ids.iter().zip(decisions).filter_map(move |(&observation, d)| match *d {
+        Decision::Accepted { swarm_id, .. } => Some(Identified { robot, observation, swarm_id }),
+        _ => None,
+    })
+}
+
 /// The robots, as the world loop sees them.
 pub trait Fleet {
     /// Run one step on every robot; returns meetings that ended during it.
@@ -46,4 +63,7 @@ pub trait Fleet {
     /// Meetings still open at the end, closed at `now`.
     fn close(&mut self, now: SimTime) -> Vec<MeetingRecord>;
     fn traffic(&self) -> Traffic;
+    /// Every accepted decision published since the last call, sorted (a socket fleet waits for
+    /// the daemons' people frames of every step it ran, within a bounded time).
+    fn identities(&mut self) -> Vec<Identified>;
 }

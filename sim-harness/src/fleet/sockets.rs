@@ -12,12 +12,13 @@
 //! every daemon gets its own loopback port and dials the world and every robot below it: the
 //! harness builds the full mesh itself (see `start`).
 
-use super::{Fleet, MeetingRecord, RobotStep, close_meetings};
+use super::{Fleet, Identified, MeetingRecord, RobotStep, close_meetings};
 use crate::run_config::{RunConfig, node_config};
 use anyhow::Context;
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 use swarm_reid_core::Traffic;
@@ -91,6 +92,36 @@ pub struct SocketStats {
     pub step_p99_ms: f64,
     /// Peak resident memory of each daemon (VmHWM), MB.
     pub daemon_peak_rss_mb: Vec<f64>,
+    /// People frames of acknowledged steps that never arrived (dropped under congestion), and
+    /// frames that did not decode.
+    #[serde(default)]
+    pub people_frames_missing: u64,
+    #[serde(default)]
+    pub people_frames_malformed: u64,
+}
+
+/// What the daemons' people frames said, as they arrive (a zenoh callback fills it).
+#[derive(Debug, Default)]
+struct PeopleLog {
+    frames: BTreeMap<u32, u64>,
+    identities: Vec<Identified>,
+    malformed: u64,
+}
+
+impl PeopleLog {
+    fn take(&mut self, bytes: &[u8]) {
+        let Ok(Message::People(f)) = wire::decode(bytes) else {
+            self.malformed += 1;
+            return;
+        };
+        *self.frames.entry(f.robot).or_default() += 1;
+        for p in &f.people {
+            if let wire::PersonDecision::Accepted { swarm_id, .. } = p.decision {
+                let swarm_id = convert::key_from_wire(swarm_id);
+                self.identities.push(Identified { robot: f.robot, observation: p.observation, swarm_id });
+            }
+        }
+    }
 }
 
 struct Robot {
@@ -110,6 +141,11 @@ pub struct SocketFleet {
     session: zenoh::Session,
     acks: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
     alive: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    _people: zenoh::pubsub::Subscriber<()>,
+    people: Arc<Mutex<PeopleLog>>,
+    /// Per robot, the steps it acknowledged (each published one people frame first).
+    acked: BTreeMap<u32, u64>,
+    people_missing: u64,
     robots: Vec<Robot>,
     opts: SocketOptions,
     step: u64,
@@ -221,7 +257,8 @@ impl SocketFleet {
             opts.scheme
         );
         let locator = format!("{}/127.0.0.1:{port}", opts.scheme);
-        let (session, acks, alive) = rt.block_on(async {
+        let people_log = Arc::new(Mutex::new(PeopleLog::default()));
+        let (session, acks, alive, people) = rt.block_on(async {
             let mut zc = match &opts.zenoh_config {
                 Some(p) => zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
                 None => zenoh::Config::default(),
@@ -245,7 +282,17 @@ impl SocketFleet {
                 .history(true)
                 .await
                 .map_err(|e| anyhow::anyhow!("{e}"))?;
-            anyhow::Ok((session, acks, alive))
+            let log = people_log.clone();
+            let people = session
+                .declare_subscriber(keys::PEOPLE_ALL)
+                .callback(move |s| {
+                    if let Ok(mut log) = log.lock() {
+                        log.take(&s.payload().to_bytes());
+                    }
+                })
+                .await
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            anyhow::Ok((session, acks, alive, people))
         })?;
         // The harness builds the full mesh itself: every daemon gets a port, and robot r dials
         // the world and every robot below r. (Gossip builds it too, but two peers that learn of
@@ -316,6 +363,10 @@ impl SocketFleet {
             session,
             acks,
             alive,
+            _people: people,
+            people: people_log,
+            acked: BTreeMap::new(),
+            people_missing: 0,
             robots,
             opts,
             step: 0,
@@ -516,6 +567,8 @@ impl SocketFleet {
             step_p50_ms: pct(0.5),
             step_p99_ms: pct(0.99),
             daemon_peak_rss_mb: self.robots.iter().map(|r| r.peak_rss_mb).collect(),
+            people_frames_missing: self.people_missing,
+            people_frames_malformed: self.people.lock().map_or(0, |l| l.malformed),
         }
     }
 
@@ -567,6 +620,7 @@ impl Fleet for SocketFleet {
         };
         let mut ended = Vec::new();
         for (r, a) in acks {
+            *self.acked.entry(r).or_default() += 1;
             if let Some(robot) = self.robots.iter_mut().find(|x| x.id == r) {
                 robot.traffic = a.traffic;
             }
@@ -593,6 +647,29 @@ impl Fleet for SocketFleet {
 
     fn close(&mut self, now: SimTime) -> Vec<MeetingRecord> {
         close_meetings(&mut self.open, now)
+    }
+
+    fn identities(&mut self) -> Vec<Identified> {
+        // Each acknowledged step's frame was queued before its ack; it arrives within moments
+        // unless zenoh dropped it (people frames yield to the lockstep's messages).
+        let deadline = std::time::Instant::now() + Duration::from_secs(5);
+        loop {
+            let (missing, log_done) = {
+                let log = self.people.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                let missing: u64 =
+                    self.acked.iter().map(|(r, n)| n.saturating_sub(log.frames.get(r).copied().unwrap_or(0))).sum();
+                (missing, missing == 0)
+            };
+            if log_done || std::time::Instant::now() >= deadline {
+                self.people_missing = missing;
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let mut log = self.people.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let mut v = std::mem::take(&mut log.identities);
+        v.sort_unstable();
+        v
     }
 
     fn traffic(&self) -> Traffic {
