@@ -219,6 +219,108 @@ fn a_daemon_reads_ros2_images_over_zenoh_and_counts_what_it_refuses() {
     assert_eq!(metric(&page, "swarmreid_exchange_messages_total", "kind=\"pose\",result=\"malformed\""), 1.0);
 }
 
+/// The robot's software hears who the daemon saw: a people frame per camera frame (postcard
+/// and JSON, the same), with boxes and decisions; and the identity queryable says when and
+/// where an identity was last seen, answers nothing for one never seen and refuses a key
+/// that names none.
+#[test]
+fn a_camera_daemon_publishes_its_people_and_answers_identity_queries() {
+    use swarm_reid_proto::{ClassKey, Message, PeopleFrame, PersonDecision, keys};
+    let dir = scratch("camera-people");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let source = "kind = \"ros2\"\nros_domain = 0\ntopic = \"/robot3/camera/image_raw\"\nqueue = 8";
+    let (child, ready) = start(&config(&dir, source), &["--listen", &listen]);
+    let url = ready["ready"]["metrics_url"].as_str().unwrap().to_string();
+    let photo = image_small(&cache().join("photos/guggenheim-bilbao.jpg"));
+    let (w, h) = (photo.width as u32, photo.height as u32);
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    let (frames, twins, replies) = rt.block_on(async {
+        let s = session_to(std::slice::from_ref(&listen)).await;
+        let people = s.declare_subscriber(keys::people(3)).await.unwrap();
+        let json = s.declare_subscriber(keys::people_json(3)).await.unwrap();
+        let key = "0/robot3/camera/image_raw/sensor_msgs::msg::dds_::Image_/RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47";
+        let publisher = s.declare_publisher(key).await.unwrap();
+        let t0 = Instant::now();
+        while !publisher.matching_status().await.unwrap().matching() {
+            assert!(t0.elapsed() < Duration::from_secs(10), "the daemon's subscriber never matched");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        // Five frames of one person: three seed the first class (min_class_size 3), two are
+        // recognised.
+        let (mut frames, mut twins) = (Vec::new(), Vec::new());
+        for _ in 0..5 {
+            publisher.put(image_msg(w, h, "rgb8", w * 3, &photo.data)).await.unwrap();
+            match swarm_reid_proto::decode(&next_bytes(&people).await).unwrap() {
+                Message::People(f) => frames.push(f),
+                other => panic!("{other:?}"),
+            }
+            twins.push(serde_json::from_slice::<PeopleFrame>(&next_bytes(&json).await).unwrap());
+        }
+        let mut replies = Vec::new();
+        for selector in ["swarm/3/identity/r3c0", "swarm/3/identity/r3c0?format=json", "swarm/3/identity/r7c7", "swarm/3/identity/someone"] {
+            let got = s.get(selector).await.unwrap();
+            let mut answers = Vec::new();
+            while let Ok(r) = got.recv_async().await {
+                answers.push(r.result().map(|s| s.payload().to_bytes().to_vec()).map_err(|e| e.payload().try_to_string().unwrap_or_default().to_string()));
+            }
+            replies.push(answers);
+        }
+        s.close().await.unwrap();
+        (frames, twins, replies)
+    });
+    let page = wait_page(&url, Duration::from_secs(10), |p| {
+        metric(p, "swarmreid_identity_queries_total", "result=\"malformed\"") >= 1.0
+    });
+    stop(child);
+    assert_eq!(frames, twins, "the JSON twin carries the same frames");
+    let seqs: Vec<u64> = frames.iter().map(|f| f.seq).collect();
+    assert_eq!(seqs, [1, 2, 3, 4, 5]);
+    let first_class = ClassKey { origin: 3, counter: 0 };
+    for (i, f) in frames.iter().enumerate() {
+        assert_eq!((f.robot, f.pose.x_m, f.pose.y_m), (3, 1.5, -2.0), "{f:?}");
+        assert_eq!(f.people.len(), 1, "one person a frame: {f:?}");
+        let p = &f.people[0];
+        let [x1, y1, x2, y2] = p.bbox.expect("a camera frame's box");
+        assert!(0.0 <= x1 && x1 < x2 && x2 <= w as f32 && 0.0 <= y1 && y1 < y2 && y2 <= h as f32, "{p:?}");
+        assert_eq!(p.track, None, "no tracker in this build's camera mode");
+        if i < 3 {
+            assert_eq!(p.decision, PersonDecision::Initialising { taken: true }, "frame {i}");
+        } else {
+            let PersonDecision::Accepted { class, swarm_id, confidence, .. } = p.decision else {
+                panic!("frame {i}: {p:?}")
+            };
+            assert_eq!((class, swarm_id), (first_class, first_class));
+            assert!((0.0..=1.0).contains(&confidence), "{confidence}");
+        }
+    }
+    // r3c0, in postcard then JSON: seen last in frame 5, twice accepted, its class's size.
+    let sighting = match &replies[0][..] {
+        [Ok(bytes)] => match swarm_reid_proto::decode(bytes).unwrap() {
+            Message::Sighting(s) => s,
+            other => panic!("{other:?}"),
+        },
+        other => panic!("{other:?}"),
+    };
+    assert_eq!(
+        (sighting.robot, sighting.swarm_id, sighting.class, sighting.sightings),
+        (3, first_class, first_class, 2)
+    );
+    assert_eq!(sighting.seen_at_us, frames[4].now_us);
+    assert_eq!(sighting.bbox, frames[4].people[0].bbox);
+    assert!(sighting.class_size >= 3, "{sighting:?}");
+    let [Ok(json)] = &replies[1][..] else { panic!("{:?}", replies[1]) };
+    assert_eq!(serde_json::from_slice::<swarm_reid_proto::Sighting>(json).unwrap(), sighting);
+    assert!(replies[2].is_empty(), "an identity never seen: no answer, {:?}", replies[2]);
+    let [Err(why)] = &replies[3][..] else { panic!("{:?}", replies[3]) };
+    assert!(why.contains("not a swarm id"), "{why}");
+    for (result, n) in [("answered", 2.0), ("unknown_id", 1.0), ("malformed", 1.0)] {
+        assert_eq!(metric(&page, "swarmreid_identity_queries_total", &format!("result=\"{result}\"")), n, "{page}");
+    }
+    assert_eq!(metric(&page, "swarmreid_people_frames_total", "result=\"published\""), 5.0);
+    assert_eq!(metric(&page, "swarmreid_people_frames_total", "result=\"dropped\""), 0.0);
+}
+
 #[test]
 fn under_load_the_frame_queue_drops_the_oldest_frames_and_counts_them() {
     let dir = scratch("camera-load");
@@ -248,7 +350,8 @@ fn under_load_the_frame_queue_drops_the_oldest_frames_and_counts_them() {
 fn two_camera_daemons_meet_and_exchange_on_the_wall_clock() {
     let dir = scratch("camera-pair");
     let photo = cache().join("photos/guggenheim-bilbao.jpg");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = || std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let endpoints = [format!("tcp/127.0.0.1:{}", port()), format!("tcp/127.0.0.1:{}", port())];
     let mut started = Vec::new();
     for robot in [3u32, 4] {
         let frames = dir.join(format!("frames-{robot}"));
@@ -256,18 +359,20 @@ fn two_camera_daemons_meet_and_exchange_on_the_wall_clock() {
         for i in 0..5 {
             std::fs::copy(&photo, frames.join(format!("{i}.jpg"))).unwrap();
         }
+        // The frames over and over: the people frames after the meeting show the swarm id the
+        // two agreed on.
         let source = format!(
-            "kind = \"images\"\nfolder = \"{}\"\nrate_hz = 10.0\nqueue = 8\nbeacon_every_secs = 0.2",
+            "kind = \"images\"\nfolder = \"{}\"\nrate_hz = 5.0\nrepeat = true\nqueue = 8\nbeacon_every_secs = 0.2",
             frames.display()
         );
         let node = "[node]\nexchange_period_secs = 0.5\npeer_timeout_secs = 3.0";
         let cfg = config_of(&dir, robot, &source, node);
-        // Robot 3 listens on a known port, robot 4 dials it.
-        let zenoh = if robot == 3 {
-            vec!["--listen".to_string(), format!("tcp/127.0.0.1:{port}")]
-        } else {
-            vec!["--connect".to_string(), format!("tcp/127.0.0.1:{port}")]
-        };
+        // Each listens on a known port; robot 4 dials robot 3 (one side dials).
+        let i = (robot - 3) as usize;
+        let mut zenoh = vec!["--listen".to_string(), endpoints[i].clone()];
+        if robot == 4 {
+            zenoh.extend(["--connect".to_string(), endpoints[0].clone()]);
+        }
         let args: Vec<&str> = zenoh.iter().map(String::as_str).collect();
         started.push(start(&cfg, &args));
     }
@@ -291,9 +396,15 @@ fn two_camera_daemons_meet_and_exchange_on_the_wall_clock() {
             })
         })
         .collect();
+    // Both publish the person under one swarm id: the smaller class key of the two.
+    let agreed = last_swarm_ids(&endpoints, &[3, 4], Duration::from_secs(30), |ids| {
+        ids.len() == 2 && ids.values().all(|k| Some(k) == ids.get(&3))
+    });
     for (child, _) in started {
         stop(child);
     }
+    assert_eq!(agreed.len(), 2, "{agreed:?}");
+    assert!(agreed.values().all(|k| k.origin == 3), "one swarm id, robot 3's (the smaller): {agreed:?}");
     let offered: f64 = pages
         .iter()
         .map(|p| metric(p, "swarmreid_exchange_messages_total", "direction=\"out\",kind=\"offer\",result=\"ok\""))
@@ -310,7 +421,56 @@ fn two_camera_daemons_meet_and_exchange_on_the_wall_clock() {
     }
 }
 
+/// A test's own zenoh peer, dialling `endpoints` (the daemons never dial it).
+async fn session_to(endpoints: &[String]) -> zenoh::Session {
+    let mut zc = zenoh::Config::default();
+    zc.insert_json5("mode", r#""peer""#).unwrap();
+    zc.insert_json5("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#).unwrap();
+    zc.insert_json5("connect/endpoints", &serde_json::to_string(endpoints).unwrap()).unwrap();
+    zc.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    zc.insert_json5("scouting/gossip/enabled", "false").unwrap();
+    zenoh::open(zc).await.unwrap()
+}
+
+/// Watch the people frames of `robots` until `done` holds of each robot's latest accepted
+/// swarm id (at most `within`); those ids.
+fn last_swarm_ids(
+    endpoints: &[String],
+    robots: &[u32],
+    within: Duration,
+    done: impl Fn(&std::collections::BTreeMap<u32, swarm_reid_proto::ClassKey>) -> bool,
+) -> std::collections::BTreeMap<u32, swarm_reid_proto::ClassKey> {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    rt.block_on(async {
+        let s = session_to(endpoints).await;
+        let sub = s.declare_subscriber(swarm_reid_proto::keys::PEOPLE_ALL).await.unwrap();
+        let mut last = std::collections::BTreeMap::new();
+        let t0 = Instant::now();
+        while t0.elapsed() < within && !done(&last) {
+            let Ok(Ok(sample)) = tokio::time::timeout(Duration::from_secs(1), sub.recv_async()).await else { continue };
+            let Ok(swarm_reid_proto::Message::People(f)) = swarm_reid_proto::decode(&sample.payload().to_bytes())
+            else {
+                panic!("not a people frame on {}", sample.key_expr())
+            };
+            assert!(robots.contains(&f.robot), "{f:?}");
+            for p in &f.people {
+                if let swarm_reid_proto::PersonDecision::Accepted { swarm_id, .. } = p.decision {
+                    last.insert(f.robot, swarm_id);
+                }
+            }
+        }
+        s.close().await.unwrap();
+        last
+    })
+}
+
 type Beacons = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+/// The payload of the next sample on `sub` (within 30 s).
+async fn next_bytes(sub: &Beacons) -> Vec<u8> {
+    let got = tokio::time::timeout(Duration::from_secs(30), sub.recv_async()).await;
+    got.expect("a sample within 30 s").unwrap().payload().to_bytes().to_vec()
+}
 
 /// The x of the next beacon on `beacons` (within 5 s).
 async fn next_x(beacons: &Beacons) -> f64 {

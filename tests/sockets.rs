@@ -18,6 +18,8 @@ fn four_daemons_equal_the_in_process_swarm() {
     let cfg = short(4, 240.0);
     let (sockets, local) = both_modes(&cfg, "equal");
     assert!(local.meetings > 0 && local.offers > 0, "{local:?}");
+    // The daemons' published decisions (their people frames) score exactly as the nodes'.
+    assert!(local.id_decisions > 0 && local.swarm_id_correct.is_some_and(|c| c > 0.5), "{local:?}");
     assert_eq!(sockets, local);
 }
 
@@ -44,6 +46,7 @@ fn both_modes(cfg: &RunConfig, tag: &str) -> (swarm_reid_sim::report::RunReport,
     let socket_galleries = fleet.snapshots();
     let stats = fleet.shutdown();
     assert!(stats.dead.is_empty(), "{stats:?}");
+    assert_eq!((stats.people_frames_missing, stats.people_frames_malformed), (0, 0), "{stats:?}");
 
     let mut world = World::new(cfg.world.clone(), cfg.seed);
     let mut local = InProcessFleet::new(cfg, poses);

@@ -18,8 +18,8 @@ use anyhow::Context;
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
 use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use swarm_reid_core::Traffic;
 use swarm_reid_core::{GallerySnapshot, Pose, RobotId, SimTime};
@@ -649,6 +649,7 @@ impl Fleet for SocketFleet {
         close_meetings(&mut self.open, now)
     }
 
+    #[allow(clippy::disallowed_methods)] // a bounded wall-clock wait for frames in flight
     fn identities(&mut self) -> Vec<Identified> {
         // Each acknowledged step's frame was queued before its ack; it arrives within moments
         // unless zenoh dropped it (people frames yield to the lockstep's messages).
