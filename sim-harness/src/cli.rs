@@ -400,11 +400,21 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
     let cfg = run_config(&args)?;
     let bar = indicatif::ProgressBar::new(1000);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} run [{bar:40}] {percent}% ({eta})")
+        indicatif::ProgressStyle::with_template("{spinner} run [{bar:30}] {percent}% ({eta}) {msg}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
+    let show = |p: &swarm::Progress| {
+        bar.set_position((p.fraction * 1000.0) as u64);
+        let classes = p.classes.map_or("-".to_owned(), |c| format!("{c:.1}"));
+        bar.set_message(format!(
+            "t {:.0} s, classes/robot {classes}, {} meetings, {:.1} MB offered",
+            p.sim_secs,
+            p.meetings,
+            p.bytes as f64 / 1e6
+        ));
+    };
     let r = if args.inprocess {
-        swarm::run(&cfg, |f| bar.set_position((f * 1000.0) as u64))
+        swarm::run(&cfg, show)
     } else {
         if !(args.ack_timeout > 0.0 && args.ack_timeout.is_finite()) {
             anyhow::bail!("--ack-timeout must be a positive number of seconds");
@@ -435,7 +445,7 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
                     }
                 })
             },
-            |f| bar.set_position((f * 1000.0) as u64),
+            show,
         );
         if args.run_dir.is_none() {
             let _ = std::fs::remove_dir_all(&run_dir);
@@ -500,6 +510,17 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         None => writeln!(stdout, "published swarm ids correct - (no accepted decision)")?,
     }
     writeln!(stdout, "queries           {} of {} observations", r.queries, r.observations + r.queries as u64)?;
+    for i in &r.initialising {
+        if i.waiting > 0 {
+            writeln!(
+                stdout,
+                "robot {}: still initialising, {} samples in candidate classes and no class yet (it recognises no one)",
+                i.robot, i.waiting
+            )?;
+        } else {
+            writeln!(stdout, "robot {}: no class (it saw no one it could keep)", i.robot)?;
+        }
+    }
     if let Some(s) = &r.sockets {
         writeln!(stdout, "step latency      p50 {:.2} ms, p99 {:.2} ms", s.step_p50_ms, s.step_p99_ms)?;
         let rss: Vec<String> = s.daemon_peak_rss_mb.iter().map(|m| format!("{m:.0}")).collect();

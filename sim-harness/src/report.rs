@@ -16,6 +16,14 @@ pub struct CurvePoint {
     pub strict_map: f64,
 }
 
+/// A robot whose gallery has no class at the end of a run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Initialising {
+    pub robot: u32,
+    /// Samples waiting in its candidate classes.
+    pub waiting: usize,
+}
+
 /// The figures of one run. Timing fields aside, a pure function of the config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunReport {
@@ -101,6 +109,10 @@ pub struct RunReport {
     /// The same per robot.
     #[serde(default)]
     pub swarm_id_correct_by_robot: Vec<Option<f64>>,
+    /// Robots that ended the run with no class: still initialising (or never saw anyone). Their
+    /// CMC and mAP are 0 because they recognise nobody yet, not because they confuse people.
+    #[serde(default)]
+    pub initialising: Vec<Initialising>,
     pub curve: Vec<CurvePoint>,
     #[serde(skip)]
     pub meeting_log: Vec<MeetingRecord>,

@@ -345,6 +345,35 @@ pub fn swarm_id_agreement(snapshots: &[GallerySnapshot], galleries: &[LabelledGa
 mod tests {
     use super::*;
 
+    #[test]
+    fn published_swarm_ids_are_scored_against_each_persons_majority_id() {
+        use crate::fleet::Identified;
+        use swarm_reid_core::ClassKey;
+        let k = |o: u32, c: u32| ClassKey { origin: RobotId(o), counter: c };
+        // Observations 1-4 of person 7 (robots 0 and 1), 5-6 of person 8, 9 a false positive.
+        let truth: Truth = [(0, 1, 7), (0, 2, 7), (1, 3, 7), (1, 4, 7), (0, 5, 8), (1, 6, 8), (1, 9, -1)]
+            .into_iter()
+            .map(|(r, o, p)| ((RobotId(r), ObservationId(o)), p))
+            .collect();
+        let id = |robot: u32, observation: u64, swarm_id: ClassKey| Identified { robot, observation, swarm_id };
+        let ids = [
+            id(0, 1, k(0, 0)),
+            id(0, 2, k(0, 0)),
+            id(1, 3, k(0, 0)),
+            id(1, 4, k(1, 0)), // the minority id of person 7
+            id(0, 5, k(1, 1)), // person 8: a tie, the smaller id wins
+            id(1, 6, k(0, 3)),
+            id(1, 9, k(0, 0)),  // no person: not scored
+            id(1, 99, k(0, 0)), // not a true detection: not scored
+        ];
+        let c = id_correctness(&ids, &truth, 3);
+        assert_eq!(c.decisions, [3, 3, 0]);
+        assert_eq!(c.correct, [2, 2, 0]);
+        assert_eq!(c.fraction(), Some(4.0 / 6.0));
+        assert_eq!(c.by_robot(), [Some(2.0 / 3.0), Some(2.0 / 3.0), None]);
+        assert_eq!(id_correctness(&[], &truth, 2).fraction(), None);
+    }
+
     fn gallery(rows: &[([f32; 2], i64)]) -> LabelledGallery {
         LabelledGallery {
             dim: 2,

@@ -3,21 +3,34 @@
 //! is the one loop both fleets ([`crate::fleet`]) use.
 
 use crate::fleet::{Fleet, InProcessFleet, MeetingRecord, RobotStep, SocketFleet, SocketOptions};
-use crate::report::{CurvePoint, RunReport};
+use crate::report::{CurvePoint, Initialising, RunReport};
 use crate::run_config::RunConfig;
 use crate::score::{self, Query, QueryPlan, Truth};
 use crate::world::World;
 use swarm_reid_core::Pose;
 
-/// Run one experiment. `progress` gets the fraction done.
+/// Where a run is, for a progress line.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Progress {
+    pub fraction: f64,
+    pub sim_secs: f64,
+    /// Mean classes per robot at the last evaluation (`None` before the first).
+    pub classes: Option<f64>,
+    /// Meetings ended so far.
+    pub meetings: usize,
+    /// Offer bytes delivered so far.
+    pub bytes: u64,
+}
+
+/// Run one experiment. `progress` hears where it is every 50 steps.
 #[allow(clippy::disallowed_methods)] // wall-clock timing of the run is reported, never used
-pub fn run(cfg: &RunConfig, progress: impl FnMut(f64)) -> RunReport {
+pub fn run(cfg: &RunConfig, progress: impl FnMut(&Progress)) -> RunReport {
     run_planned(cfg, &QueryPlan::of(cfg), progress)
 }
 
 /// [`run`] with the query plan given (the grid counts each world once for all its runs).
 #[allow(clippy::disallowed_methods)] // wall-clock timing of the run is reported, never used
-pub fn run_planned(cfg: &RunConfig, plan: &QueryPlan, mut progress: impl FnMut(f64)) -> RunReport {
+pub fn run_planned(cfg: &RunConfig, plan: &QueryPlan, mut progress: impl FnMut(&Progress)) -> RunReport {
     let started = std::time::Instant::now();
     let mut world = World::new(cfg.world.clone(), cfg.seed);
     let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
@@ -33,7 +46,7 @@ pub fn run_sockets(
     cfg: &RunConfig,
     opts: SocketOptions,
     started: impl FnOnce(&[String]),
-    mut progress: impl FnMut(f64),
+    mut progress: impl FnMut(&Progress),
 ) -> anyhow::Result<RunReport> {
     let t0 = std::time::Instant::now();
     let mut world = World::new(cfg.world.clone(), cfg.seed);
@@ -46,7 +59,12 @@ pub fn run_sockets(
 }
 
 /// The world loop over any [`Fleet`].
-pub fn drive(cfg: &RunConfig, world: &mut World, fleet: &mut dyn Fleet, progress: &mut dyn FnMut(f64)) -> RunReport {
+pub fn drive(
+    cfg: &RunConfig,
+    world: &mut World,
+    fleet: &mut dyn Fleet,
+    progress: &mut dyn FnMut(&Progress),
+) -> RunReport {
     drive_planned(cfg, &QueryPlan::of(cfg), world, fleet, progress)
 }
 
@@ -56,7 +74,7 @@ pub fn drive_planned(
     plan: &QueryPlan,
     world: &mut World,
     fleet: &mut dyn Fleet,
-    progress: &mut dyn FnMut(f64),
+    progress: &mut dyn FnMut(&Progress),
 ) -> RunReport {
     let steps = score::steps(cfg);
     let eval_every = ((cfg.eval_every_secs / cfg.world.dt_secs).round() as u64).max(1);
@@ -66,6 +84,7 @@ pub fn drive_planned(
     let mut meetings: Vec<MeetingRecord> = Vec::new();
     let mut curve = Vec::new();
     let mut observations = 0u64;
+    let mut classes = None;
     for step in 1..=steps {
         let frames = world.step();
         let now = world.now();
@@ -93,6 +112,7 @@ pub fn drive_planned(
             let stride = seen.len().div_ceil(cfg.curve_queries).max(1);
             let sub: Vec<&Query> = seen.into_iter().step_by(stride).collect();
             let s = score::score(&galleries, &sub);
+            classes = Some(snaps.iter().map(|g| g.classes.len()).sum::<usize>() as f64 / snaps.len().max(1) as f64);
             curve.push(CurvePoint {
                 t_secs: now.as_secs_f64(),
                 cmc1: s.cmc_at(1),
@@ -102,7 +122,13 @@ pub fn drive_planned(
             });
         }
         if step % 50 == 0 {
-            progress(step as f64 / steps as f64);
+            progress(&Progress {
+                fraction: step as f64 / steps as f64,
+                sim_secs: now.as_secs_f64(),
+                classes,
+                meetings: meetings.len(),
+                bytes: fleet.traffic().offer_bytes,
+            });
         }
     }
     let end = world.now();
@@ -176,6 +202,11 @@ pub fn drive_planned(
         id_decisions: ids.decisions.iter().sum(),
         swarm_id_correct: ids.fraction(),
         swarm_id_correct_by_robot: ids.by_robot(),
+        initialising: snaps
+            .iter()
+            .filter(|g| g.classes.is_empty())
+            .map(|g| Initialising { robot: g.robot.0, waiting: g.pending })
+            .collect(),
         curve,
         meeting_log: meetings,
         hits: s.hits.clone(),

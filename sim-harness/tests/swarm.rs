@@ -288,3 +288,25 @@ fn merged_shards_equal_the_unsharded_grid() {
     let twice = merge(&[&parts[0], &parts[0], &parts[1], &parts[2]]);
     assert!(String::from_utf8_lossy(&twice.stderr).contains("appears twice"));
 }
+
+/// A run that ends before a robot leaves initialisation says so, robot by robot, instead of
+/// a silent score of 0; the progress callback hears the simulated time, meetings and bytes.
+#[test]
+fn robots_still_initialising_are_reported_and_progress_is_told() {
+    let mut cfg = short(Strategy::None);
+    cfg.duration_secs = 60.0;
+    // 15 people and a minute: 12 classes of 10 samples are out of reach.
+    cfg.gallery.min_classes = 12;
+    let mut seen = Vec::new();
+    let r = swarm::run(&cfg, |p| seen.push(*p));
+    assert_eq!(r.initialising.len(), 3, "{:?}", r.initialising);
+    assert!(r.initialising.iter().all(|i| i.waiting > 0), "{:?}", r.initialising);
+    assert_eq!(r.strict_cmc1, 0.0);
+    assert!(
+        !seen.is_empty() && seen.windows(2).all(|w| w[0].fraction < w[1].fraction && w[0].sim_secs < w[1].sim_secs)
+    );
+    // With the run's own defaults, every robot is out of initialisation by the end.
+    let done = swarm::run(&RunConfig { duration_secs: 240.0, ..short(Strategy::Both) }, |_| {});
+    assert!(done.initialising.is_empty(), "{:?}", done.initialising);
+    assert!(done.id_decisions > 0 && done.swarm_id_correct.is_some());
+}
