@@ -59,7 +59,7 @@ fn a_killed_daemon_is_reported_the_run_finishes_and_it_resumes_from_its_snapshot
     let t0 = Instant::now();
     let mut killed = false;
     let report = swarm::drive(&cfg, &mut world, &mut fleet, &mut |f| {
-        if f >= 0.5 && !killed {
+        if f.fraction >= 0.5 && !killed {
             // Past at least two snapshot periods (1 s each) of wall time.
             if let Some(wait) = Duration::from_millis(2500).checked_sub(t0.elapsed()) {
                 std::thread::sleep(wait);
