@@ -54,6 +54,8 @@ min_class_size = 3
 
 [perception]
 onnx_runtime = "{ort}"
+# Every frame a sample (the tests count them); one test sets an interval.
+sample_every_secs = 0.0
 
 [perception.detector]
 model = "{det}"
@@ -283,7 +285,7 @@ fn a_camera_daemon_publishes_its_people_and_answers_identity_queries() {
         let p = &f.people[0];
         let [x1, y1, x2, y2] = p.bbox.expect("a camera frame's box");
         assert!(0.0 <= x1 && x1 < x2 && x2 <= w as f32 && 0.0 <= y1 && y1 < y2 && y2 <= h as f32, "{p:?}");
-        assert_eq!(p.track, None, "no tracker in this build's camera mode");
+        assert_eq!(p.track, Some(1), "one person standing still: one track, confirmed on the first frame");
         if i < 3 {
             assert_eq!(p.decision, PersonDecision::Initialising { taken: true }, "frame {i}");
         } else {
@@ -319,6 +321,28 @@ fn a_camera_daemon_publishes_its_people_and_answers_identity_queries() {
     }
     assert_eq!(metric(&page, "swarmreid_people_frames_total", "result=\"published\""), 5.0);
     assert_eq!(metric(&page, "swarmreid_people_frames_total", "result=\"dropped\""), 0.0);
+}
+
+/// With `sample_every_secs`, a person the tracker follows gives one sample per interval: six
+/// frames of one standing person, one sample.
+#[test]
+fn a_tracked_person_gives_one_sample_per_interval() {
+    let dir = scratch("camera-sampling");
+    let frames = dir.join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let photo = cache().join("photos/guggenheim-bilbao.jpg");
+    for i in 0..6 {
+        std::fs::copy(&photo, frames.join(format!("frame-{i:03}.jpg"))).unwrap();
+    }
+    let source = format!("kind = \"images\"\nfolder = \"{}\"\nrate_hz = 10.0\nqueue = 8", frames.display());
+    let (child, ready) = start(&config(&dir, &source), &["--set", "perception.sample_every_secs=60.0"]);
+    let url = ready["ready"]["metrics_url"].as_str().unwrap().to_string();
+    let page = wait_page(&url, Duration::from_secs(90), |p| metric(p, "swarmreid_frames_ingested_total", "") >= 6.0);
+    stop(child);
+    assert_eq!(metric(&page, "swarmreid_frames_ingested_total", ""), 6.0, "{page}");
+    assert_eq!(metric(&page, "swarmreid_detections_total", ""), 6.0);
+    assert_eq!(metric(&page, "swarmreid_observations_ingested_total", ""), 1.0, "one track, one sample");
+    assert_eq!(metric(&page, "swarmreid_people_frames_total", "result=\"published\""), 6.0, "every frame told");
 }
 
 #[test]

@@ -51,6 +51,9 @@ pub enum PersonDecision {
     Filtered,
     /// Invalid input (the reason is a metrics label of the core's).
     Rejected { reason: String },
+    /// Not made a sample: its track gave one within `perception.sample_every_secs` and its
+    /// view has not changed. `swarm_id`: the identity the track's last accepted sample got.
+    Tracked { swarm_id: Option<ClassKey> },
 }
 
 /// Where and when this robot last saw an identity: the answer of `swarm/<r>/identity/<id>`.

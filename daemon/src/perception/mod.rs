@@ -5,10 +5,13 @@
 //! Everything here is blocking and CPU-heavy: the daemon runs it on a thread of its own, never
 //! on the async loop. Each stage is timed ([`Timings`]) for the metrics and the benchmark.
 
+pub mod assign;
 pub mod detect;
 pub mod draw;
 pub mod frame;
+pub mod kalman;
 pub mod onnx;
+pub mod track;
 
 use detect::{DecodeParams, Detection, LayoutChoice, OutputShape};
 use frame::{BoxXyxy, Letterbox, Normalize, Rgb};
@@ -40,6 +43,11 @@ pub struct PerceptionConfig {
     pub spin: bool,
     pub detector: DetectorConfig,
     pub embedder: EmbedderConfig,
+    pub tracker: track::TrackerConfig,
+    /// At most one sample per track in this many seconds, unless its view changes (visible
+    /// joints by 3 or more, or the box's aspect ratio by more than a quarter): a camera at
+    /// 15 fps would otherwise fill the gallery with near-copies. 0: every detection is a sample.
+    pub sample_every_secs: f64,
 }
 
 /// `[perception.detector]`.
@@ -81,6 +89,8 @@ impl Default for PerceptionConfig {
             spin: true,
             detector: DetectorConfig::default(),
             embedder: EmbedderConfig::default(),
+            tracker: track::TrackerConfig::default(),
+            sample_every_secs: 0.5,
         }
     }
 }
@@ -123,6 +133,8 @@ impl PerceptionConfig {
         c.range("embedder.height", e.height as f64, 8.0, 2048.0);
         c.range("embedder.width", e.width as f64, 8.0, 2048.0);
         c.range("embedder.batch", e.batch as f64, 1.0, 1024.0);
+        self.tracker.check(c);
+        c.range("sample_every_secs", self.sample_every_secs, 0.0, 3_600.0);
     }
 
     fn settings(&self) -> onnx::PoolSettings {

@@ -15,8 +15,9 @@ use crate::config::DaemonConfig;
 use crate::ingest::{self, FrameQueue, Pixels, RawFrame, SourceKind};
 use crate::metrics::{Metrics, ReasonLabel};
 use anyhow::Context;
+use std::collections::HashMap;
 use std::sync::Arc;
-use swarm_reid_core::{Observation, ObservationId, Outgoing, Pose, RobotId, SampleMeta, SimTime};
+use swarm_reid_core::{Decision, Observation, ObservationId, Outgoing, Pose, RobotId, SampleMeta, SimTime};
 use swarm_reid_proto::{self as wire, Message, convert};
 use tokio::sync::mpsc;
 use tokio::time::Instant;
@@ -30,11 +31,43 @@ pub struct Camera {
     pose: Pose,
     beacons_sent: u64,
     frames_done: u64,
+    /// `perception.sample_every_secs`, in microseconds.
+    sample_every_us: u64,
+    /// The last sample of each live track.
+    tracks: HashMap<u64, LastSample>,
 }
 
+/// What a track's last sample looked like, and the identity it got.
+#[derive(Clone, Copy, Debug)]
+struct LastSample {
+    at: SimTime,
+    aspect: f32,
+    joints: u8,
+    swarm_id: Option<wire::ClassKey>,
+}
+
+/// A track not seen for this long is forgotten (its next box is a sample again).
+const TRACK_MEMORY_US: u64 = 60_000_000;
+
 impl Camera {
-    pub fn new(resumed_at: SimTime, pose: Pose) -> Camera {
-        Camera { clock: Clock { started: Instant::now(), base: resumed_at }, pose, beacons_sent: 0, frames_done: 0 }
+    pub fn new(resumed_at: SimTime, pose: Pose, sample_every_secs: f64) -> Camera {
+        Camera {
+            clock: Clock { started: Instant::now(), base: resumed_at },
+            pose,
+            beacons_sent: 0,
+            frames_done: 0,
+            sample_every_us: (sample_every_secs * 1e6) as u64,
+            tracks: HashMap::new(),
+        }
+    }
+
+    /// Whether a box of track `track` becomes a sample now: the track's first, one after the
+    /// interval, or one whose view changed (joints by 3 or more, aspect ratio by a quarter).
+    fn wants_sample(&self, now: SimTime, track: Option<u64>, aspect: f32, joints: u8) -> bool {
+        let Some(last) = track.and_then(|t| self.tracks.get(&t)) else { return true };
+        let due = now.0.saturating_sub(last.at.0) >= self.sample_every_us;
+        let view = joints.abs_diff(last.joints) >= 3 || (aspect / last.aspect.max(1e-6) - 1.0).abs() > 0.25;
+        due || view
     }
 }
 
@@ -88,45 +121,72 @@ impl Daemon {
         }
     }
 
-    /// A frame's people into the gallery, published with their decisions; then the offers that
-    /// are due.
+    /// A frame's people: the tracks' new samples into the gallery; every person published with
+    /// its decision (or its track's identity); then the offers that are due.
     async fn on_perceived(&mut self, now: SimTime, f: Perceived) {
+        let me = self.me;
         let Some(cam) = self.camera() else { return };
         cam.frames_done += 1;
+        cam.tracks.retain(|_, l| now.0.saturating_sub(l.at.0) < TRACK_MEMORY_US);
         let pose = cam.pose;
-        self.metrics.frames.inc();
-        let me = self.me;
         let mut seen = Vec::with_capacity(f.people.len());
-        // Ids unique across restarts (the clock goes on from the snapshot's time) and within a
-        // frame (at most MAX_DETECTIONS people).
-        let observations: Vec<Observation> = f
-            .people
-            .into_iter()
-            .enumerate()
-            .map(|(i, p)| {
-                let id = now.0 * crate::perception::MAX_DETECTIONS as u64 + i as u64;
-                let b = p.detection.bbox;
-                seen.push(Seen {
-                    observation: id,
-                    bbox: Some([b.x1, b.y1, b.x2, b.y2]),
-                    keypoints: p.detection.keypoints.iter().map(|k| [k.x, k.y, k.visibility]).collect(),
+        let mut observations = Vec::new();
+        // Per person: the index of its observation, or the identity its track already has.
+        let mut sampled: Vec<Result<usize, Option<wire::ClassKey>>> = Vec::with_capacity(f.people.len());
+        for (i, (p, track)) in f.people.into_iter().zip(f.tracks).enumerate() {
+            // Ids unique across restarts (the clock goes on from the snapshot's time) and within
+            // a frame (at most MAX_DETECTIONS people).
+            let id = now.0 * crate::perception::MAX_DETECTIONS as u64 + i as u64;
+            let b = p.detection.bbox;
+            let aspect = (b.x2 - b.x1) / (b.y2 - b.y1).max(1e-6);
+            seen.push(Seen {
+                observation: id,
+                bbox: Some([b.x1, b.y1, b.x2, b.y2]),
+                keypoints: p.detection.keypoints.iter().map(|k| [k.x, k.y, k.visibility]).collect(),
+                joints_visible: p.joints_visible,
+                track,
+            });
+            if !cam.wants_sample(now, track, aspect, p.joints_visible) {
+                sampled.push(Err(track.and_then(|t| cam.tracks.get(&t)).and_then(|l| l.swarm_id)));
+                continue;
+            }
+            if let Some(t) = track {
+                let swarm_id = cam.tracks.get(&t).and_then(|l| l.swarm_id);
+                cam.tracks.insert(t, LastSample { at: now, aspect, joints: p.joints_visible, swarm_id });
+            }
+            sampled.push(Ok(observations.len()));
+            observations.push(Observation {
+                embedding: p.embedding,
+                meta: SampleMeta {
+                    id: ObservationId(id),
+                    origin: RobotId(me),
                     joints_visible: p.joints_visible,
-                    track: None,
-                });
-                Observation {
-                    embedding: p.embedding,
-                    meta: SampleMeta {
-                        id: ObservationId(id),
-                        origin: RobotId(me),
-                        joints_visible: p.joints_visible,
-                        observed_at: now,
-                        track: None,
-                    },
+                    observed_at: now,
+                    track: track.map(swarm_reid_core::TrackId),
+                },
+            });
+        }
+        self.metrics.frames.inc();
+        tracing::debug!(frame = f.seq, people = seen.len(), samples = observations.len(), "frame");
+        let decisions = self.camera_step(now, pose, observations).await;
+        let Some(cam) = self.camera() else { return };
+        let mut published = Vec::with_capacity(sampled.len());
+        for (s, person) in sampled.iter().zip(&seen) {
+            published.push(match s {
+                Ok(k) => {
+                    let d = convert::decision_to_wire(&decisions[*k]);
+                    if let (wire::PersonDecision::Accepted { swarm_id, .. }, Some(t)) = (&d, person.track)
+                        && let Some(last) = cam.tracks.get_mut(&t)
+                    {
+                        last.swarm_id = Some(*swarm_id);
+                    }
+                    d
                 }
-            })
-            .collect();
-        tracing::debug!(frame = f.seq, people = observations.len(), "frame");
-        self.camera_step(now, pose, observations, Some(seen)).await;
+                Err(swarm_id) => wire::PersonDecision::Tracked { swarm_id: *swarm_id },
+            });
+        }
+        self.people.frame(now.0, convert::pose_to_wire(pose), seen, published);
+        self.update_gauges();
     }
 
     /// The beacon, and the node's step without observations (due offers, silent peers).
@@ -146,10 +206,12 @@ impl Daemon {
             digest,
         });
         self.publish_beacon(&beacon).await;
-        self.camera_step(now, pose, Vec::new(), None).await;
+        self.camera_step(now, pose, Vec::new()).await;
+        self.update_gauges();
     }
 
-    async fn camera_step(&mut self, now: SimTime, pose: Pose, observations: Vec<Observation>, seen: Option<Vec<Seen>>) {
+    /// The node's step on the wall clock: observations in, due offers out; its decisions.
+    async fn camera_step(&mut self, now: SimTime, pose: Pose, observations: Vec<Observation>) -> Vec<Decision> {
         self.last_now = now;
         let had = !observations.is_empty();
         self.metrics.observations.inc_by(observations.len() as u64);
@@ -160,9 +222,6 @@ impl Daemon {
             self.dirty = true;
         }
         self.count_decisions(&decisions);
-        if let Some(seen) = seen {
-            self.people.frame(now.0, convert::pose_to_wire(pose), seen, &decisions);
-        }
         let step = self.camera().map_or(0, |c| c.frames_done);
         let mut rest = Vec::new();
         for o in out {
@@ -180,7 +239,7 @@ impl Daemon {
             }
         }
         self.record_meetings(rest);
-        self.update_gauges();
+        decisions
     }
 }
 
@@ -256,9 +315,10 @@ pub async fn start(
             }
         });
     }
-    // The perception thread: blocking ONNX Runtime work, never on the async loop. It ends when
-    // the queue closes (at shutdown) or the loop is gone.
+    // The perception thread: blocking ONNX Runtime work, never on the async loop, and the
+    // tracker. It ends when the queue closes (at shutdown) or the loop is gone.
     let joints_total = cfg.gallery.joints_total;
+    let mut tracker = crate::perception::track::Tracker::new(cfg.perception.tracker.clone());
     let (tx, thread_metrics, thread_queue) = (tx.clone(), metrics.clone(), queue.clone());
     std::thread::Builder::new()
         .name("perception".into())
@@ -297,7 +357,9 @@ pub async fn start(
                                 .get_or_create(&ReasonLabel { reason: "bad_embedding" })
                                 .inc_by(out.bad_embeddings as u64);
                         }
-                        let done = Perceived { seq: f.seq, people: out.people };
+                        let boxes: Vec<_> = out.people.iter().map(|p| (p.detection.bbox, p.detection.score)).collect();
+                        let tracks = tracker.update(&boxes);
+                        let done = Perceived { seq: f.seq, people: out.people, tracks };
                         if tx.blocking_send(Event::Perceived(Box::new(done))).is_err() {
                             break;
                         }
@@ -318,4 +380,28 @@ pub async fn start(
         queue.close();
     });
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_track_is_sampled_once_per_interval_unless_its_view_changes() {
+        let mut cam = Camera::new(SimTime(0), Pose::default(), 1.0);
+        let s = |t: f64| SimTime((t * 1e6) as u64);
+        // Untracked boxes and a track's first box are always samples.
+        assert!(cam.wants_sample(s(0.0), None, 0.4, 17));
+        assert!(cam.wants_sample(s(0.0), Some(7), 0.4, 17));
+        cam.tracks.insert(7, LastSample { at: s(0.0), aspect: 0.4, joints: 17, swarm_id: None });
+        assert!(!cam.wants_sample(s(0.5), Some(7), 0.45, 15), "within the interval, same view");
+        assert!(cam.wants_sample(s(0.5), Some(7), 0.4, 14), "three joints fewer: a new view");
+        assert!(cam.wants_sample(s(0.5), Some(7), 0.55, 17), "turned sideways: a new view");
+        assert!(cam.wants_sample(s(1.0), Some(7), 0.4, 17), "the interval is over");
+        assert!(cam.wants_sample(s(0.1), Some(8), 0.4, 17), "another track");
+        // 0 s: every box is a sample.
+        let mut every = Camera::new(SimTime(0), Pose::default(), 0.0);
+        every.tracks.insert(7, LastSample { at: s(0.0), aspect: 0.4, joints: 17, swarm_id: None });
+        assert!(every.wants_sample(s(0.0), Some(7), 0.4, 17));
+    }
 }

@@ -54,6 +54,8 @@ impl Event {
 pub struct Perceived {
     pub seq: u64,
     pub people: Vec<crate::perception::Person>,
+    /// Each person's confirmed track (the perception thread's tracker).
+    pub tracks: Vec<Option<u64>>,
 }
 
 /// Refusals are counted every time and logged once per (kind, reason), so that a flood of bad

@@ -195,7 +195,7 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     let token = session.liveliness().declare_token(keys::alive(me)).await.map_err(|e| zerr("liveliness token", e))?;
 
     let mode = if free_running {
-        Mode::Camera(Camera::new(resumed_now, start_pose))
+        Mode::Camera(Camera::new(resumed_now, start_pose, cfg.perception.sample_every_secs))
     } else {
         // Step numbers belong to one run of the world; a resumed gallery joins the next run.
         Mode::Lockstep(Box::new(Lockstep::new(me, Duration::from_secs_f64(cfg.step_wait_secs))))

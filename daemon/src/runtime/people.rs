@@ -11,7 +11,7 @@
 use crate::metrics::{Metrics, ResultLabel};
 use std::collections::BTreeMap;
 use std::sync::Arc;
-use swarm_reid_core::{Decision, Engine};
+use swarm_reid_core::Engine;
 use swarm_reid_proto::convert;
 use swarm_reid_proto::{self as wire, ClassKey, Message, PeopleFrame, PersonDecision, Sighting, keys};
 use tokio::sync::mpsc;
@@ -103,18 +103,18 @@ impl People {
     }
 
     /// Publish one frame: `seen[i]` and `decisions[i]` are one person.
-    pub fn frame(&mut self, now_us: u64, pose: wire::Pose, seen: Vec<Seen>, decisions: &[Decision]) {
+    pub fn frame(&mut self, now_us: u64, pose: wire::Pose, seen: Vec<Seen>, decisions: Vec<PersonDecision>) {
         self.seq += 1;
         let people: Vec<wire::Person> = seen
             .into_iter()
             .zip(decisions)
-            .map(|(s, d)| wire::Person {
+            .map(|(s, decision)| wire::Person {
                 observation: s.observation,
                 bbox: s.bbox,
                 keypoints: s.keypoints,
                 joints_visible: s.joints_visible,
                 track: s.track,
-                decision: convert::decision_to_wire(d),
+                decision,
             })
             .collect();
         for p in &people {

@@ -124,7 +124,8 @@ impl Daemon {
         let (decisions, out) = self.node.on_step(now, pose, observations);
         self.dirty = true;
         self.count_decisions(&decisions);
-        self.people.frame(now.0, convert::pose_to_wire(pose), seen, &decisions);
+        let published = decisions.iter().map(convert::decision_to_wire).collect();
+        self.people.frame(now.0, convert::pose_to_wire(pose), seen, published);
         let mut offers: BTreeMap<u32, swarm_reid_core::Offer> = BTreeMap::new();
         let mut rest = Vec::new();
         for o in out {
