@@ -345,6 +345,84 @@ fn a_tracked_person_gives_one_sample_per_interval() {
     assert_eq!(metric(&page, "swarmreid_people_frames_total", "result=\"published\""), 6.0, "every frame told");
 }
 
+/// `sensor_msgs/CompressedImage` (image_transport's `<topic>/compressed`): jpeg and png frames
+/// are taken; an unsupported format, a corrupt jpeg and a truncated message are refused and
+/// counted by reason.
+#[test]
+fn a_daemon_takes_compressed_ros2_images_and_counts_what_it_refuses() {
+    let dir = scratch("camera-compressed");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let source = "kind = \"ros2\"\nros_domain = 0\ntopic = \"/robot3/camera/image_raw/compressed\"\nqueue = 8";
+    let (child, ready) = start(&config(&dir, source), &["--listen", &listen]);
+    let url = ready["ready"]["metrics_url"].as_str().unwrap().to_string();
+    let jpeg = std::fs::read(cache().join("photos/guggenheim-bilbao.jpg")).unwrap();
+    let small = image_small(&cache().join("photos/guggenheim-bilbao.jpg"));
+    let mut png = Vec::new();
+    image::RgbImage::from_raw(small.width as u32, small.height as u32, small.data.clone())
+        .unwrap()
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    let mut truncated = compressed_msg("jpeg", &jpeg);
+    truncated.truncate(100);
+    let messages = [
+        compressed_msg("jpeg", &jpeg),
+        compressed_msg("rgb8; png compressed rgb8", &png),
+        compressed_msg("h264", &jpeg),
+        compressed_msg("jpeg", b"\xff\xd8 not really a jpeg"),
+        truncated,
+    ];
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    rt.block_on(async {
+        let s = session_to(std::slice::from_ref(&listen)).await;
+        let key = "0/robot3/camera/image_raw/compressed/sensor_msgs::msg::dds_::CompressedImage_/RIHS01_0000";
+        let publisher = s.declare_publisher(key).await.unwrap();
+        let t0 = Instant::now();
+        while !publisher.matching_status().await.unwrap().matching() {
+            assert!(t0.elapsed() < Duration::from_secs(10), "the daemon's subscriber never matched");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        for m in messages {
+            publisher.put(m).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        s.close().await.unwrap();
+    });
+    let page = wait_page(&url, Duration::from_secs(60), |p| {
+        metric(p, "swarmreid_frames_ingested_total", "") >= 2.0
+            && metric(p, "swarmreid_frames_dropped_total", "reason=\"decode_error\"") >= 1.0
+    });
+    stop(child);
+    assert_eq!(metric(&page, "swarmreid_frames_ingested_total", ""), 2.0, "the jpeg and the png:\n{page}");
+    assert!(metric(&page, "swarmreid_detections_total", "") >= 2.0, "the person in both");
+    for (reason, n) in
+        [("unsupported_encoding", 1.0), ("decode_error", 1.0), ("malformed_cdr", 1.0), ("queue_full", 0.0)]
+    {
+        assert_eq!(metric(&page, "swarmreid_frames_dropped_total", &format!("reason=\"{reason}\"")), n, "{reason}");
+    }
+}
+
+/// `sensor_msgs/msg/CompressedImage` in little-endian CDR.
+fn compressed_msg(format: &str, data: &[u8]) -> Vec<u8> {
+    let mut b = vec![0u8, 1, 0, 0];
+    let u32_ = |b: &mut Vec<u8>, v: u32| {
+        while !(b.len() - 4).is_multiple_of(4) {
+            b.push(0);
+        }
+        b.extend(v.to_le_bytes());
+    };
+    u32_(&mut b, 1_765_000_000);
+    u32_(&mut b, 0);
+    for s in ["camera", format] {
+        u32_(&mut b, s.len() as u32 + 1);
+        b.extend(s.as_bytes());
+        b.push(0);
+    }
+    u32_(&mut b, data.len() as u32);
+    b.extend(data);
+    b
+}
+
 #[test]
 fn under_load_the_frame_queue_drops_the_oldest_frames_and_counts_them() {
     let dir = scratch("camera-load");

@@ -18,7 +18,7 @@ pub enum CdrError {
     Malformed(String),
     #[error("encapsulation {0:#06x} is not plain CDR (0x0000 or 0x0001)")]
     Encapsulation(u16),
-    #[error("image encoding {0:?} is not supported (rgb8, bgr8, mono8)")]
+    #[error("image encoding {0:?} is not supported (rgb8, bgr8, mono8; compressed: jpeg, png)")]
     Encoding(String),
     #[error(transparent)]
     Frame(#[from] FrameErrorEq),
@@ -173,6 +173,37 @@ pub fn decode_image(bytes: &[u8]) -> Result<Image, CdrError> {
 }
 
 /// A planar pose from a `geometry_msgs/msg/PoseStamped` in CDR: x, y and the yaw.
+/// A `sensor_msgs/msg/CompressedImage`: its stamp, frame and format, and the still-encoded
+/// bytes (the perception thread decodes them, timed as its decode stage).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CompressedImage {
+    pub stamp_ns: i64,
+    pub frame_id: String,
+    pub format: String,
+    pub data: Vec<u8>,
+}
+
+/// Decode a `sensor_msgs/msg/CompressedImage` (header, format, data). Only jpeg and png are
+/// taken: image_transport writes `jpeg` or `png`, or `<encoding>; jpeg compressed <encoding>`
+/// (`compressed_image_transport`); depth (`compressedDepth`) and video codecs are refused as
+/// unsupported.
+pub fn decode_compressed_image(bytes: &[u8]) -> Result<CompressedImage, CdrError> {
+    let mut r = Reader::new(bytes)?;
+    let (stamp_ns, frame_id) = header(&mut r)?;
+    let format = r.string("format")?;
+    let data = r.bytes("data")?.to_vec();
+    let lower = format.to_ascii_lowercase();
+    let codec = lower.rsplit(';').next().unwrap_or("").trim();
+    let supported = ["jpeg", "jpg", "png"].iter().any(|c| codec == *c || codec.starts_with(&format!("{c} compressed")));
+    if !supported || lower.contains("compresseddepth") {
+        return Err(CdrError::Encoding(format));
+    }
+    if data.is_empty() {
+        return Err(CdrError::Malformed("empty compressed image".into()));
+    }
+    Ok(CompressedImage { stamp_ns, frame_id, format, data })
+}
+
 pub fn decode_pose_stamped(bytes: &[u8]) -> Result<(f64, f64, f64), CdrError> {
     let mut r = Reader::new(bytes)?;
     header(&mut r)?;
@@ -194,6 +225,7 @@ pub fn rmw_zenoh_key(domain: u32, topic: &str, dds_type: &str) -> String {
 
 /// The DDS type names of the messages read here.
 pub const IMAGE_TYPE: &str = "sensor_msgs::msg::dds_::Image_";
+pub const COMPRESSED_IMAGE_TYPE: &str = "sensor_msgs::msg::dds_::CompressedImage_";
 pub const POSE_STAMPED_TYPE: &str = "geometry_msgs::msg::dds_::PoseStamped_";
 
 #[cfg(test)]
@@ -250,6 +282,36 @@ pub(crate) mod tests {
         m.u32(step);
         m.bytes(data);
         m.buf
+    }
+
+    fn compressed_msg(format: &str, data: &[u8]) -> Vec<u8> {
+        let mut m = Writer::new(true);
+        m.u32(1_765_000_000);
+        m.u32(7);
+        m.string("cam");
+        m.string(format);
+        m.bytes(data);
+        m.buf
+    }
+
+    #[test]
+    fn compressed_images_keep_their_bytes_and_odd_formats_are_refused() {
+        for format in ["jpeg", "png", "rgb8; jpeg compressed bgr8", "bgr8; png compressed bgr8", "JPEG"] {
+            let c = decode_compressed_image(&compressed_msg(format, b"\xff\xd8 bytes")).unwrap();
+            assert_eq!(
+                (c.stamp_ns, c.frame_id.as_str(), c.format.as_str()),
+                (1_765_000_000_000_000_007, "cam", format)
+            );
+            assert_eq!(c.data, b"\xff\xd8 bytes");
+        }
+        for format in ["theora", "h264", "16UC1; compressedDepth png", "", "tiff"] {
+            let e = decode_compressed_image(&compressed_msg(format, b"x")).unwrap_err();
+            assert_eq!(e.reason(), "unsupported_encoding", "{format:?}: {e}");
+        }
+        assert_eq!(decode_compressed_image(&compressed_msg("jpeg", b"")).unwrap_err().reason(), "malformed_cdr");
+        let mut cut = compressed_msg("jpeg", &[1; 64]);
+        cut.truncate(cut.len() - 10);
+        assert_eq!(decode_compressed_image(&cut).unwrap_err().reason(), "malformed_cdr");
     }
 
     #[test]

@@ -50,6 +50,10 @@ pub struct SourceConfig {
     pub topic: String,
     /// ...unless this key expression is set (other bridges use other keys).
     pub key: Option<String>,
+    /// `ros2`: `raw` (`sensor_msgs/Image`), `compressed` (`sensor_msgs/CompressedImage`, jpeg or
+    /// png, on `<topic>/compressed` as image_transport names it), or `auto`: compressed when
+    /// the topic ends in `/compressed`.
+    pub transport: Transport,
     /// `v4l2`: the device and the size asked for.
     pub device: PathBuf,
     pub width: u32,
@@ -70,6 +74,7 @@ impl Default for SourceConfig {
             ros_domain: 0,
             topic: "/camera/image_raw".into(),
             key: None,
+            transport: Transport::Auto,
             device: "/dev/video0".into(),
             width: 640,
             height: 480,
@@ -92,10 +97,38 @@ impl SourceConfig {
         c.check(self.kind != SourceKind::V4l2, "kind", "this build has no V4L2 support (build with --features v4l2)");
     }
 
+    /// Whether the ROS 2 source takes `sensor_msgs/CompressedImage`.
+    pub fn compressed(&self) -> bool {
+        match self.transport {
+            Transport::Raw => false,
+            Transport::Compressed => true,
+            Transport::Auto => self.topic.trim_end_matches('/').ends_with("/compressed"),
+        }
+    }
+
     /// The zenoh key expression of the image topic.
     pub fn image_key(&self) -> String {
-        self.key.clone().unwrap_or_else(|| cdr::rmw_zenoh_key(self.ros_domain, &self.topic, cdr::IMAGE_TYPE))
+        if let Some(k) = &self.key {
+            return k.clone();
+        }
+        let base = self.topic.trim_end_matches('/');
+        if self.compressed() {
+            let topic = if base.ends_with("/compressed") { base.to_string() } else { format!("{base}/compressed") };
+            cdr::rmw_zenoh_key(self.ros_domain, &topic, cdr::COMPRESSED_IMAGE_TYPE)
+        } else {
+            cdr::rmw_zenoh_key(self.ros_domain, base, cdr::IMAGE_TYPE)
+        }
     }
+}
+
+/// Which ROS 2 image message the `ros2` source takes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Transport {
+    #[default]
+    Auto,
+    Raw,
+    Compressed,
 }
 
 /// How the pose message is encoded.
@@ -353,6 +386,23 @@ mod tests {
         assert_eq!(img.data, vec![0, 0, 0, 255, 255, 255]);
         assert!(yuyv_to_rgb(&[0; 3], 2, 1).is_err());
         assert!(yuyv_to_rgb(&[0; 6], 3, 1).is_err(), "odd width");
+    }
+
+    #[test]
+    fn compressed_images_take_image_transports_key() {
+        let raw = SourceConfig { topic: "/robot3/camera/image_raw".into(), ..SourceConfig::default() };
+        assert!(!raw.compressed());
+        let auto = SourceConfig { topic: "/robot3/camera/image_raw/compressed".into(), ..raw.clone() };
+        let forced = SourceConfig { transport: Transport::Compressed, ..raw.clone() };
+        for c in [&auto, &forced] {
+            assert!(c.compressed());
+            assert_eq!(
+                c.image_key(),
+                "0/robot3/camera/image_raw/compressed/sensor_msgs::msg::dds_::CompressedImage_/*"
+            );
+        }
+        let not = SourceConfig { transport: Transport::Raw, ..auto.clone() };
+        assert_eq!(not.image_key(), "0/robot3/camera/image_raw/compressed/sensor_msgs::msg::dds_::Image_/*");
     }
 
     #[test]

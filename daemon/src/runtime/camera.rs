@@ -264,15 +264,22 @@ pub async fn start(
         }
         SourceKind::Ros2 => {
             let key = cfg.source.image_key();
+            let compressed = cfg.source.compressed();
             let sub = session.declare_subscriber(key.clone()).await.map_err(|e| zerr(&key, e))?;
-            tracing::info!(key, "ROS 2 image source");
+            tracing::info!(key, compressed, "ROS 2 image source");
             let (queue, metrics) = (queue.clone(), metrics.clone());
             let (once, mut seq) = (LogOnce::default(), 0);
             forward::spawn(tasks, stop, tx, sub, move |sample: zenoh::sample::Sample| {
-                match ingest::cdr::decode_image(&sample.payload().to_bytes()) {
-                    Ok(img) => {
+                let bytes = sample.payload().to_bytes();
+                let pixels = if compressed {
+                    ingest::cdr::decode_compressed_image(&bytes).map(|c| Pixels::Encoded(c.data))
+                } else {
+                    ingest::cdr::decode_image(&bytes).map(|img| Pixels::Rgb(img.rgb))
+                };
+                match pixels {
+                    Ok(pixels) => {
                         let origin = sample.key_expr().to_string();
-                        ingest::offer(&queue, &metrics, RawFrame { seq, origin, pixels: Pixels::Rgb(img.rgb) });
+                        ingest::offer(&queue, &metrics, RawFrame { seq, origin, pixels });
                         seq += 1;
                     }
                     Err(e) => {
