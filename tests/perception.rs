@@ -345,6 +345,142 @@ fn a_tracked_person_gives_one_sample_per_interval() {
     assert_eq!(metric(&page, "swarmreid_people_frames_total", "result=\"published\""), 6.0, "every frame told");
 }
 
+/// `[output.ros2]`: each frame's people as `vision_msgs/Detection2DArray` in CDR on the topic's
+/// `rmw_zenoh` key, with `rmw_zenoh`'s attachment; `rosbags` (an independent CDR
+/// implementation, vision_msgs registered from its .msg text) decodes what was published field
+/// by field, agrees on the type hash in the key, and decodes the golden bytes beside the test.
+#[test]
+fn the_ros2_output_publishes_detections_that_rosbags_decodes() {
+    use swarm_reid_daemon::output::ros2;
+    use swarm_reid_proto::{Message, PersonDecision, keys};
+    let dir = scratch("camera-ros2-out");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let source = "kind = \"ros2\"\nros_domain = 0\ntopic = \"/robot3/camera/image_raw\"\nqueue = 8";
+    let (child, _) =
+        start(&config(&dir, source), &["--listen", &listen, "--set", "output.ros2.topic=\"/robot3/people\""]);
+    let photo = image_small(&cache().join("photos/guggenheim-bilbao.jpg"));
+    let (w, h) = (photo.width as u32, photo.height as u32);
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    let (samples, frames) = rt.block_on(async {
+        let s = session_to(std::slice::from_ref(&listen)).await;
+        let ros = s.declare_subscriber("0/robot3/people/vision_msgs::msg::dds_::Detection2DArray_/*").await.unwrap();
+        let people = s.declare_subscriber(keys::people(3)).await.unwrap();
+        let key = "0/robot3/camera/image_raw/sensor_msgs::msg::dds_::Image_/RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47";
+        let publisher = s.declare_publisher(key).await.unwrap();
+        let t0 = Instant::now();
+        while !publisher.matching_status().await.unwrap().matching() {
+            assert!(t0.elapsed() < Duration::from_secs(10), "the daemon's subscriber never matched");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let (mut samples, mut frames) = (Vec::new(), Vec::new());
+        for _ in 0..4 {
+            publisher.put(image_msg(w, h, "rgb8", w * 3, &photo.data)).await.unwrap();
+            let got = tokio::time::timeout(Duration::from_secs(30), ros.recv_async()).await.expect("a detection array").unwrap();
+            let attachment = got.attachment().map(|a| a.to_bytes().to_vec()).unwrap_or_default();
+            samples.push((got.key_expr().to_string(), got.payload().to_bytes().to_vec(), attachment));
+            match swarm_reid_proto::decode(&next_bytes(&people).await).unwrap() {
+                Message::People(f) => frames.push(f),
+                other => panic!("{other:?}"),
+            }
+        }
+        s.close().await.unwrap();
+        (samples, frames)
+    });
+    stop(child);
+    // The attachment: sequence numbers from 1, a source timestamp, one gid.
+    for (i, (key, _, a)) in samples.iter().enumerate() {
+        assert_eq!(key, &ros2::Ros2Output { topic: "/robot3/people".into(), ..Default::default() }.key());
+        assert_eq!((a.len(), a[16]), (33, 16), "{a:?}");
+        assert_eq!(i64::from_le_bytes(a[..8].try_into().unwrap()), i as i64 + 1);
+        assert!(i64::from_le_bytes(a[8..16].try_into().unwrap()) > 1_700_000_000_000_000_000);
+        assert_eq!(a[17..], samples[0].2[17..], "one publisher gid");
+    }
+    // rosbags decodes the live messages and the golden bytes.
+    let golden = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("ros2/one_person.cdr");
+    assert_eq!(std::fs::read(&golden).unwrap(), golden_frame(), "the encoder still writes the golden bytes");
+    let mut files = vec![golden.clone()];
+    for (i, (_, payload, _)) in samples.iter().enumerate() {
+        let f = dir.join(format!("detections-{i}.cdr"));
+        std::fs::write(&f, payload).unwrap();
+        files.push(f);
+    }
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = Command::new("python3")
+        .arg(root.join("tools/ros2_decode.py"))
+        .arg(root.join("ros2/vision_msgs"))
+        .args(&files)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "rosbags (scripts/test.sh installs it): {}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["hash"], ros2::DETECTION_2D_ARRAY_HASH, "the key's type hash is the one rosbags computes");
+    let g = &v["messages"][0];
+    assert_eq!(
+        (g["sec"].as_i64(), g["nanosec"].as_i64(), g["frame_id"].as_str()),
+        (Some(1), Some(500_000_000), Some("cam"))
+    );
+    let d = &g["detections"][0];
+    assert_eq!((d["id"].as_str(), d["frame_id"].as_str()), (Some("r0c5"), Some("cam")));
+    assert_eq!(d["results"][0]["class_id"], "person");
+    assert_eq!((d["results"][0]["score"].as_f64(), d["results"][0]["orientation_w"].as_f64()), (Some(0.75), Some(1.0)));
+    assert_eq!(d["center"], serde_json::json!([20.0, 40.0, 0.0]));
+    assert_eq!(d["size"], serde_json::json!([20.0, 40.0]));
+    for (m, f) in v["messages"].as_array().unwrap()[1..].iter().zip(&frames) {
+        // The image's header: its stamp and frame (image_msg writes 1765000000 s, "camera").
+        assert_eq!(
+            (m["sec"].as_i64(), m["nanosec"].as_i64(), m["frame_id"].as_str()),
+            (Some(1_765_000_000), Some(0), Some("camera"))
+        );
+        let dets = m["detections"].as_array().unwrap();
+        assert_eq!(dets.len(), f.people.len());
+        for (d, p) in dets.iter().zip(&f.people) {
+            let [x1, y1, x2, y2] = p.bbox.unwrap().map(f64::from);
+            let center = d["center"].as_array().unwrap();
+            assert!(
+                (center[0].as_f64().unwrap() - (x1 + x2) / 2.0).abs() < 1e-3
+                    && (center[1].as_f64().unwrap() - (y1 + y2) / 2.0).abs() < 1e-3
+            );
+            assert!(
+                (d["size"][0].as_f64().unwrap() - (x2 - x1)).abs() < 1e-3
+                    && (d["size"][1].as_f64().unwrap() - (y2 - y1)).abs() < 1e-3
+            );
+            match p.decision {
+                PersonDecision::Accepted { swarm_id, confidence, .. } => {
+                    assert_eq!(d["id"].as_str(), Some(swarm_id.to_string().as_str()));
+                    assert_eq!(d["results"][0]["score"].as_f64(), Some(f64::from(confidence)));
+                }
+                _ => assert_eq!((d["id"].as_str(), d["results"][0]["score"].as_f64()), (Some(""), Some(0.0))),
+            }
+        }
+    }
+    assert!(matches!(frames[3].people[0].decision, PersonDecision::Accepted { .. }), "{:?}", frames[3]);
+}
+
+/// The golden frame: one person accepted as r0c5 with confidence 0.75, box (10, 20)-(30, 60),
+/// stamped 1.5 s, frame `cam`.
+fn golden_frame() -> Vec<u8> {
+    use swarm_reid_proto::{ClassKey, PeopleFrame, Person, PersonDecision, Pose};
+    let person = Person {
+        observation: 1,
+        bbox: Some([10.0, 20.0, 30.0, 60.0]),
+        keypoints: vec![],
+        joints_visible: 17,
+        track: Some(1),
+        decision: PersonDecision::Accepted {
+            class: ClassKey { origin: 1, counter: 2 },
+            swarm_id: ClassKey { origin: 0, counter: 5 },
+            confidence: 0.75,
+            stored: true,
+        },
+    };
+    let frame = PeopleFrame { robot: 1, seq: 1, now_us: 0, pose: Pose::default(), people: vec![person] };
+    swarm_reid_daemon::output::ros2::detections(
+        &frame,
+        &swarm_reid_daemon::output::ros2::Stamp { ns: 1_500_000_000, frame_id: "cam".into() },
+    )
+}
+
 /// `sensor_msgs/CompressedImage` (image_transport's `<topic>/compressed`): jpeg and png frames
 /// are taken; an unsupported format, a corrupt jpeg and a truncated message are refused and
 /// counted by reason.

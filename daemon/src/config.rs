@@ -116,6 +116,8 @@ pub struct DaemonConfig {
     pub pose: PoseConfig,
     /// `[perception]`: the models for camera sources.
     pub perception: PerceptionConfig,
+    /// `[output]`: the people to the robot's software beyond zenoh (ROS 2).
+    pub output: crate::output::OutputConfig,
 }
 
 impl Default for DaemonConfig {
@@ -140,6 +142,7 @@ impl Default for DaemonConfig {
             source: SourceConfig::default(),
             pose: PoseConfig::default(),
             perception: PerceptionConfig::default(),
+            output: crate::output::OutputConfig::default(),
         }
     }
 }
@@ -204,6 +207,7 @@ impl DaemonConfig {
         c.section("source.", |c| self.source.check(c));
         c.section("pose.", |c| self.pose.check(c));
         c.section("perception.", |c| self.perception.check(c));
+        c.section("output.", |c| self.output.check(c));
         let mut errors: Vec<String> = match c.finish() {
             Ok(()) => Vec::new(),
             Err(e) => e.0.iter().map(ToString::to_string).collect(),
@@ -283,6 +287,7 @@ fn from_table(mut table: toml::Table, errors: &mut Vec<String>) -> DaemonConfig 
     take(&mut table, "source", &mut c.source, errors);
     take(&mut table, "pose", &mut c.pose, errors);
     take(&mut table, "perception", &mut c.perception, errors);
+    take(&mut table, "output", &mut c.output, errors);
     let mut unknown: Vec<&String> = table.keys().collect();
     unknown.sort();
     errors.extend(unknown.into_iter().map(|k| format!("{k}: unknown setting")));

@@ -12,6 +12,7 @@ pub mod config;
 pub mod detect;
 pub mod ingest;
 pub mod metrics;
+pub mod output;
 pub mod perception;
 pub mod persist;
 pub mod runtime;

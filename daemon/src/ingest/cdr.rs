@@ -228,46 +228,56 @@ pub const IMAGE_TYPE: &str = "sensor_msgs::msg::dds_::Image_";
 pub const COMPRESSED_IMAGE_TYPE: &str = "sensor_msgs::msg::dds_::CompressedImage_";
 pub const POSE_STAMPED_TYPE: &str = "geometry_msgs::msg::dds_::PoseStamped_";
 
+/// A CDR (XCDR1) writer aligned like Fast-CDR: what the tests feed the readers above, and what
+/// the daemon's ROS 2 output (`crate::output::ros2`) publishes.
+#[derive(Debug)]
+pub struct Writer {
+    pub buf: Vec<u8>,
+    little: bool,
+}
+
+impl Writer {
+    pub fn new(little: bool) -> Writer {
+        Writer { buf: vec![0, u8::from(little), 0, 0], little }
+    }
+    fn align(&mut self, n: usize) {
+        while !(self.buf.len() - 4).is_multiple_of(n) {
+            self.buf.push(0);
+        }
+    }
+    pub fn u32(&mut self, v: u32) {
+        self.align(4);
+        self.buf.extend(if self.little { v.to_le_bytes() } else { v.to_be_bytes() });
+    }
+    pub fn u8(&mut self, v: u8) {
+        self.buf.push(v);
+    }
+    pub fn f64(&mut self, v: f64) {
+        self.align(8);
+        self.buf.extend(if self.little { v.to_le_bytes() } else { v.to_be_bytes() });
+    }
+    pub fn string(&mut self, s: &str) {
+        self.u32(s.len() as u32 + 1);
+        self.buf.extend(s.as_bytes());
+        self.buf.push(0);
+    }
+    pub fn bytes(&mut self, b: &[u8]) {
+        self.u32(b.len() as u32);
+        self.buf.extend(b);
+    }
+    /// An `i32`.
+    pub fn i32(&mut self, v: i32) {
+        self.u32(v as u32);
+    }
+    /// The finished message.
+    pub fn finish(self) -> Vec<u8> {
+        self.buf
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-
-    /// A CDR writer for the tests, aligned like Fast-CDR.
-    pub(crate) struct Writer {
-        pub buf: Vec<u8>,
-        little: bool,
-    }
-
-    impl Writer {
-        pub fn new(little: bool) -> Writer {
-            Writer { buf: vec![0, u8::from(little), 0, 0], little }
-        }
-        fn align(&mut self, n: usize) {
-            while !(self.buf.len() - 4).is_multiple_of(n) {
-                self.buf.push(0);
-            }
-        }
-        pub fn u32(&mut self, v: u32) {
-            self.align(4);
-            self.buf.extend(if self.little { v.to_le_bytes() } else { v.to_be_bytes() });
-        }
-        pub fn u8(&mut self, v: u8) {
-            self.buf.push(v);
-        }
-        pub fn f64(&mut self, v: f64) {
-            self.align(8);
-            self.buf.extend(if self.little { v.to_le_bytes() } else { v.to_be_bytes() });
-        }
-        pub fn string(&mut self, s: &str) {
-            self.u32(s.len() as u32 + 1);
-            self.buf.extend(s.as_bytes());
-            self.buf.push(0);
-        }
-        pub fn bytes(&mut self, b: &[u8]) {
-            self.u32(b.len() as u32);
-            self.buf.extend(b);
-        }
-    }
 
     /// `sensor_msgs/Image` bytes, field by field, as a ROS 2 publisher writes them.
     pub(crate) fn image_msg(little: bool, w: u32, h: u32, encoding: &str, step: u32, data: &[u8]) -> Vec<u8> {

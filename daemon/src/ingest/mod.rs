@@ -211,6 +211,9 @@ pub struct RawFrame {
     /// Where it came from (a file name, a topic), for the logs.
     pub origin: String,
     pub pixels: Pixels,
+    /// The source's own stamp (nanoseconds since the epoch) and frame, when it has them (a ROS 2
+    /// image's header): what the ROS 2 output's header repeats.
+    pub stamp: Option<(i64, String)>,
 }
 
 /// A bounded queue that drops the oldest frame when full.
@@ -307,7 +310,7 @@ pub async fn run_folder(cfg: SourceConfig, queue: Arc<FrameQueue>, metrics: Arc<
             match tokio::fs::read(path).await {
                 Ok(bytes) => {
                     let origin = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-                    offer(&queue, &metrics, RawFrame { seq, origin, pixels: Pixels::Encoded(bytes) });
+                    offer(&queue, &metrics, RawFrame { seq, origin, pixels: Pixels::Encoded(bytes), stamp: None });
                     seq += 1;
                 }
                 Err(e) => {
@@ -346,7 +349,7 @@ mod tests {
     use super::*;
 
     fn frame(seq: u64) -> RawFrame {
-        RawFrame { seq, origin: String::new(), pixels: Pixels::Encoded(Vec::new()) }
+        RawFrame { seq, origin: String::new(), pixels: Pixels::Encoded(Vec::new()), stamp: None }
     }
 
     #[test]

@@ -62,7 +62,7 @@ fn capture(
                 }
             }
         };
-        offer(queue, metrics, RawFrame { seq: *seq, origin: cfg.device.display().to_string(), pixels });
+        offer(queue, metrics, RawFrame { seq: *seq, origin: cfg.device.display().to_string(), pixels, stamp: None });
         *seq += 1;
     }
     Ok(())

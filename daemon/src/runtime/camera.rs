@@ -185,7 +185,7 @@ impl Daemon {
                 Err(swarm_id) => wire::PersonDecision::Tracked { swarm_id: *swarm_id },
             });
         }
-        self.people.frame(now.0, convert::pose_to_wire(pose), seen, published);
+        self.people.frame(now.0, convert::pose_to_wire(pose), seen, published, f.stamp);
         self.update_gauges();
     }
 
@@ -271,15 +271,16 @@ pub async fn start(
             let (once, mut seq) = (LogOnce::default(), 0);
             forward::spawn(tasks, stop, tx, sub, move |sample: zenoh::sample::Sample| {
                 let bytes = sample.payload().to_bytes();
-                let pixels = if compressed {
-                    ingest::cdr::decode_compressed_image(&bytes).map(|c| Pixels::Encoded(c.data))
+                let decoded = if compressed {
+                    ingest::cdr::decode_compressed_image(&bytes)
+                        .map(|c| (Pixels::Encoded(c.data), (c.stamp_ns, c.frame_id)))
                 } else {
-                    ingest::cdr::decode_image(&bytes).map(|img| Pixels::Rgb(img.rgb))
+                    ingest::cdr::decode_image(&bytes).map(|img| (Pixels::Rgb(img.rgb), (img.stamp_ns, img.frame_id)))
                 };
-                match pixels {
-                    Ok(pixels) => {
+                match decoded {
+                    Ok((pixels, stamp)) => {
                         let origin = sample.key_expr().to_string();
-                        ingest::offer(&queue, &metrics, RawFrame { seq, origin, pixels });
+                        ingest::offer(&queue, &metrics, RawFrame { seq, origin, pixels, stamp: Some(stamp) });
                         seq += 1;
                     }
                     Err(e) => {
@@ -366,7 +367,7 @@ pub async fn start(
                         }
                         let boxes: Vec<_> = out.people.iter().map(|p| (p.detection.bbox, p.detection.score)).collect();
                         let tracks = tracker.update(&boxes);
-                        let done = Perceived { seq: f.seq, people: out.people, tracks };
+                        let done = Perceived { seq: f.seq, people: out.people, tracks, stamp: f.stamp };
                         if tx.blocking_send(Event::Perceived(Box::new(done))).is_err() {
                             break;
                         }

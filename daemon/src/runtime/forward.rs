@@ -56,6 +56,8 @@ pub struct Perceived {
     pub people: Vec<crate::perception::Person>,
     /// Each person's confirmed track (the perception thread's tracker).
     pub tracks: Vec<Option<u64>>,
+    /// The source's stamp and frame ([`crate::ingest::RawFrame::stamp`]).
+    pub stamp: Option<(i64, String)>,
 }
 
 /// Refusals are counted every time and logged once per (kind, reason), so that a flood of bad

@@ -190,7 +190,8 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     };
     let beacon_pub = publisher(keys::beacon(me)).await?;
     let ack_pub = publisher(keys::ack(me)).await?;
-    let people = People::start(&session, me, metrics.clone(), &tasks, &stop_producers).await?;
+    let people =
+        People::start(&session, me, cfg.output.ros2.as_ref(), metrics.clone(), &tasks, &stop_producers).await?;
     // Last: peers that see the token can reach every key above.
     let token = session.liveliness().declare_token(keys::alive(me)).await.map_err(|e| zerr("liveliness token", e))?;
 

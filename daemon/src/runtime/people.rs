@@ -9,6 +9,7 @@
 //! (what zenoh drops on a congested link it does not report; the frames' `seq` shows the gaps).
 
 use crate::metrics::{Metrics, ResultLabel};
+use crate::output::ros2::{self, Ros2Output};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use swarm_reid_core::Engine;
@@ -21,6 +22,9 @@ use zenoh::qos::{CongestionControl, Priority};
 
 /// Frames waiting for the publisher task.
 const QUEUE: usize = 64;
+
+/// A frame for the publisher task, with the source's stamp for the ROS 2 header.
+type Queued = (PeopleFrame, Option<(i64, String)>);
 
 /// What a frame's people carry besides the decision (the world's observations have no image).
 #[derive(Clone, Debug, Default)]
@@ -48,16 +52,18 @@ struct Last {
 pub struct People {
     robot: u32,
     seq: u64,
-    tx: mpsc::Sender<PeopleFrame>,
+    tx: mpsc::Sender<Queued>,
     last: BTreeMap<ClassKey, Last>,
     metrics: Arc<Metrics>,
 }
 
 impl People {
-    /// Declare the publishers and start the publisher task.
+    /// Declare the publishers (and the ROS 2 one when `ros2` is set) and start the publisher
+    /// task.
     pub async fn start(
         session: &zenoh::Session,
         robot: u32,
+        ros2: Option<&Ros2Output>,
         metrics: Arc<Metrics>,
         tasks: &TaskTracker,
         stop: &CancellationToken,
@@ -75,14 +81,33 @@ impl People {
         };
         let postcard_pub = declare(keys::people(robot)).await?;
         let json_pub = declare(keys::people_json(robot)).await?;
-        let (tx, mut rx) = mpsc::channel::<PeopleFrame>(QUEUE);
+        let ros2 = match ros2 {
+            Some(o) => {
+                let key = o.key();
+                tracing::info!(key, "ROS 2 output: vision_msgs/Detection2DArray");
+                let gid = ros2::gid(robot, &session.zid().to_string());
+                Some((declare(key).await?, o.frame_id.clone(), gid))
+            }
+            None => None,
+        };
+        let (tx, mut rx) = mpsc::channel::<Queued>(QUEUE);
         let (task_metrics, stop) = (metrics.clone(), stop.clone());
         tasks.spawn(async move {
+            let mut ros_seq = 0i64;
             loop {
-                let frame = tokio::select! {
+                let (frame, stamp) = tokio::select! {
                     _ = stop.cancelled() => break,
                     f = rx.recv() => match f { Some(f) => f, None => break },
                 };
+                if let Some((publisher, frame_id, gid)) = &ros2 {
+                    ros_seq += 1;
+                    let now = wall_ns();
+                    let (ns, frame_id) = stamp.clone().unwrap_or_else(|| (now, frame_id.clone()));
+                    let bytes = ros2::detections(&frame, &ros2::Stamp { ns, frame_id });
+                    let n = bytes.len();
+                    let sent = publisher.put(bytes).attachment(ros2::attachment(ros_seq, now, gid)).await.is_ok();
+                    task_metrics.message("out", "ros2_detections", if sent { "ok" } else { "error" }, n);
+                }
                 let json = serde_json::to_vec(&frame);
                 let msg = Message::People(frame);
                 let bytes = wire::encode(&msg);
@@ -102,8 +127,15 @@ impl People {
         Ok(People { robot, seq: 0, tx, last: BTreeMap::new(), metrics })
     }
 
-    /// Publish one frame: `seen[i]` and `decisions[i]` are one person.
-    pub fn frame(&mut self, now_us: u64, pose: wire::Pose, seen: Vec<Seen>, decisions: Vec<PersonDecision>) {
+    /// Publish one frame: `seen[i]` and `decisions[i]` are one person; `stamp`: the source's.
+    pub fn frame(
+        &mut self,
+        now_us: u64,
+        pose: wire::Pose,
+        seen: Vec<Seen>,
+        decisions: Vec<PersonDecision>,
+        stamp: Option<(i64, String)>,
+    ) {
         self.seq += 1;
         let people: Vec<wire::Person> = seen
             .into_iter()
@@ -124,7 +156,7 @@ impl People {
             }
         }
         let frame = PeopleFrame { robot: self.robot, seq: self.seq, now_us, pose, people };
-        if self.tx.try_send(frame).is_err() {
+        if self.tx.try_send((frame, stamp)).is_err() {
             self.metrics.people_frames.get_or_create(&ResultLabel { result: "dropped" }).inc();
         }
     }
@@ -175,4 +207,10 @@ impl People {
             let _ = q.reply(q.key_expr().clone(), bytes).await;
         });
     }
+}
+
+/// Nanoseconds since the epoch now: the ROS 2 attachment's source timestamp.
+#[allow(clippy::disallowed_methods)] // a timestamp for the robot's software, never a decision
+fn wall_ns() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64)
 }

@@ -125,7 +125,7 @@ impl Daemon {
         self.dirty = true;
         self.count_decisions(&decisions);
         let published = decisions.iter().map(convert::decision_to_wire).collect();
-        self.people.frame(now.0, convert::pose_to_wire(pose), seen, published);
+        self.people.frame(now.0, convert::pose_to_wire(pose), seen, published, None);
         let mut offers: BTreeMap<u32, swarm_reid_core::Offer> = BTreeMap::new();
         let mut rest = Vec::new();
         for o in out {
