@@ -214,3 +214,54 @@ impl People {
 fn wall_ns() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A subscriber (here: a publisher task) that does not keep up never blocks the loop: the
+    /// frames that find the queue full are dropped and counted.
+    #[test]
+    fn a_full_queue_drops_frames_and_counts_them() {
+        let metrics = Arc::new(Metrics::new("swarm-reid"));
+        let (tx, _rx) = mpsc::channel::<Queued>(2);
+        let mut people = People { robot: 1, seq: 0, tx, last: BTreeMap::new(), metrics: metrics.clone() };
+        for _ in 0..5 {
+            people.frame(0, wire::Pose::default(), Vec::new(), Vec::new(), None);
+        }
+        let dropped = metrics.people_frames.get_or_create(&ResultLabel { result: "dropped" }).get();
+        assert_eq!((people.seq, dropped), (5, 3));
+    }
+
+    #[test]
+    fn a_sighting_is_the_last_accepted_one_and_unknown_ids_have_none() {
+        let metrics = Arc::new(Metrics::new("swarm-reid"));
+        let (tx, _rx) = mpsc::channel::<Queued>(8);
+        let mut people = People { robot: 1, seq: 0, tx, last: BTreeMap::new(), metrics };
+        let id = ClassKey { origin: 1, counter: 0 };
+        let accepted = |c: f32| PersonDecision::Accepted { class: id, swarm_id: id, confidence: c, stored: true };
+        let seen = |o: u64| Seen { observation: o, bbox: Some([o as f32, 0.0, 10.0, 10.0]), ..Seen::default() };
+        people.frame(
+            5,
+            wire::Pose::default(),
+            vec![seen(1), seen(2)],
+            vec![accepted(0.6), PersonDecision::Filtered],
+            None,
+        );
+        people.frame(9, wire::Pose { x_m: 2.0, ..wire::Pose::default() }, vec![seen(3)], vec![accepted(0.9)], None);
+        let engine = swarm_reid_core::Method::SwarmReid.engine(
+            swarm_reid_core::RobotId(1),
+            4,
+            &Default::default(),
+            &Default::default(),
+            &Default::default(),
+        );
+        let s = people.sighting(id, engine.as_ref()).unwrap();
+        assert_eq!(
+            (s.seen_at_us, s.pose.x_m, s.confidence, s.sightings, s.bbox),
+            (9, 2.0, 0.9, 2, Some([3.0, 0.0, 10.0, 10.0]))
+        );
+        assert_eq!(s.class_size, 0, "the engine holds no such class (yet)");
+        assert!(people.sighting(ClassKey { origin: 9, counter: 9 }, engine.as_ref()).is_none());
+    }
+}
