@@ -1,6 +1,9 @@
 //! Helpers of the end-to-end tests: where the built programs are, a short scenario, and a
 //! scratch folder per test.
 
+#[path = "fuzz_targets.rs"]
+pub mod fuzz;
+
 use std::path::PathBuf;
 use swarm_reid_sim::fleet::SocketOptions;
 use swarm_reid_sim::run_config::RunConfig;
