@@ -39,6 +39,23 @@ pub struct Args {
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
+    /// Stop (as on SIGTERM) when process PID, the one that started this daemon, dies: the
+    /// Linux parent-death signal. A harness passes its own pid, so that no daemon outlives it.
+    #[arg(long, value_name = "PID")]
+    pub exit_with_parent: Option<u32>,
+}
+
+/// `--exit-with-parent`: SIGTERM when the parent dies; an error if it is already gone (then
+/// this process was adopted by another before the request took hold). Nothing without it.
+pub fn exit_with_parent(parent: Option<u32>) -> anyhow::Result<()> {
+    let Some(parent) = parent else { return Ok(()) };
+    rustix::process::set_parent_process_death_signal(Some(rustix::process::Signal::TERM))
+        .context("cannot ask for the parent-death signal")?;
+    let now = rustix::process::Pid::as_raw(rustix::process::getppid());
+    if i64::from(now) != i64::from(parent) {
+        anyhow::bail!("--exit-with-parent {parent}: the parent is already gone (parent now {now})");
+    }
+    Ok(())
 }
 
 #[derive(Debug, clap::Subcommand)]

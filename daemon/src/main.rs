@@ -25,6 +25,9 @@ fn main() -> ExitCode {
             },
         );
     }
+    if let Err(e) = cli::exit_with_parent(args.exit_with_parent) {
+        return fail(1, &e);
+    }
     cli::init_logging(&cfg);
     // zenoh needs a multi-thread runtime; one worker is enough (zenoh runs its own).
     let rt = match tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build() {

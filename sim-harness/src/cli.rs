@@ -419,6 +419,8 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         if !(args.ack_timeout > 0.0 && args.ack_timeout.is_finite()) {
             anyhow::bail!("--ack-timeout must be a positive number of seconds");
         }
+        // A SIGTERM (kill, systemd, a CI time-out) stops the daemons this run started.
+        crate::fleet::cleanup::stop_on_signal().context("cannot watch for signals")?;
         let run_dir = match &args.run_dir {
             Some(d) => d.clone(),
             None => std::env::temp_dir().join(format!("swarm-sim-{}", std::process::id())),

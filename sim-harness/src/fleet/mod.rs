@@ -2,6 +2,7 @@
 //! ([`crate::swarm::drive`]) and the robots. [`InProcessFleet`] drives N nodes in this process;
 //! [`SocketFleet`] puts real daemons, each its own zenoh peer, behind the same trait.
 
+pub mod cleanup;
 mod in_process;
 pub mod sockets;
 

@@ -332,11 +332,15 @@ impl SocketFleet {
             let mut child = Command::new(&opts.daemon)
                 .arg("--config")
                 .arg(&file)
+                // Stop when this process dies, however it dies (see `cleanup`).
+                .arg("--exit-with-parent")
+                .arg(std::process::id().to_string())
                 .stdin(Stdio::null())
                 .stdout(Stdio::piped())
                 .stderr(log)
                 .spawn()
                 .with_context(|| format!("cannot start {}", opts.daemon.display()))?;
+            super::cleanup::register(child.id());
             // The first stdout line says where the daemon is; it comes within seconds.
             let out = child.stdout.take().context("daemon stdout")?;
             let mut line = String::new();
@@ -557,6 +561,7 @@ impl SocketFleet {
                 let _ = child.kill();
                 let _ = child.wait();
             }
+            super::cleanup::unregister(child.id());
         }
         let mut ms = self.step_ms.clone();
         ms.sort_by(f64::total_cmp);
@@ -586,6 +591,7 @@ impl Drop for SocketFleet {
                 let _ = child.kill();
                 let _ = child.wait();
             }
+            super::cleanup::unregister(child.id());
         }
     }
 }
