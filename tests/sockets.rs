@@ -23,13 +23,15 @@ fn four_daemons_equal_the_in_process_swarm() {
     assert_eq!(sockets, local);
 }
 
-/// The same under packet loss and a slow link, where offers are lost, split over steps and cut
-/// off by the end of a meeting: the node's radio makes the same decisions in both modes.
+/// The same under packet loss, a slow link and a partition, where offers are lost, split over
+/// steps and cut off by the end of a meeting, and the swarm is split in two for a minute: the
+/// node's radio makes the same decisions in both modes.
 #[test]
 fn daemons_equal_the_in_process_swarm_under_loss_and_a_slow_link() {
     let mut cfg = short(4, 240.0);
     cfg.radio.packet_loss = 0.2;
     cfg.radio.link_bytes_per_sec = Some(5e3);
+    cfg.radio.partition = Some(swarm_reid_core::radio::Partition { from_secs: 60.0, until_secs: 120.0, split: 2 });
     let (sockets, local) = both_modes(&cfg, "lossy");
     assert!(local.offers > 0 && local.bytes_dropped > 0, "{local:?}");
     assert!(local.complete_fraction.is_some_and(|f| f < 1.0), "{local:?}");

@@ -36,6 +36,27 @@ pub struct RadioConfig {
     /// `None` ("unlimited"): an offer crosses in the instant it is made.
     #[serde(with = "crate::config::opt_unlimited")]
     pub link_bytes_per_sec: Option<f64>,
+    /// `[radio.partition]`: for a while, the swarm is split in two halves that cannot hear each
+    /// other (a wall, a tunnel, a relay down); none by default.
+    pub partition: Option<Partition>,
+}
+
+/// A split of the swarm: from `from_secs` until `until_secs`, no message crosses between the
+/// robots with ids below `split` and the others.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Partition {
+    pub from_secs: f64,
+    pub until_secs: f64,
+    pub split: u32,
+}
+
+impl Partition {
+    /// Whether the partition stands between `a` and `b` at `at`.
+    pub fn separates(&self, a: RobotId, b: RobotId, at: SimTime) -> bool {
+        let t = at.as_secs_f64();
+        t >= self.from_secs && t < self.until_secs && (a.0 < self.split) != (b.0 < self.split)
+    }
 }
 
 impl Default for RadioConfig {
@@ -47,6 +68,7 @@ impl Default for RadioConfig {
             shadowing_db: 4.0,
             packet_loss: 0.0,
             link_bytes_per_sec: Some(DEFAULT_LINK_BYTES_PER_SEC),
+            partition: None,
         }
     }
 }
@@ -59,6 +81,12 @@ impl RadioConfig {
         c.range("path_loss_exponent", self.path_loss_exponent, 1.0, 10.0);
         c.range("shadowing_db", self.shadowing_db, 0.0, 40.0);
         c.range("packet_loss", self.packet_loss, 0.0, 1.0);
+        if let Some(p) = &self.partition {
+            c.range("partition.from_secs", p.from_secs, 0.0, 1e9);
+            c.range("partition.until_secs", p.until_secs, 0.0, 1e9);
+            c.check(p.from_secs < p.until_secs, "partition.until_secs", "must come after from_secs");
+            c.check(p.split > 0, "partition.split", "must leave a robot on each side (at least 1)");
+        }
         if let Some(r) = self.link_bytes_per_sec {
             c.range_open_low("link_bytes_per_sec", r, 0.0, 1e12);
         }
@@ -112,6 +140,9 @@ impl Radio {
                 ^ u64::from(link.to.0).wrapping_mul(0x1656_67B1_9E37_79F9)
                 ^ link.at.0.wrapping_mul(0x27D4_EB2F_1656_67C5),
         );
+        if self.cfg.partition.is_some_and(|p| p.separates(link.from, link.to, link.at)) {
+            return false;
+        }
         let d = from.distance_m(to);
         let in_range = match self.cfg.radius_m {
             None => true,
@@ -148,6 +179,35 @@ mod tests {
         // Near the median range with 30 % loss, some but not all get through.
         let through = forward.iter().filter(|&&d| d).count();
         assert!((30..170).contains(&through), "{through}");
+    }
+
+    #[test]
+    fn a_partition_cuts_the_swarm_in_two_for_its_window_only() {
+        let p = Partition { from_secs: 10.0, until_secs: 20.0, split: 2 };
+        let cfg = RadioConfig { radius_m: None, partition: Some(p), ..RadioConfig::default() };
+        let radio = Radio::new(cfg, 1);
+        let link = |from: u32, to: u32, t: f64| Link {
+            kind: Kind::Beacon,
+            from: RobotId(from),
+            to: RobotId(to),
+            at: SimTime((t * 1e6) as u64),
+        };
+        let here = at(0.0);
+        assert!(radio.delivers(link(0, 3, 9.9), &here, &here), "before");
+        assert!(!radio.delivers(link(0, 3, 10.0), &here, &here), "across, during");
+        assert!(!radio.delivers(link(3, 1, 15.0), &here, &here), "across, the other way");
+        assert!(radio.delivers(link(0, 1, 15.0), &here, &here), "within a half");
+        assert!(radio.delivers(link(2, 3, 15.0), &here, &here), "within the other half");
+        assert!(radio.delivers(link(0, 3, 20.0), &here, &here), "healed");
+        let text = toml::to_string(&radio.config().clone()).unwrap();
+        assert_eq!(toml::from_str::<RadioConfig>(&text).unwrap().partition, Some(p), "{text}");
+        let mut c = Checker::new("");
+        RadioConfig {
+            partition: Some(Partition { from_secs: 5.0, until_secs: 5.0, split: 0 }),
+            ..RadioConfig::default()
+        }
+        .check(&mut c);
+        assert_eq!(c.finish().map_err(|e| e.0.len()), Err(2));
     }
 
     #[test]

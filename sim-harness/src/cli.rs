@@ -30,6 +30,20 @@ pub enum Command {
     /// Replay a stream with our gallery and compare its decisions, row by row, with a
     /// reference implementation's decision trace.
     Oracle(OracleArgs),
+    /// Split the swarm in two by the radio for a while, then heal it: swarm-id agreement and
+    /// strict CMC@1 over time against the unsplit swarm (partition.md, fig_partition.svg).
+    Partition(PartitionArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct PartitionArgs {
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u64,
+    /// Parallel runs (default: the cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Debug, Args)]
@@ -239,8 +253,21 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Run(args) => run_cmd(args),
         Command::Experiment(args) => experiment_cmd(args),
         Command::Calibrate(args) => calibrate_cmd(args),
+        Command::Partition(args) => partition_cmd(args),
         Command::Oracle(args) => oracle_cmd(args),
     }
+}
+
+fn partition_cmd(args: PartitionArgs) -> anyhow::Result<()> {
+    anyhow::ensure!((1..=100).contains(&args.seeds), "--seeds must be 1..=100");
+    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from));
+    let setup = crate::partition::Setup::default();
+    let total = 2 * args.seeds;
+    let reports = crate::partition::run(&setup, args.seeds, jobs, |done| eprint!("\r{done} of {total} runs"));
+    eprintln!();
+    let md = crate::partition::write(&args.out, &setup, &reports)?;
+    print!("{md}");
+    Ok(())
 }
 
 fn calibrate_cmd(args: CalibrateArgs) -> anyhow::Result<()> {

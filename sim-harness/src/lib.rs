@@ -2,13 +2,14 @@
 //! or synthetic feature stream; `swarm-sim run` runs the simulated world with a swarm of robots,
 //! as real daemons over zenoh ([`fleet::SocketFleet`]) or in this process
 //! ([`fleet::InProcessFleet`]);
-//! `swarm-sim experiment` runs the paper's grid.
+//! `swarm-sim experiment` runs the paper's grid; `swarm-sim partition` splits the swarm and heals it.
 
 pub mod calibrate;
 pub mod cli;
 pub mod experiment;
 pub mod fleet;
 pub mod oracle;
+pub mod partition;
 pub mod replay;
 pub mod report;
 pub mod run_config;

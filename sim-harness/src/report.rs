@@ -14,6 +14,9 @@ pub struct CurvePoint {
     pub strict_cmc1: f64,
     #[serde(default)]
     pub strict_map: f64,
+    /// [`RunReport::swarm_id_agreement`] at that time.
+    #[serde(default)]
+    pub swarm_id_agreement: Option<f64>,
 }
 
 /// A robot whose gallery has no class at the end of a run.
@@ -42,6 +45,9 @@ pub struct RunReport {
     /// Link capacity of the radio (bytes/s; `None`: unlimited).
     #[serde(default)]
     pub capacity: Option<f64>,
+    /// The radio's partition, if the run had one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub partition: Option<swarm_reid_core::radio::Partition>,
     pub seed: u64,
     pub duration_secs: f64,
     /// torchreid-style: means over the robots with at least one evaluated query

@@ -119,6 +119,7 @@ pub fn drive_planned(
                 map: s.map,
                 strict_cmc1: s.strict_cmc1(),
                 strict_map: s.strict_map,
+                swarm_id_agreement: score::swarm_id_agreement(&snaps, &galleries),
             });
         }
         if step % 50 == 0 {
@@ -144,6 +145,7 @@ pub fn drive_planned(
         map: s.map,
         strict_cmc1: s.strict_cmc1(),
         strict_map: s.strict_map,
+        swarm_id_agreement: score::swarm_id_agreement(&snaps, &galleries),
     });
     let quality = &s.quality;
     let n = quality.len().max(1) as f64;
@@ -163,6 +165,7 @@ pub fn drive_planned(
         f16: cfg.exchange.quantize_f16,
         loss: cfg.radio.packet_loss,
         capacity: cfg.radio.link_bytes_per_sec,
+        partition: cfg.radio.partition,
         seed: cfg.seed,
         duration_secs: duration,
         cmc1: s.cmc_at(1),

@@ -310,3 +310,28 @@ fn robots_still_initialising_are_reported_and_progress_is_told() {
     assert!(done.initialising.is_empty(), "{:?}", done.initialising);
     assert!(done.id_decisions > 0 && done.swarm_id_correct.is_some());
 }
+
+/// A partition over the whole run: no meeting, beacon or offer crosses between the halves;
+/// within each half robots still meet.
+#[test]
+fn a_partition_keeps_the_halves_apart_for_its_window() {
+    let mut cfg = short(Strategy::Both);
+    cfg.world.robots = 4;
+    cfg.radio.partition = Some(swarm_reid_core::radio::Partition { from_secs: 0.0, until_secs: 1e6, split: 2 });
+    let r = swarm::run(&cfg, |_| {});
+    let across = r.meeting_log.iter().filter(|m| (m.a < 2) != (m.b < 2)).count();
+    assert_eq!(across, 0, "{:?}", r.meeting_log);
+    let open = swarm::run(
+        &RunConfig {
+            radio: swarm_reid_core::radio::RadioConfig { partition: None, ..cfg.radio.clone() },
+            ..cfg.clone()
+        },
+        |_| {},
+    );
+    assert!(
+        open.meeting_log.iter().any(|m| (m.a < 2) != (m.b < 2)),
+        "without it the halves meet: {:?}",
+        open.meeting_log
+    );
+    assert!(r.curve.iter().all(|p| p.swarm_id_agreement.is_none_or(|a| (0.0..=1.0).contains(&a))));
+}
