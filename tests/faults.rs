@@ -97,6 +97,48 @@ fn a_killed_daemon_is_reported_the_run_finishes_and_it_resumes_from_its_snapshot
     assert_eq!(after.classes, saved.classes, "the flushed snapshot holds what was resumed");
 }
 
+/// A robot marked dead that comes back within the run (restarted from its snapshot) is
+/// re-admitted, counted, and acks every step from then on: it is alive at the end and its
+/// gallery comes from the daemon.
+#[test]
+fn a_dead_robot_that_comes_back_is_readmitted() {
+    let cfg = short(4, 480.0);
+    let opts = options("readmit");
+    let run_dir = opts.run_dir.clone();
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
+    let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
+    let victim = fleet.pid(2);
+    let t0 = Instant::now();
+    let mut back: Option<std::process::Child> = None;
+    let mut killed_at = None;
+    swarm::drive(&cfg, &mut world, &mut fleet, &mut |f| {
+        if f.fraction >= 0.3 && killed_at.is_none() {
+            if let Some(wait) = Duration::from_millis(2500).checked_sub(t0.elapsed()) {
+                std::thread::sleep(wait); // a snapshot on disk first
+            }
+            rustix::process::kill_process(
+                rustix::process::Pid::from_raw(victim as i32).unwrap(),
+                rustix::process::Signal::KILL,
+            )
+            .unwrap();
+            killed_at = Some(f.fraction);
+        }
+        // Some steps later (the world marks it dead at its next step), it comes back.
+        if killed_at.is_some_and(|k| f.fraction >= k + 0.2) && back.is_none() {
+            back = Some(start(&run_dir.join("robot-2.toml")).0);
+        }
+    });
+    let galleries = fleet.snapshots();
+    let stats = fleet.shutdown();
+    let mut back = back.expect("restarted");
+    sigterm(back.id());
+    let _ = wait_exit(&mut back, Duration::from_secs(15));
+    assert_eq!(stats.readmitted, vec![2], "{stats:?}");
+    assert!(stats.dead.is_empty(), "alive at the end: {stats:?}");
+    assert!(!galleries[2].classes.is_empty(), "robot 2's gallery, from the daemon");
+}
+
 #[test]
 fn a_corrupt_snapshot_is_refused_and_left_alone() {
     let dir = scratch("corrupt");

@@ -85,8 +85,11 @@ impl SocketOptions {
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SocketStats {
     pub metrics_urls: Vec<String>,
-    /// Robots marked dead during the run.
+    /// Robots dead at the end of the run.
     pub dead: Vec<u32>,
+    /// Robots marked dead that came back within the run, once per return.
+    #[serde(default)]
+    pub readmitted: Vec<u32>,
     /// Wall time of one lockstep step (publish to the last ack), milliseconds.
     pub step_p50_ms: f64,
     pub step_p99_ms: f64,
@@ -146,6 +149,7 @@ pub struct SocketFleet {
     /// Per robot, the steps it acknowledged (each published one people frame first).
     acked: BTreeMap<u32, u64>,
     people_missing: u64,
+    readmitted: Vec<u32>,
     robots: Vec<Robot>,
     opts: SocketOptions,
     step: u64,
@@ -371,6 +375,7 @@ impl SocketFleet {
             people: people_log,
             acked: BTreeMap::new(),
             people_missing: 0,
+            readmitted: Vec::new(),
             robots,
             opts,
             step: 0,
@@ -479,11 +484,11 @@ impl SocketFleet {
                 }
                 s = self.alive.recv_async() => {
                     let s = s.map_err(|e| anyhow::anyhow!("{e}"))?;
-                    if s.kind() == SampleKind::Delete
-                        && let Some(r) = keys::robot_of(s.key_expr().as_str())
-                        && waiting.remove(&r)
-                    {
+                    let Some(r) = keys::robot_of(s.key_expr().as_str()) else { continue };
+                    if s.kind() == SampleKind::Delete && waiting.remove(&r) {
                         self.mark_dead(r, "its liveliness token is gone");
+                    } else if s.kind() == SampleKind::Put {
+                        self.readmit(r);
                     }
                 }
                 _ = tokio::time::sleep_until(deadline) => {
@@ -494,6 +499,16 @@ impl SocketFleet {
             }
         }
         Ok(acks)
+    }
+
+    /// A robot marked dead whose liveliness token is back (restarted, or its link healed)
+    /// takes part again from the next step, counted in [`SocketStats::readmitted`].
+    fn readmit(&mut self, r: u32) {
+        if let Some(robot) = self.robots.iter_mut().find(|x| x.id == r && !x.alive) {
+            robot.alive = true;
+            self.readmitted.push(r);
+            eprintln!("robot {r} is back: it takes part again from the next step");
+        }
     }
 
     fn mark_dead(&mut self, r: u32, why: &str) {
@@ -569,6 +584,7 @@ impl SocketFleet {
         SocketStats {
             metrics_urls: self.metrics_urls(),
             dead: self.robots.iter().filter(|r| !r.alive).map(|r| r.id).collect(),
+            readmitted: self.readmitted.clone(),
             step_p50_ms: pct(0.5),
             step_p99_ms: pct(0.99),
             daemon_peak_rss_mb: self.robots.iter().map(|r| r.peak_rss_mb).collect(),
