@@ -335,3 +335,46 @@ fn a_partition_keeps_the_halves_apart_for_its_window() {
     );
     assert!(r.curve.iter().all(|p| p.swarm_id_agreement.is_none_or(|a| (0.0..=1.0).contains(&a))));
 }
+
+/// The published decisions agree with the galleries: every sample a robot published as
+/// accepted under a swarm id and still holds at the end sits in a class whose swarm id is that
+/// one or a smaller one (ids only ever move to the smaller key when classes fuse).
+#[test]
+fn published_swarm_ids_agree_with_the_final_galleries() {
+    use swarm_reid_sim::fleet::{Fleet, InProcessFleet, RobotStep};
+    let cfg = short(Strategy::Both);
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let poses = world.robots.iter().map(|r| r.pose).collect();
+    let mut fleet = InProcessFleet::new(&cfg, poses);
+    let steps = (cfg.duration_secs / cfg.world.dt_secs).round() as usize;
+    for _ in 0..steps {
+        let frames = world.step();
+        let now = world.now();
+        let robot_steps = frames
+            .into_iter()
+            .map(|f| RobotStep {
+                robot: f.robot,
+                pose: f.pose,
+                observations: f.detections.into_iter().map(|d| d.observation).collect(),
+            })
+            .collect();
+        fleet.step(now, robot_steps);
+    }
+    let published = fleet.identities();
+    let snaps = fleet.snapshots();
+    let (mut checked, mut lowered) = (0, 0);
+    for id in &published {
+        let held = snaps[id.robot as usize]
+            .classes
+            .iter()
+            .find(|c| c.members.iter().any(|m| m.id.0 == id.observation && m.origin.0 == id.robot));
+        if let Some(class) = held {
+            checked += 1;
+            assert!(class.swarm_id <= id.swarm_id, "{id:?} is held by {:?} under {:?}", class.key, class.swarm_id);
+            lowered += usize::from(class.swarm_id < id.swarm_id);
+        }
+    }
+    assert!(published.len() > 100 && checked > 50, "{} published, {checked} still held", published.len());
+    // Most keep the id they were published with.
+    assert!(lowered * 2 < checked, "{lowered} of {checked} lowered since");
+}
