@@ -153,6 +153,7 @@ fn a_corrupt_snapshot_is_refused_and_left_alone() {
         classes: vec![],
         pending: vec![],
         next_counter: 0,
+        aliases: vec![],
     }));
     bytes.truncate(bytes.len() - 1);
     std::fs::write(&path, &bytes).unwrap();

@@ -315,6 +315,10 @@ fn snapshot_seed() -> Vec<u8> {
         }],
         pending: vec![wire::Observation { meta: meta(7, 1), embedding: vec![0.0, 0.0, 0.0, 1.0] }],
         next_counter: 1,
+        aliases: vec![
+            (wire::ClassKey { origin: 2, counter: 4 }, key),
+            (wire::ClassKey { origin: 3, counter: 0 }, wire::ClassKey { origin: 9, counter: 9 }),
+        ],
     }))
 }
 

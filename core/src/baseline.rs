@@ -415,7 +415,12 @@ impl Engine for BaselineGallery {
     }
 
     fn export(&self) -> GalleryState {
-        GalleryState { snapshot: self.snapshot(), pending: Vec::new(), next_counter: self.next_counter }
+        GalleryState {
+            snapshot: self.snapshot(),
+            pending: Vec::new(),
+            next_counter: self.next_counter,
+            aliases: Vec::new(),
+        }
     }
 
     fn class_views(&self) -> Vec<ClassView<'_>> {

@@ -177,6 +177,9 @@ pub struct GalleryState {
     pub snapshot: GallerySnapshot,
     pub pending: Vec<Observation>,
     pub next_counter: u32,
+    /// Remote class keys and the local class each was placed in (oldest first), so that a
+    /// restarted robot places a re-sent class by its key again.
+    pub aliases: Vec<(ClassKey, ClassKey)>,
 }
 
 /// Why a state cannot be restored. The engine is left as it was (empty) on error.
@@ -222,6 +225,10 @@ pub trait Engine: Send {
     /// The samples waiting (unknowns, initialisation candidates) in arrival order, and the next
     /// own class counter: with [`Engine::class_views`], what [`Engine::export`] returns.
     fn pending_and_counter(&self) -> (Vec<Observation>, u32);
+    /// The alias table ([`GalleryState::aliases`]); empty for a method that keeps none to resume.
+    fn aliases(&self) -> Vec<(ClassKey, ClassKey)> {
+        Vec::new()
+    }
     /// Resume an empty gallery from `state`, checked whole before anything is taken.
     fn restore(&mut self, now: SimTime, state: &GalleryState) -> Result<(), RestoreError>;
 }

@@ -385,6 +385,10 @@ impl<K: Eq + Hash + Clone, V> BoundedMap<K, V> {
     pub fn get(&self, k: &K) -> Option<&V> {
         self.map.get(k)
     }
+    /// The entries, oldest first (the order [`BoundedMap::insert`] evicts in).
+    pub fn iter(&self) -> impl Iterator<Item = (&K, &V)> {
+        self.order.iter().filter_map(|k| self.map.get(k).map(|v| (k, v)))
+    }
     pub fn insert(&mut self, k: K, v: V) {
         if self.map.insert(k.clone(), v).is_none() {
             self.order.push_back(k);

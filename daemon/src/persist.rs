@@ -100,7 +100,16 @@ mod tests {
     use super::*;
 
     fn snapshot(robot: u32) -> wire::Snapshot {
-        wire::Snapshot { robot, dim: 4, step: 3, now_us: 600_000, classes: vec![], pending: vec![], next_counter: 2 }
+        wire::Snapshot {
+            robot,
+            dim: 4,
+            step: 3,
+            now_us: 600_000,
+            classes: vec![],
+            pending: vec![],
+            next_counter: 2,
+            aliases: vec![],
+        }
     }
 
     fn tmpdir(name: &str) -> PathBuf {

@@ -196,6 +196,7 @@ pub fn state_from_wire(s: wire::Snapshot) -> core::GalleryState {
         },
         pending: s.pending.into_iter().map(observation_from_wire).collect(),
         next_counter: s.next_counter,
+        aliases: s.aliases.into_iter().map(|(r, l)| (key_from_wire(r), key_from_wire(l))).collect(),
     }
 }
 
@@ -227,6 +228,7 @@ pub fn engine_snapshot_ref<'a>(
             .map(|o| wire::Observation { meta: meta_to_wire(&o.meta), embedding: o.embedding })
             .collect(),
         next_counter,
+        aliases: e.aliases().into_iter().map(|(r, l)| (key_to_wire(r), key_to_wire(l))).collect(),
     }
 }
 

@@ -23,7 +23,7 @@ pub mod people;
 pub use people::{PeopleFrame, Person, PersonDecision, Sighting};
 
 /// Bumped on any change that an older peer would decode wrongly.
-pub const WIRE_VERSION: u16 = 2;
+pub const WIRE_VERSION: u16 = 3;
 
 /// Largest encoded message accepted by [`decode`]: a full gallery snapshot of 50 classes of 50
 /// 512-d members is ~5 MB; offers are bounded far below this by the exchange config.
@@ -195,6 +195,9 @@ pub struct Snapshot {
     pub pending: Vec<Observation>,
     /// The next own class counter, so that a resumed gallery never reuses a class id.
     pub next_counter: u32,
+    /// Remote class keys and the local class each was placed in: a resumed gallery places a
+    /// re-sent class by its key (wire version 3).
+    pub aliases: Vec<(ClassKey, ClassKey)>,
 }
 
 /// Everything that crosses a socket.
@@ -237,6 +240,7 @@ pub struct SnapshotRef<'a> {
     pub classes: Vec<SnapshotClassRef<'a>>,
     pub pending: Vec<Observation>,
     pub next_counter: u32,
+    pub aliases: Vec<(ClassKey, ClassKey)>,
 }
 
 /// One class of a [`SnapshotRef`].
@@ -485,7 +489,7 @@ mod tests {
             offer,
             [
                 // version, Exchange, from, to, step, Some, from, created_at, epoch, 2 chunks
-                2, 3, 2, 1, 5, 1, 2, 0xc0, 0x84, 0x3d, 11, 2,
+                3, 3, 2, 1, 5, 1, 2, 0xc0, 0x84, 0x3d, 11, 2,
                 // tier 0, after 3, stamp 4, Class: key, swarm id, size, f16 centroid, 1 member
                 0, 3, 4, 0, 2, 1, 0, 4, 1, 1, 2, 0x80, 0x78, 0, 1, 7, 2, 17, 0xc0, 0x84, 0x3d, 1, 3, 0, 2, 0, 0, 0x80,
                 0x3f, 0, 0, 0, 0, // tier 3, after 8, stamp 9, Unknown
@@ -552,6 +556,7 @@ mod tests {
             classes: vec![SnapshotClass { key, swarm_id: key, members: vec![meta], embeddings: data.clone() }],
             pending: pending.clone(),
             next_counter: 4,
+            aliases: vec![(ClassKey { origin: 5, counter: 0 }, key)],
         });
         let borrowed = SnapshotRef {
             robot: 2,
@@ -561,6 +566,7 @@ mod tests {
             classes: vec![SnapshotClassRef { key, swarm_id: key, members: vec![meta], embeddings: &data }],
             pending,
             next_counter: 4,
+            aliases: vec![(ClassKey { origin: 5, counter: 0 }, key)],
         };
         assert_eq!(encode_snapshot(&borrowed), encode(&owned));
         assert_eq!(encode_snapshot_to(&borrowed, Vec::new()).unwrap(), encode(&owned));

@@ -323,7 +323,7 @@ impl Engine for SwarmReidGallery {
 
     fn export(&self) -> GalleryState {
         let (pending, next_counter) = self.pending_and_counter();
-        GalleryState { snapshot: self.snapshot(), pending, next_counter }
+        GalleryState { snapshot: self.snapshot(), pending, next_counter, aliases: self.aliases() }
     }
 
     fn class_views(&self) -> Vec<ClassView<'_>> {
@@ -332,6 +332,10 @@ impl Engine for SwarmReidGallery {
 
     fn pending_and_counter(&self) -> (Vec<Observation>, u32) {
         self.pending_now()
+    }
+
+    fn aliases(&self) -> Vec<(ClassKey, ClassKey)> {
+        self.aliases_now()
     }
 
     fn restore(&mut self, now: SimTime, state: &GalleryState) -> Result<(), RestoreError> {

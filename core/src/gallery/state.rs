@@ -3,7 +3,7 @@
 
 use super::{Phase, SwarmReidGallery};
 use crate::engine::{ClassView, GallerySnapshot, GalleryState, RestoreError, SnapshotClass};
-use crate::ids::SimTime;
+use crate::ids::{ClassKey, SimTime};
 use crate::sample::{Observation, Sample};
 
 impl SwarmReidGallery {
@@ -59,6 +59,11 @@ impl SwarmReidGallery {
         (pending.into_iter().map(|(_, o)| o).collect(), self.next_counter)
     }
 
+    /// The alias table as (remote key, local class key), oldest first.
+    pub(super) fn aliases_now(&self) -> Vec<(ClassKey, ClassKey)> {
+        self.aliases.iter().filter_map(|(k, &i)| self.classes.get(i).map(|c| (*k, c.key))).collect()
+    }
+
     pub(super) fn restore_from(&mut self, now: SimTime, state: &GalleryState) -> Result<(), RestoreError> {
         let snap = &state.snapshot;
         if snap.robot != self.robot {
@@ -106,6 +111,12 @@ impl SwarmReidGallery {
                 }
             }
             self.extend_class(i, &rows, &c.members, None, false);
+        }
+        // Aliases of classes the state holds; others (a class since evicted) are dropped.
+        for (remote, local) in &state.aliases {
+            if let Some(&i) = self.by_key.get(local) {
+                self.aliases.insert(*remote, i);
+            }
         }
         if self.classes.is_empty() {
             for s in pending {

@@ -574,3 +574,39 @@ fn the_default_profile_refuses_a_confident_but_distant_sample() {
     two_people(&mut r);
     assert!(matches!(r.observe(SimTime(60), obs(far(), 60)), Decision::Accepted { .. }));
 }
+
+#[test]
+fn a_restored_gallery_places_a_re_sent_class_by_its_key() {
+    // Robot 1 fused robot 2's two classes into its own: robot 2's keys are aliases.
+    let mut a = gallery(small_cfg());
+    two_people(&mut a);
+    let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
+    let mut id = 1000;
+    for k in 0..3 {
+        for axis in [0, 1] {
+            b.observe(SimTime(id), Observation { embedding: at(4, axis, 3, 1.0 + k as f32), meta: meta(id, 2, 17) });
+            id += 1;
+        }
+    }
+    let to_a = offer_all(&mut b);
+    assert_eq!(a.merge(SimTime(2000), &to_a).classes_merged, 2);
+    let state = a.export();
+    assert_eq!(state.aliases.len(), 2, "{:?}", state.aliases);
+    assert!(state.aliases.iter().all(|(remote, local)| remote.origin == RobotId(2) && local.origin == RobotId(1)));
+    // After a restart, robot 2's re-sent classes are known by key: updated, not placed anew.
+    let mut back = gallery(small_cfg());
+    back.restore(SimTime(2001), &state).unwrap();
+    assert_eq!(back.export().aliases, state.aliases);
+    let again = back.merge(SimTime(3000), &to_a);
+    assert_eq!((again.classes_updated, again.classes_merged, again.classes_added), (2, 0, 0), "{again:?}");
+    // Without the aliases they would be placed again by similarity.
+    let mut forgot = gallery(small_cfg());
+    forgot.restore(SimTime(2001), &GalleryState { aliases: Vec::new(), ..state.clone() }).unwrap();
+    assert_eq!(forgot.merge(SimTime(3000), &to_a).classes_merged, 2);
+    // An alias of a class the state does not hold is dropped.
+    let mut stale = state.clone();
+    stale.aliases.push((ClassKey { origin: RobotId(3), counter: 0 }, ClassKey { origin: RobotId(1), counter: 99 }));
+    let mut s = gallery(small_cfg());
+    s.restore(SimTime(2001), &stale).unwrap();
+    assert_eq!(s.export().aliases, state.aliases);
+}
