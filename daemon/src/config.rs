@@ -30,7 +30,11 @@ pub enum LogFormat {
 }
 
 /// zenoh settings the daemon sets itself. Without `config_file`, unset fields take the safe
-/// defaults of [`ZenohSettings::effective`]; with it, only the fields set here override the file.
+/// defaults of [`ZenohSettings::effective`]; with it, the endpoints and gossip set here override
+/// the file and the unset ones are the file's. Multicast scouting is always ours: off, on `lo`,
+/// unless set here, whatever the file says (zenoh's own default, interface "auto", sends
+/// scouting packets out of every network card, and a file written for TLS or access control
+/// rarely thinks of it).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ZenohSettings {
@@ -65,9 +69,9 @@ impl ZenohSettings {
         };
         put("listen/endpoints", self.listen.as_ref().map(js), js(&["tcp/127.0.0.1:0"]));
         put("connect/endpoints", self.connect.as_ref().map(js), "[]".into());
-        put("scouting/multicast/enabled", self.multicast.map(|v| js(&v)), "false".into());
-        put("scouting/multicast/interface", self.multicast_interface.as_ref().map(js), js(&"lo"));
         put("scouting/gossip/enabled", self.gossip.map(|v| js(&v)), "true".into());
+        out.push(("scouting/multicast/enabled", self.multicast.map_or("false".into(), |v| js(&v))));
+        out.push(("scouting/multicast/interface", self.multicast_interface.as_ref().map_or(js(&"lo"), js)));
         out
     }
 }
@@ -388,15 +392,28 @@ mod tests {
         assert_eq!(z["scouting/multicast/interface"], r#""lo""#);
         assert_eq!(z["scouting/gossip/enabled"], "true");
         assert!(cfg.metrics_listen.ip().is_loopback());
-        // With zenoh's own file, only what is set here overrides it.
+        // With zenoh's own file, only what is set here overrides it, but multicast scouting
+        // stays off (on lo) unless set here.
         let with_file = ZenohSettings {
             config_file: Some("z.json5".into()),
             connect: Some(vec!["tls/127.0.0.1:7447".into()]),
             ..ZenohSettings::default()
         };
+        let pairs = |v: &[(&'static str, &str)]| v.iter().map(|(k, v)| (*k, v.to_string())).collect::<Vec<_>>();
         assert_eq!(
             with_file.effective(),
-            vec![("mode", r#""peer""#.to_string()), ("connect/endpoints", r#"["tls/127.0.0.1:7447"]"#.to_string())]
+            pairs(&[
+                ("mode", r#""peer""#),
+                ("connect/endpoints", r#"["tls/127.0.0.1:7447"]"#),
+                ("scouting/multicast/enabled", "false"),
+                ("scouting/multicast/interface", r#""lo""#),
+            ])
+        );
+        let on = ZenohSettings { multicast: Some(true), multicast_interface: Some("wlan0".into()), ..with_file };
+        let z: std::collections::BTreeMap<_, _> = on.effective().into_iter().collect();
+        assert_eq!(
+            (z["scouting/multicast/enabled"].as_str(), z["scouting/multicast/interface"].as_str()),
+            ("true", r#""wlan0""#)
         );
     }
 }
