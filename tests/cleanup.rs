@@ -8,14 +8,7 @@ use std::io::BufRead;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 use swarm_reid_e2e::{daemon, scratch, target_dir};
-
-/// Whether `pid` is gone (or a zombie: it has exited, only its parent has not reaped it).
-fn gone(pid: u32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(stat) => stat.rsplit_once(')').is_some_and(|(_, rest)| rest.trim_start().starts_with(['Z', 'X'])),
-        Err(_) => true,
-    }
-}
+use swarm_reid_sim::fleet::cleanup::exited as gone;
 
 /// The children of `pid`, from /proc.
 fn children(pid: u32) -> Vec<u32> {

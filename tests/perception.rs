@@ -181,20 +181,8 @@ fn a_daemon_reads_ros2_images_over_zenoh_and_counts_what_it_refuses() {
     ];
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
     rt.block_on(async {
-        let mut zc = zenoh::Config::default();
-        zc.insert_json5("mode", r#""peer""#).unwrap();
-        zc.insert_json5("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#).unwrap();
-        zc.insert_json5("connect/endpoints", &format!(r#"["{listen}"]"#)).unwrap();
-        zc.insert_json5("scouting/multicast/enabled", "false").unwrap();
-        let s = zenoh::open(zc).await.unwrap();
-        // A ROS 2 publisher's key: the type hash in the last chunk.
-        let key = "0/robot3/camera/image_raw/sensor_msgs::msg::dds_::Image_/RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47";
-        let publisher = s.declare_publisher(key).await.unwrap();
-        let t0 = Instant::now();
-        while !publisher.matching_status().await.unwrap().matching() {
-            assert!(t0.elapsed() < Duration::from_secs(10), "the daemon's subscriber never matched");
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+        let s = session_to(std::slice::from_ref(&listen)).await;
+        let publisher = matched_publisher(&s, IMAGE_KEY).await;
         for m in messages {
             publisher.put(m).await.unwrap();
             tokio::time::sleep(Duration::from_millis(50)).await;
@@ -241,13 +229,7 @@ fn a_camera_daemon_publishes_its_people_and_answers_identity_queries() {
         let s = session_to(std::slice::from_ref(&listen)).await;
         let people = s.declare_subscriber(keys::people(3)).await.unwrap();
         let json = s.declare_subscriber(keys::people_json(3)).await.unwrap();
-        let key = "0/robot3/camera/image_raw/sensor_msgs::msg::dds_::Image_/RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47";
-        let publisher = s.declare_publisher(key).await.unwrap();
-        let t0 = Instant::now();
-        while !publisher.matching_status().await.unwrap().matching() {
-            assert!(t0.elapsed() < Duration::from_secs(10), "the daemon's subscriber never matched");
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+        let publisher = matched_publisher(&s, IMAGE_KEY).await;
         // Five frames of one person: three seed the first class (min_class_size 3), two are
         // recognised.
         let (mut frames, mut twins) = (Vec::new(), Vec::new());
@@ -260,11 +242,20 @@ fn a_camera_daemon_publishes_its_people_and_answers_identity_queries() {
             twins.push(serde_json::from_slice::<PeopleFrame>(&next_bytes(&json).await).unwrap());
         }
         let mut replies = Vec::new();
-        for selector in ["swarm/3/identity/r3c0", "swarm/3/identity/r3c0?format=json", "swarm/3/identity/r7c7", "swarm/3/identity/someone"] {
+        for selector in [
+            "swarm/3/identity/r3c0",
+            "swarm/3/identity/r3c0?format=json",
+            "swarm/3/identity/r7c7",
+            "swarm/3/identity/someone",
+        ] {
             let got = s.get(selector).await.unwrap();
             let mut answers = Vec::new();
             while let Ok(r) = got.recv_async().await {
-                answers.push(r.result().map(|s| s.payload().to_bytes().to_vec()).map_err(|e| e.payload().try_to_string().unwrap_or_default().to_string()));
+                answers.push(
+                    r.result()
+                        .map(|s| s.payload().to_bytes().to_vec())
+                        .map_err(|e| e.payload().try_to_string().unwrap_or_default().to_string()),
+                );
             }
             replies.push(answers);
         }
@@ -366,17 +357,14 @@ fn the_ros2_output_publishes_detections_that_rosbags_decodes() {
         let s = session_to(std::slice::from_ref(&listen)).await;
         let ros = s.declare_subscriber("0/robot3/people/vision_msgs::msg::dds_::Detection2DArray_/*").await.unwrap();
         let people = s.declare_subscriber(keys::people(3)).await.unwrap();
-        let key = "0/robot3/camera/image_raw/sensor_msgs::msg::dds_::Image_/RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47";
-        let publisher = s.declare_publisher(key).await.unwrap();
-        let t0 = Instant::now();
-        while !publisher.matching_status().await.unwrap().matching() {
-            assert!(t0.elapsed() < Duration::from_secs(10), "the daemon's subscriber never matched");
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+        let publisher = matched_publisher(&s, IMAGE_KEY).await;
         let (mut samples, mut frames) = (Vec::new(), Vec::new());
         for _ in 0..4 {
             publisher.put(image_msg(w, h, "rgb8", w * 3, &photo.data)).await.unwrap();
-            let got = tokio::time::timeout(Duration::from_secs(30), ros.recv_async()).await.expect("a detection array").unwrap();
+            let got = tokio::time::timeout(Duration::from_secs(30), ros.recv_async())
+                .await
+                .expect("a detection array")
+                .unwrap();
             let attachment = got.attachment().map(|a| a.to_bytes().to_vec()).unwrap_or_default();
             samples.push((got.key_expr().to_string(), got.payload().to_bytes().to_vec(), attachment));
             match swarm_reid_proto::decode(&next_bytes(&people).await).unwrap() {
@@ -512,12 +500,7 @@ fn a_daemon_takes_compressed_ros2_images_and_counts_what_it_refuses() {
     rt.block_on(async {
         let s = session_to(std::slice::from_ref(&listen)).await;
         let key = "0/robot3/camera/image_raw/compressed/sensor_msgs::msg::dds_::CompressedImage_/RIHS01_0000";
-        let publisher = s.declare_publisher(key).await.unwrap();
-        let t0 = Instant::now();
-        while !publisher.matching_status().await.unwrap().matching() {
-            assert!(t0.elapsed() < Duration::from_secs(10), "the daemon's subscriber never matched");
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+        let publisher = matched_publisher(&s, key).await;
         for m in messages {
             publisher.put(m).await.unwrap();
             tokio::time::sleep(Duration::from_millis(50)).await;
@@ -540,23 +523,13 @@ fn a_daemon_takes_compressed_ros2_images_and_counts_what_it_refuses() {
 
 /// `sensor_msgs/msg/CompressedImage` in little-endian CDR.
 fn compressed_msg(format: &str, data: &[u8]) -> Vec<u8> {
-    let mut b = vec![0u8, 1, 0, 0];
-    let u32_ = |b: &mut Vec<u8>, v: u32| {
-        while !(b.len() - 4).is_multiple_of(4) {
-            b.push(0);
-        }
-        b.extend(v.to_le_bytes());
-    };
-    u32_(&mut b, 1_765_000_000);
-    u32_(&mut b, 0);
-    for s in ["camera", format] {
-        u32_(&mut b, s.len() as u32 + 1);
-        b.extend(s.as_bytes());
-        b.push(0);
-    }
-    u32_(&mut b, data.len() as u32);
-    b.extend(data);
-    b
+    let mut w = swarm_reid_daemon::ingest::cdr::Writer::new(true);
+    w.u32(1_765_000_000);
+    w.u32(0);
+    w.string("camera");
+    w.string(format);
+    w.bytes(data);
+    w.finish()
 }
 
 #[test]
@@ -657,6 +630,20 @@ fn two_camera_daemons_meet_and_exchange_on_the_wall_clock() {
             "robot {robot}: the same person seen and heard of"
         );
     }
+}
+
+/// A ROS 2 publisher's key of `/robot3/camera/image_raw`: the type hash in the last chunk.
+const IMAGE_KEY: &str = "0/robot3/camera/image_raw/sensor_msgs::msg::dds_::Image_/RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47";
+
+/// A publisher on `key`, once the daemon's subscriber matches it (at most 10 s).
+async fn matched_publisher(s: &zenoh::Session, key: &'static str) -> zenoh::pubsub::Publisher<'static> {
+    let publisher = s.declare_publisher(key).await.unwrap();
+    let t0 = Instant::now();
+    while !publisher.matching_status().await.unwrap().matching() {
+        assert!(t0.elapsed() < Duration::from_secs(10), "the daemon's subscriber never matched");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    publisher
 }
 
 /// A test's own zenoh peer, dialling `endpoints` (the daemons never dial it).

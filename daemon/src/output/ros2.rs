@@ -120,8 +120,7 @@ pub fn attachment(sequence: i64, timestamp_ns: i64, gid: &[u8; 16]) -> Vec<u8> {
 pub fn gid(robot: u32, zid: &str) -> [u8; 16] {
     let mut g = [0u8; 16];
     g[..4].copy_from_slice(&robot.to_le_bytes());
-    let h = zid.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
-    g[4..12].copy_from_slice(&h.to_le_bytes());
+    g[4..12].copy_from_slice(&crate::runtime::epoch_of(zid).to_le_bytes());
     g
 }
 

@@ -417,7 +417,8 @@ impl Daemon {
     }
 }
 
-/// A 64-bit epoch from a session id (FNV-1a: stable, and any bit of the id changes it).
-fn epoch_of(zid: &str) -> u64 {
+/// A 64-bit hash of a session id (FNV-1a: stable, and any bit of the id changes it): this
+/// incarnation's epoch, and part of its ROS 2 publisher gid.
+pub(crate) fn epoch_of(zid: &str) -> u64 {
     zid.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
 }

@@ -31,7 +31,7 @@ pub fn started_daemons() -> Vec<u32> {
 }
 
 /// Whether `pid` has exited (gone, or a zombie waiting to be reaped).
-fn exited(pid: u32) -> bool {
+pub fn exited(pid: u32) -> bool {
     match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
         // The state follows the command name in parentheses.
         Ok(stat) => stat.rsplit_once(')').is_some_and(|(_, rest)| rest.trim_start().starts_with(['Z', 'X'])),
