@@ -107,7 +107,8 @@ impl Lockstep {
         self.last_done
     }
 
-    /// A step is open (its meetings belong to its acknowledgement).
+    /// A step is open.
+    #[cfg(test)]
     pub fn is_open(&self) -> bool {
         self.open.is_some()
     }

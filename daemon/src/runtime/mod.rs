@@ -385,9 +385,15 @@ impl Daemon {
         }
     }
 
-    /// Count meetings; in lockstep, keep them for the open step's acknowledgement.
+    /// Count meetings; in lockstep, keep them for the next acknowledgement (a meeting that ends
+    /// between steps, when a peer's liveliness goes, is reported with the next step).
+    ///
+    /// Not "while a step is open": the machine runs ahead of the actions it returns. When every
+    /// peer's exchange came before the last beacon, one event yields `Run` and `Finish` together
+    /// and the step is already closed while `Run` records its meetings (seen under load as
+    /// meetings missing from the socket swarm's log).
     fn record_meetings(&mut self, out: Vec<Outgoing>) {
-        let keep = matches!(&self.mode, Mode::Lockstep(m) if m.is_open());
+        let keep = matches!(&self.mode, Mode::Lockstep(_));
         for o in out {
             let ev = match o {
                 Outgoing::MeetingStarted { peer, at } => {

@@ -60,7 +60,6 @@ impl Daemon {
                 Action::Beacon { step, now_us, pose } => {
                     self.metrics.frames.inc();
                     self.last_now = SimTime(now_us);
-                    self.meetings.clear();
                     // The digest as it stands before this step: what the in-process swarm's
                     // beacons carry.
                     let digest = convert::digest_to_wire(&self.node.beacon().digest);
