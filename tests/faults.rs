@@ -13,6 +13,7 @@ use swarm_reid_e2e::{daemon, http_get, metric, options, promtool_check, scratch,
 use swarm_reid_proto::{self as wire, Message, keys};
 use swarm_reid_sim::fleet::SocketFleet;
 use swarm_reid_sim::fleet::{Fleet, InProcessFleet};
+use swarm_reid_sim::run_config::RunConfig;
 use swarm_reid_sim::swarm;
 use swarm_reid_sim::world::World;
 
@@ -97,6 +98,43 @@ fn a_killed_daemon_is_reported_the_run_finishes_and_it_resumes_from_its_snapshot
     assert_eq!(after.classes, saved.classes, "the flushed snapshot holds what was resumed");
 }
 
+/// A baseline daemon resumes too: its absorbed mass, aliases (with the fused sizes) and seen set
+/// come back from the file, and a shutdown right after writes the same gallery again.
+#[test]
+fn a_baseline_daemon_resumes_from_its_snapshot() {
+    let cfg = RunConfig { method: swarm_reid_core::Method::Baseline, ..short(3, 240.0) };
+    let opts = options("baseline-resume");
+    let run_dir = opts.run_dir.clone();
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
+    let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
+    swarm::drive(&cfg, &mut world, &mut fleet, &mut |_| {});
+    let stats = fleet.shutdown();
+    assert!(stats.dead.is_empty(), "{stats:?}");
+    drop(fleet);
+    let read = |path: &std::path::Path| {
+        let Message::Snapshot(s) = wire::decode(&std::fs::read(path).unwrap()).unwrap() else {
+            panic!("not a snapshot")
+        };
+        s
+    };
+    let file = run_dir.join("snapshots/robot-1.snapshot");
+    let saved = read(&file);
+    assert!(!saved.classes.is_empty() && saved.masses.len() >= saved.classes.len(), "{} masses", saved.masses.len());
+    assert!(!saved.aliases.is_empty() && !saved.seen.is_empty(), "robot 1 fused its peers' clusters");
+    let (mut child, ready) = start(&run_dir.join("robot-1.toml"));
+    assert_eq!(ready["ready"]["robot"], 1, "{ready}");
+    assert_eq!(ready["ready"]["resumed_classes"], saved.masses.len(), "{ready}");
+    sigterm(child.id());
+    let status = wait_exit(&mut child, Duration::from_secs(15)).expect("exits after SIGTERM");
+    assert!(status.success(), "{status:?}");
+    let after = read(&file);
+    assert_eq!(
+        (after.classes, after.masses, after.aliases, after.seen, after.next_counter),
+        (saved.classes, saved.masses, saved.aliases, saved.seen, saved.next_counter)
+    );
+}
+
 /// A robot marked dead that comes back within the run (restarted from its snapshot) is
 /// re-admitted, counted, and acks every step from then on: it is alive at the end and its
 /// gallery comes from the daemon.
@@ -154,6 +192,8 @@ fn a_corrupt_snapshot_is_refused_and_left_alone() {
         pending: vec![],
         next_counter: 0,
         aliases: vec![],
+        masses: vec![],
+        seen: vec![],
     }));
     bytes.truncate(bytes.len() - 1);
     std::fs::write(&path, &bytes).unwrap();

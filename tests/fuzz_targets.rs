@@ -316,9 +316,15 @@ fn snapshot_seed() -> Vec<u8> {
         pending: vec![wire::Observation { meta: meta(7, 1), embedding: vec![0.0, 0.0, 0.0, 1.0] }],
         next_counter: 1,
         aliases: vec![
-            (wire::ClassKey { origin: 2, counter: 4 }, key),
-            (wire::ClassKey { origin: 3, counter: 0 }, wire::ClassKey { origin: 9, counter: 9 }),
+            wire::Alias { remote: wire::ClassKey { origin: 2, counter: 4 }, local: key, fused: 0 },
+            wire::Alias {
+                remote: wire::ClassKey { origin: 3, counter: 0 },
+                local: wire::ClassKey { origin: 9, counter: 9 },
+                fused: 0,
+            },
         ],
+        masses: vec![],
+        seen: vec![],
     }))
 }
 

@@ -3,7 +3,10 @@
 //! cluster database on a meeting. No unknown manager, no optimisation.
 
 use crate::config::{BaselineConfig, ExchangeConfig};
-use crate::engine::{ClassView, Decision, Engine, GallerySnapshot, GalleryState, RestoreError, SnapshotClass, Stats};
+use crate::engine::{
+    Alias, ClassMass, ClassView, Decision, Engine, GallerySnapshot, GalleryState, PeerMass, RestoreError,
+    SnapshotClass, Stats,
+};
 use crate::ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
 use crate::kernels;
 use crate::offer::{
@@ -419,7 +422,9 @@ impl Engine for BaselineGallery {
             snapshot: self.snapshot(),
             pending: Vec::new(),
             next_counter: self.next_counter,
-            aliases: Vec::new(),
+            aliases: self.aliases(),
+            masses: self.masses(),
+            seen: self.seen(),
         }
     }
 
@@ -441,10 +446,125 @@ impl Engine for BaselineGallery {
         (Vec::new(), self.next_counter)
     }
 
-    /// The baseline is the comparison method of the experiments, which never restart a robot;
-    /// resuming it (its track table and absorbed-size aliases) is not implemented.
-    fn restore(&mut self, _now: SimTime, _state: &GalleryState) -> Result<(), RestoreError> {
-        Err(RestoreError::Unsupported("baseline"))
+    fn aliases(&self) -> Vec<Alias> {
+        self.aliases
+            .iter()
+            .filter_map(|(&remote, &(i, fused))| self.clusters.get(i).map(|c| Alias { remote, local: c.key, fused }))
+            .collect()
+    }
+
+    fn seen(&self) -> Vec<(RobotId, ObservationId)> {
+        self.seen.iter().copied().collect()
+    }
+
+    fn masses(&self) -> Vec<ClassMass> {
+        self.clusters
+            .iter()
+            .map(|c| ClassMass {
+                key: c.key,
+                swarm_id: c.swarm_id,
+                sum: c.sum.clone(),
+                absorbed: c.absorbed,
+                from_peers: c
+                    .from_peers
+                    .iter()
+                    .map(|(peer, sum, absorbed)| PeerMass { peer: *peer, sum: sum.clone(), absorbed: *absorbed })
+                    .collect(),
+            })
+            .collect()
+    }
+
+    /// Every cluster comes back with its absorbed mass (so its centroid and the echo rule are as
+    /// they were) and swarm id, its members, the alias table with the remote sizes already fused,
+    /// and the seen set. Not kept: the track table (a restarted tracker numbers tracks
+    /// anew) and the publication stamps (a new incarnation offers everything again).
+    fn restore(&mut self, _now: SimTime, state: &GalleryState) -> Result<(), RestoreError> {
+        let snap = &state.snapshot;
+        if snap.robot != self.robot {
+            return Err(RestoreError::WrongRobot { found: snap.robot.0, want: self.robot.0 });
+        }
+        if snap.dim != self.dim {
+            return Err(RestoreError::WrongDim { found: snap.dim, want: self.dim });
+        }
+        if !self.clusters.is_empty() {
+            return Err(RestoreError::NotEmpty);
+        }
+        if !state.pending.is_empty() || (state.masses.is_empty() && !snap.classes.is_empty()) {
+            return Err(RestoreError::WrongMethod("the baseline"));
+        }
+        // Check everything before taking anything: a bad state is refused whole.
+        let d = self.dim;
+        let finite = |v: &[f64]| v.len() == d && v.iter().all(|x| x.is_finite());
+        let mut clusters = Vec::with_capacity(state.masses.len());
+        let mut index = HashMap::with_capacity(state.masses.len());
+        for m in &state.masses {
+            let bad = |reason: &str| RestoreError::BadClass { class: format!("{:?}", m.key), reason: reason.into() };
+            if index.insert(m.key, clusters.len()).is_some() {
+                return Err(bad("listed twice"));
+            }
+            let norm = m.sum.iter().map(|v| v * v).sum::<f64>().sqrt();
+            if !finite(&m.sum) || m.absorbed == 0 || norm <= 1e-12 {
+                return Err(bad("no usable absorbed mass"));
+            }
+            let mut from_peers = Vec::with_capacity(m.from_peers.len());
+            for p in &m.from_peers {
+                if !finite(&p.sum) || p.absorbed > m.absorbed || from_peers.iter().any(|(q, _, _)| *q == p.peer) {
+                    return Err(bad("a peer's fused mass does not fit the class"));
+                }
+                from_peers.push((p.peer, p.sum.clone(), p.absorbed));
+            }
+            clusters.push(Cluster {
+                key: m.key,
+                swarm_id: m.swarm_id,
+                sum: m.sum.clone(),
+                absorbed: m.absorbed,
+                centroid: m.sum.iter().map(|v| (v / norm) as f32).collect(),
+                members: VecDeque::new(),
+                published: Published::default(),
+                from_peers,
+            });
+        }
+        for c in &snap.classes {
+            let bad = |reason: String| RestoreError::BadClass { class: format!("{:?}", c.key), reason };
+            let Some(&i) = index.get(&c.key) else { return Err(bad("members without absorbed mass".into())) };
+            if c.embeddings.len() != c.members.len() * d {
+                return Err(bad(format!("{} members but {} values", c.members.len(), c.embeddings.len())));
+            }
+            for (row, meta) in c.embeddings.chunks_exact(d).zip(&c.members) {
+                let s = Sample::new(row.to_vec(), *meta, d, self.cfg.joints_total)
+                    .map_err(|e| bad(format!("member {:?}: {e}", meta.id)))?;
+                let (x, meta) = s.into_parts();
+                // The relaying peer is not kept: its origin is the best guess of who has it.
+                let via = (meta.origin != self.robot).then_some(meta.origin);
+                let members = &mut clusters[i].members;
+                members.push_back(Member { x, meta, shared: 0, via });
+                // Written under a larger memory_per_cluster: the newest stay, as on ingestion.
+                if members.len() > self.cfg.memory_per_cluster {
+                    members.pop_front();
+                    self.stats.evictions += 1;
+                }
+            }
+        }
+        let own_max = clusters.iter().filter(|c| c.key.origin == self.robot).map(|c| c.key.counter + 1).max();
+        self.next_counter = state.next_counter.max(own_max.unwrap_or(0));
+        for key in &state.seen {
+            self.seen.insert(*key);
+        }
+        for c in &clusters {
+            for m in c.members.iter().filter(|m| m.meta.origin != self.robot) {
+                self.seen.insert((m.meta.origin, m.meta.id));
+            }
+            self.centroids.extend_from_slice(&c.centroid);
+        }
+        self.by_key = index;
+        self.clusters = clusters;
+        // Aliases of clusters the state holds; others are dropped.
+        for a in &state.aliases {
+            if let Some(&i) = self.by_key.get(&a.local) {
+                self.aliases.insert(a.remote, (i, a.fused));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -496,5 +616,147 @@ mod tests {
         assert!(!r.changed());
         assert_eq!(b.snapshot(), once);
         assert_eq!(b.class_count(), 2);
+    }
+
+    fn at(axis: usize, tilt: f32) -> Vec<f32> {
+        let mut v = vec![0.05 * tilt; 4];
+        v[axis] = 1.0;
+        v
+    }
+
+    /// Robot 2 with two clusters of its own (members evicted past a memory of 3) and robot 1's
+    /// clusters: one fused into one of them, one added.
+    fn worked() -> (BaselineGallery, BaselineGallery) {
+        let cfg = BaselineConfig { memory_per_cluster: 3, ..BaselineConfig::default() };
+        let x = ExchangeConfig::default();
+        // Robot 1 keeps every member, so it re-sends members robot 2 has since evicted.
+        let mut a = BaselineGallery::new(RobotId(1), 4, BaselineConfig::default(), x.clone());
+        let mut b = BaselineGallery::new(RobotId(2), 4, cfg, x);
+        for i in 0..5u64 {
+            a.observe(SimTime(i), obs(&at(0, i as f32), i, None));
+            a.observe(SimTime(i), obs(&at(2, i as f32), 10 + i, None));
+            for axis in [0, 1] {
+                let mut o = obs(&at(axis, -(i as f32)), 100 + 2 * i + axis as u64, None);
+                o.meta.origin = RobotId(2);
+                b.observe(SimTime(i), o);
+            }
+        }
+        let offer = a.offer(SimTime(5), &OfferRequest::all(true, false));
+        let r = b.merge(SimTime(5), &offer);
+        assert_eq!((r.classes_merged, r.classes_added), (1, 1), "{r:?}");
+        (a, b)
+    }
+
+    #[test]
+    fn a_restored_baseline_decides_and_offers_as_before() {
+        let (mut a, mut b) = worked();
+        let state = b.export();
+        assert_eq!(state.masses.len(), 3);
+        assert_eq!(state.aliases.len(), 2);
+        assert!(state.aliases.iter().all(|al| al.remote.origin == RobotId(1) && al.fused == 5), "{:?}", state.aliases);
+        let mut back = BaselineGallery::new(RobotId(2), 4, b.cfg.clone(), b.xcfg.clone());
+        back.restore(SimTime(6), &state).unwrap();
+        assert_eq!(back.export(), state);
+        // The echo rule survived: to robot 1, the fused cluster leaves robot 1's mass out, and
+        // the cluster adopted from robot 1 has nothing else to send.
+        let to_a = OfferRequest { to: Some(RobotId(1)), ..OfferRequest::all(true, false) };
+        let sizes = |g: &mut BaselineGallery| {
+            let mut v: Vec<(ClassKey, u32)> = g
+                .offer(SimTime(7), &to_a)
+                .chunks
+                .into_iter()
+                .filter_map(|c| match c.item {
+                    Item::Class(s) => Some((s.key, s.size)),
+                    _ => None,
+                })
+                .collect();
+            v.sort();
+            v
+        };
+        let (before, after) = (sizes(&mut b), sizes(&mut back));
+        assert_eq!(
+            after,
+            vec![(ClassKey { origin: RobotId(2), counter: 0 }, 5), (ClassKey { origin: RobotId(2), counter: 1 }, 5)]
+        );
+        assert_eq!(before, after);
+        // From here on both decide the same: new samples, and robot 1's grown clusters (only
+        // what grew is fused: the aliases kept their sizes).
+        for i in 5..8u64 {
+            a.observe(SimTime(i), obs(&at(0, i as f32), i, None));
+            let mut o = obs(&at(1, 0.5), 200 + i, None);
+            o.meta.origin = RobotId(2);
+            assert_eq!(b.observe(SimTime(i), o.clone()), back.observe(SimTime(i), o));
+        }
+        let offer = a.offer(SimTime(9), &OfferRequest::all(true, false));
+        assert_eq!(b.merge(SimTime(9), &offer), back.merge(SimTime(9), &offer));
+        assert_eq!(b.snapshot(), back.snapshot());
+        assert_eq!(b.masses(), back.masses());
+        // A repeated offer adds nothing to the restored gallery either.
+        assert!(!back.merge(SimTime(10), &offer).changed());
+    }
+
+    #[test]
+    fn a_state_of_another_method_or_a_bad_mass_is_refused_whole() {
+        let (_, b) = worked();
+        let state = b.export();
+        let fresh = || BaselineGallery::new(RobotId(2), 4, BaselineConfig::default(), ExchangeConfig::default());
+        // Swarm-ReID's state: members but no mass.
+        let mut g = fresh();
+        let members_only = GalleryState { masses: Vec::new(), ..state.clone() };
+        assert_eq!(g.restore(SimTime(0), &members_only), Err(RestoreError::WrongMethod("the baseline")));
+        // And the baseline's state into Swarm-ReID.
+        let mut s = crate::gallery::SwarmReidGallery::new(
+            RobotId(2),
+            4,
+            crate::config::GalleryConfig::default(),
+            ExchangeConfig::default(),
+        );
+        assert_eq!(s.restore(SimTime(0), &state), Err(RestoreError::WrongMethod("swarm-reid")));
+        for (what, broken) in [
+            ("nan", {
+                let mut t = state.clone();
+                t.masses[1].sum[0] = f64::NAN;
+                t
+            }),
+            ("short", {
+                let mut t = state.clone();
+                t.masses[0].sum.pop();
+                t
+            }),
+            ("peer over", {
+                let mut t = state.clone();
+                let m = t.masses.iter_mut().find(|m| !m.from_peers.is_empty()).unwrap();
+                m.from_peers[0].absorbed = m.absorbed + 1;
+                t
+            }),
+            ("twice", {
+                let mut t = state.clone();
+                let again = t.masses[0].clone();
+                t.masses.push(again);
+                t
+            }),
+            ("orphan members", {
+                let mut t = state.clone();
+                t.masses.remove(0);
+                t
+            }),
+        ] {
+            let mut g = fresh();
+            assert!(matches!(g.restore(SimTime(0), &broken), Err(RestoreError::BadClass { .. })), "{what}");
+            assert_eq!((g.class_count(), g.sample_count(), g.masses().len()), (0, 0, 0), "{what}");
+            assert!(g.aliases().is_empty(), "{what}");
+        }
+        // Restored under a smaller memory: the newest members stay.
+        let mut small = BaselineGallery::new(
+            RobotId(2),
+            4,
+            BaselineConfig { memory_per_cluster: 1, ..BaselineConfig::default() },
+            ExchangeConfig::default(),
+        );
+        small.restore(SimTime(0), &state).unwrap();
+        let kept = small.snapshot();
+        for (c, full) in kept.classes.iter().zip(&state.snapshot.classes) {
+            assert_eq!(c.members.as_slice(), &full.members[full.members.len() - 1..]);
+        }
     }
 }

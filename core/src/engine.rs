@@ -1,7 +1,7 @@
 //! The interface every re-id method offers its drivers, so the simulator, the replay command and
 //! the daemon can run the Swarm-ReID gallery or the baseline interchangeably.
 
-use crate::ids::{ClassKey, RobotId, SimTime};
+use crate::ids::{ClassKey, ObservationId, RobotId, SimTime};
 use crate::offer::{MergeReport, Offer, OfferRequest};
 use crate::sample::{Observation, RejectReason, Rejections, SampleMeta};
 
@@ -179,7 +179,45 @@ pub struct GalleryState {
     pub next_counter: u32,
     /// Remote class keys and the local class each was placed in (oldest first), so that a
     /// restarted robot places a re-sent class by its key again.
-    pub aliases: Vec<(ClassKey, ClassKey)>,
+    pub aliases: Vec<Alias>,
+    /// The mass folded into each class, for a method whose centroids outlive their members
+    /// (the baseline), in its class order; empty for Swarm-ReID, whose classes are their members.
+    pub masses: Vec<ClassMass>,
+    /// Peers' samples taken (or refused as duplicates) so far, oldest first: a resumed gallery
+    /// does not take again what it took and since evicted.
+    pub seen: Vec<(RobotId, ObservationId)>,
+}
+
+/// A remote class placed in a local one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Alias {
+    pub remote: ClassKey,
+    pub local: ClassKey,
+    /// How many of the remote class's samples are already fused into the local centroid (the
+    /// baseline's fusion weight: a re-sent class adds only what grew since); 0 for Swarm-ReID,
+    /// which takes members, not mass.
+    pub fused: u32,
+}
+
+/// What a baseline class has absorbed: the sum of every embedding folded into its centroid
+/// (members long evicted included), how many, and the part of it fused from each peer (what an
+/// offer to that peer leaves out, so that it never re-absorbs its own mass).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClassMass {
+    pub key: ClassKey,
+    /// Here too: a class fused from a peer that sent no members is not in the snapshot.
+    pub swarm_id: ClassKey,
+    pub sum: Vec<f64>,
+    pub absorbed: u64,
+    pub from_peers: Vec<PeerMass>,
+}
+
+/// The part of a [`ClassMass`] fused from one peer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PeerMass {
+    pub peer: RobotId,
+    pub sum: Vec<f64>,
+    pub absorbed: u64,
 }
 
 /// Why a state cannot be restored. The engine is left as it was (empty) on error.
@@ -193,8 +231,8 @@ pub enum RestoreError {
     BadClass { class: String, reason: String },
     #[error("restore needs an empty gallery")]
     NotEmpty,
-    #[error("the {0} method cannot resume from a state")]
-    Unsupported(&'static str),
+    #[error("the state was written by another method than {0}")]
+    WrongMethod(&'static str),
 }
 
 /// A re-id method as the drivers see it: observations and peer offers in, decisions and offers
@@ -226,9 +264,16 @@ pub trait Engine: Send {
     /// own class counter: with [`Engine::class_views`], what [`Engine::export`] returns.
     fn pending_and_counter(&self) -> (Vec<Observation>, u32);
     /// The alias table ([`GalleryState::aliases`]); empty for a method that keeps none to resume.
-    fn aliases(&self) -> Vec<(ClassKey, ClassKey)> {
+    fn aliases(&self) -> Vec<Alias> {
         Vec::new()
     }
+    /// The absorbed mass of each class ([`GalleryState::masses`]); empty for a method whose
+    /// classes are their members.
+    fn masses(&self) -> Vec<ClassMass> {
+        Vec::new()
+    }
+    /// The seen set ([`GalleryState::seen`]).
+    fn seen(&self) -> Vec<(RobotId, ObservationId)>;
     /// Resume an empty gallery from `state`, checked whole before anything is taken.
     fn restore(&mut self, now: SimTime, state: &GalleryState) -> Result<(), RestoreError>;
 }

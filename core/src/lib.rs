@@ -28,7 +28,10 @@ pub mod synth;
 
 pub use baseline::BaselineGallery;
 pub use config::{BaselineConfig, ConfigErrors, EvictionRule, ExchangeConfig, GalleryConfig, Profile};
-pub use engine::{ClassView, Decision, Engine, GallerySnapshot, GalleryState, RestoreError, SnapshotClass, Stats};
+pub use engine::{
+    Alias, ClassMass, ClassView, Decision, Engine, GallerySnapshot, GalleryState, PeerMass, RestoreError,
+    SnapshotClass, Stats,
+};
 pub use gallery::SwarmReidGallery;
 pub use ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
 pub use method::Method;

@@ -355,6 +355,10 @@ impl<T: Eq + Hash + Clone> BoundedSet<T> {
     pub fn contains(&self, t: &T) -> bool {
         self.set.contains(t)
     }
+    /// Oldest first.
+    pub fn iter(&self) -> impl Iterator<Item = &T> {
+        self.order.iter()
+    }
     /// Returns false if it was already there.
     pub fn insert(&mut self, t: T) -> bool {
         if !self.set.insert(t.clone()) {

@@ -109,6 +109,8 @@ mod tests {
             pending: vec![],
             next_counter: 2,
             aliases: vec![],
+            masses: vec![],
+            seen: vec![],
         }
     }
 
@@ -144,6 +146,43 @@ mod tests {
         let Ok(Message::Snapshot(s)) = wire::decode(&bytes) else { panic!("not a snapshot") };
         assert_eq!((s.step, s.now_us), (7, 40));
         assert_eq!(swarm_reid_proto::convert::state_from_wire(s), g.export());
+    }
+
+    /// The baseline's file too: its absorbed mass, the fused sizes of its aliases and its seen
+    /// set come back, and the restored gallery exports the same state.
+    #[test]
+    fn a_baseline_snapshot_reads_back_and_resumes() {
+        use swarm_reid_core::*;
+        let (bc, x) =
+            (BaselineConfig { memory_per_cluster: 2, ..BaselineConfig::default() }, ExchangeConfig::default());
+        let mut a = BaselineGallery::new(RobotId(1), 4, bc.clone(), x.clone());
+        let mut b = BaselineGallery::new(RobotId(4), 4, bc.clone(), x.clone());
+        for i in 0..6u64 {
+            for (g, origin) in [(&mut a, 1), (&mut b, 4)] {
+                let axis = (i % 2) as usize + usize::from(origin == 1);
+                let mut v = vec![0.01 * i as f32; 4];
+                v[axis] = 1.0;
+                let meta = SampleMeta {
+                    id: ObservationId(i),
+                    origin: RobotId(origin),
+                    joints_visible: 17,
+                    observed_at: SimTime(i),
+                    track: None,
+                };
+                g.observe(SimTime(i), Observation { embedding: v, meta });
+            }
+        }
+        b.merge(SimTime(6), &a.offer(SimTime(6), &OfferRequest::all(true, false)));
+        let state = b.export();
+        assert!(!state.masses.is_empty() && !state.aliases.is_empty() && !state.seen.is_empty());
+        let views = b.class_views();
+        let bytes = wire::encode_snapshot(&swarm_reid_proto::convert::engine_snapshot_ref(&b, &views, 2, SimTime(6)));
+        let Ok(Message::Snapshot(s)) = wire::decode(&bytes) else { panic!("not a snapshot") };
+        let read = swarm_reid_proto::convert::state_from_wire(s);
+        assert_eq!(read, state);
+        let mut back = BaselineGallery::new(RobotId(4), 4, bc, x);
+        back.restore(SimTime(6), &read).unwrap();
+        assert_eq!(back.export(), state);
     }
 
     #[test]

@@ -196,7 +196,41 @@ pub fn state_from_wire(s: wire::Snapshot) -> core::GalleryState {
         },
         pending: s.pending.into_iter().map(observation_from_wire).collect(),
         next_counter: s.next_counter,
-        aliases: s.aliases.into_iter().map(|(r, l)| (key_from_wire(r), key_from_wire(l))).collect(),
+        aliases: s
+            .aliases
+            .into_iter()
+            .map(|a| core::Alias { remote: key_from_wire(a.remote), local: key_from_wire(a.local), fused: a.fused })
+            .collect(),
+        masses: s.masses.into_iter().map(mass_from_wire).collect(),
+        seen: s.seen.into_iter().map(|(r, id)| (core::RobotId(r), core::ObservationId(id))).collect(),
+    }
+}
+
+fn mass_from_wire(m: wire::ClassMass) -> core::ClassMass {
+    core::ClassMass {
+        key: key_from_wire(m.key),
+        swarm_id: key_from_wire(m.swarm_id),
+        sum: m.sum,
+        absorbed: m.absorbed,
+        from_peers: m
+            .from_peers
+            .into_iter()
+            .map(|p| core::PeerMass { peer: core::RobotId(p.peer), sum: p.sum, absorbed: p.absorbed })
+            .collect(),
+    }
+}
+
+fn mass_to_wire(m: core::ClassMass) -> wire::ClassMass {
+    wire::ClassMass {
+        key: key_to_wire(m.key),
+        swarm_id: key_to_wire(m.swarm_id),
+        sum: m.sum,
+        absorbed: m.absorbed,
+        from_peers: m
+            .from_peers
+            .into_iter()
+            .map(|p| wire::PeerMass { peer: p.peer.0, sum: p.sum, absorbed: p.absorbed })
+            .collect(),
     }
 }
 
@@ -228,7 +262,13 @@ pub fn engine_snapshot_ref<'a>(
             .map(|o| wire::Observation { meta: meta_to_wire(&o.meta), embedding: o.embedding })
             .collect(),
         next_counter,
-        aliases: e.aliases().into_iter().map(|(r, l)| (key_to_wire(r), key_to_wire(l))).collect(),
+        aliases: e
+            .aliases()
+            .into_iter()
+            .map(|a| wire::Alias { remote: key_to_wire(a.remote), local: key_to_wire(a.local), fused: a.fused })
+            .collect(),
+        masses: e.masses().into_iter().map(mass_to_wire).collect(),
+        seen: e.seen().into_iter().map(|(r, id)| (r.0, id.0)).collect(),
     }
 }
 

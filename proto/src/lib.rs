@@ -23,7 +23,7 @@ pub mod people;
 pub use people::{PeopleFrame, Person, PersonDecision, Sighting};
 
 /// Bumped on any change that an older peer would decode wrongly.
-pub const WIRE_VERSION: u16 = 3;
+pub const WIRE_VERSION: u16 = 4;
 
 /// Largest encoded message accepted by [`decode`]: a full gallery snapshot of 50 classes of 50
 /// 512-d members is ~5 MB; offers are bounded far below this by the exchange config.
@@ -196,8 +196,40 @@ pub struct Snapshot {
     /// The next own class counter, so that a resumed gallery never reuses a class id.
     pub next_counter: u32,
     /// Remote class keys and the local class each was placed in: a resumed gallery places a
-    /// re-sent class by its key (wire version 3).
-    pub aliases: Vec<(ClassKey, ClassKey)>,
+    /// re-sent class by its key (wire version 3; with the size fused, version 4).
+    pub aliases: Vec<Alias>,
+    /// The baseline's absorbed mass per class, in its class order (empty for Swarm-ReID;
+    /// wire version 4).
+    pub masses: Vec<ClassMass>,
+    /// Peers' samples (origin, id) taken so far, oldest first (wire version 4).
+    pub seen: Vec<(u32, u64)>,
+}
+
+/// A remote class placed in a local one, and how many of its samples are fused there.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Alias {
+    pub remote: ClassKey,
+    pub local: ClassKey,
+    pub fused: u32,
+}
+
+/// A baseline class's absorbed mass: the f64 sum of every embedding folded into its centroid,
+/// how many, and the part fused from each peer.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ClassMass {
+    pub key: ClassKey,
+    pub swarm_id: ClassKey,
+    pub sum: Vec<f64>,
+    pub absorbed: u64,
+    pub from_peers: Vec<PeerMass>,
+}
+
+/// The part of a [`ClassMass`] fused from one peer.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PeerMass {
+    pub peer: u32,
+    pub sum: Vec<f64>,
+    pub absorbed: u64,
 }
 
 /// Everything that crosses a socket.
@@ -240,7 +272,9 @@ pub struct SnapshotRef<'a> {
     pub classes: Vec<SnapshotClassRef<'a>>,
     pub pending: Vec<Observation>,
     pub next_counter: u32,
-    pub aliases: Vec<(ClassKey, ClassKey)>,
+    pub aliases: Vec<Alias>,
+    pub masses: Vec<ClassMass>,
+    pub seen: Vec<(u32, u64)>,
 }
 
 /// One class of a [`SnapshotRef`].
@@ -489,7 +523,7 @@ mod tests {
             offer,
             [
                 // version, Exchange, from, to, step, Some, from, created_at, epoch, 2 chunks
-                3, 3, 2, 1, 5, 1, 2, 0xc0, 0x84, 0x3d, 11, 2,
+                4, 3, 2, 1, 5, 1, 2, 0xc0, 0x84, 0x3d, 11, 2,
                 // tier 0, after 3, stamp 4, Class: key, swarm id, size, f16 centroid, 1 member
                 0, 3, 4, 0, 2, 1, 0, 4, 1, 1, 2, 0x80, 0x78, 0, 1, 7, 2, 17, 0xc0, 0x84, 0x3d, 1, 3, 0, 2, 0, 0, 0x80,
                 0x3f, 0, 0, 0, 0, // tier 3, after 8, stamp 9, Unknown
@@ -556,7 +590,15 @@ mod tests {
             classes: vec![SnapshotClass { key, swarm_id: key, members: vec![meta], embeddings: data.clone() }],
             pending: pending.clone(),
             next_counter: 4,
-            aliases: vec![(ClassKey { origin: 5, counter: 0 }, key)],
+            aliases: vec![Alias { remote: ClassKey { origin: 5, counter: 0 }, local: key, fused: 3 }],
+            masses: vec![ClassMass {
+                key,
+                swarm_id: key,
+                sum: vec![1.5, 2.0],
+                absorbed: 4,
+                from_peers: vec![PeerMass { peer: 5, sum: vec![0.5, 0.0], absorbed: 1 }],
+            }],
+            seen: vec![(5, 11), (6, 2)],
         });
         let borrowed = SnapshotRef {
             robot: 2,
@@ -566,7 +608,15 @@ mod tests {
             classes: vec![SnapshotClassRef { key, swarm_id: key, members: vec![meta], embeddings: &data }],
             pending,
             next_counter: 4,
-            aliases: vec![(ClassKey { origin: 5, counter: 0 }, key)],
+            aliases: vec![Alias { remote: ClassKey { origin: 5, counter: 0 }, local: key, fused: 3 }],
+            masses: vec![ClassMass {
+                key,
+                swarm_id: key,
+                sum: vec![1.5, 2.0],
+                absorbed: 4,
+                from_peers: vec![PeerMass { peer: 5, sum: vec![0.5, 0.0], absorbed: 1 }],
+            }],
+            seen: vec![(5, 11), (6, 2)],
         };
         assert_eq!(encode_snapshot(&borrowed), encode(&owned));
         assert_eq!(encode_snapshot_to(&borrowed, Vec::new()).unwrap(), encode(&owned));

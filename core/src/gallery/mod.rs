@@ -323,7 +323,14 @@ impl Engine for SwarmReidGallery {
 
     fn export(&self) -> GalleryState {
         let (pending, next_counter) = self.pending_and_counter();
-        GalleryState { snapshot: self.snapshot(), pending, next_counter, aliases: self.aliases() }
+        GalleryState {
+            snapshot: self.snapshot(),
+            pending,
+            next_counter,
+            aliases: self.aliases(),
+            masses: Vec::new(),
+            seen: self.seen(),
+        }
     }
 
     fn class_views(&self) -> Vec<ClassView<'_>> {
@@ -334,8 +341,12 @@ impl Engine for SwarmReidGallery {
         self.pending_now()
     }
 
-    fn aliases(&self) -> Vec<(ClassKey, ClassKey)> {
+    fn aliases(&self) -> Vec<crate::engine::Alias> {
         self.aliases_now()
+    }
+
+    fn seen(&self) -> Vec<(RobotId, ObservationId)> {
+        self.seen.iter().copied().collect()
     }
 
     fn restore(&mut self, now: SimTime, state: &GalleryState) -> Result<(), RestoreError> {

@@ -2,8 +2,8 @@
 //! waiting, and the restore of an exported state after a restart.
 
 use super::{Phase, SwarmReidGallery};
-use crate::engine::{ClassView, GallerySnapshot, GalleryState, RestoreError, SnapshotClass};
-use crate::ids::{ClassKey, SimTime};
+use crate::engine::{Alias, ClassView, GallerySnapshot, GalleryState, RestoreError, SnapshotClass};
+use crate::ids::SimTime;
 use crate::sample::{Observation, Sample};
 
 impl SwarmReidGallery {
@@ -60,8 +60,11 @@ impl SwarmReidGallery {
     }
 
     /// The alias table as (remote key, local class key), oldest first.
-    pub(super) fn aliases_now(&self) -> Vec<(ClassKey, ClassKey)> {
-        self.aliases.iter().filter_map(|(k, &i)| self.classes.get(i).map(|c| (*k, c.key))).collect()
+    pub(super) fn aliases_now(&self) -> Vec<Alias> {
+        self.aliases
+            .iter()
+            .filter_map(|(k, &i)| self.classes.get(i).map(|c| Alias { remote: *k, local: c.key, fused: 0 }))
+            .collect()
     }
 
     pub(super) fn restore_from(&mut self, now: SimTime, state: &GalleryState) -> Result<(), RestoreError> {
@@ -74,6 +77,10 @@ impl SwarmReidGallery {
         }
         if !self.classes.is_empty() || self.candidate_samples > 0 || self.unknowns.len() > 0 {
             return Err(RestoreError::NotEmpty);
+        }
+        // A baseline's classes carry absorbed mass, ours only members: not ours to take.
+        if !state.masses.is_empty() {
+            return Err(RestoreError::WrongMethod("swarm-reid"));
         }
         // Check everything before taking anything: a bad state is refused whole.
         let mut keys = std::collections::HashSet::new();
@@ -103,6 +110,9 @@ impl SwarmReidGallery {
         }
         let own_max = snap.classes.iter().filter(|c| c.key.origin == self.robot).map(|c| c.key.counter + 1).max();
         self.next_counter = state.next_counter.max(own_max.unwrap_or(0));
+        for key in &state.seen {
+            self.seen.insert(*key);
+        }
         for (c, rows) in classes {
             let i = self.new_class(c.key, c.swarm_id);
             for meta in &c.members {
@@ -113,9 +123,9 @@ impl SwarmReidGallery {
             self.extend_class(i, &rows, &c.members, None, false);
         }
         // Aliases of classes the state holds; others (a class since evicted) are dropped.
-        for (remote, local) in &state.aliases {
-            if let Some(&i) = self.by_key.get(local) {
-                self.aliases.insert(*remote, i);
+        for a in &state.aliases {
+            if let Some(&i) = self.by_key.get(&a.local) {
+                self.aliases.insert(a.remote, i);
             }
         }
         if self.classes.is_empty() {

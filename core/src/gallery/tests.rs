@@ -592,11 +592,15 @@ fn a_restored_gallery_places_a_re_sent_class_by_its_key() {
     assert_eq!(a.merge(SimTime(2000), &to_a).classes_merged, 2);
     let state = a.export();
     assert_eq!(state.aliases.len(), 2, "{:?}", state.aliases);
-    assert!(state.aliases.iter().all(|(remote, local)| remote.origin == RobotId(2) && local.origin == RobotId(1)));
+    assert!(
+        state.aliases.iter().all(|a| a.remote.origin == RobotId(2) && a.local.origin == RobotId(1) && a.fused == 0)
+    );
     // After a restart, robot 2's re-sent classes are known by key: updated, not placed anew.
     let mut back = gallery(small_cfg());
     back.restore(SimTime(2001), &state).unwrap();
     assert_eq!(back.export().aliases, state.aliases);
+    assert_eq!(back.export().seen, state.seen);
+    assert!(!state.seen.is_empty());
     let again = back.merge(SimTime(3000), &to_a);
     assert_eq!((again.classes_updated, again.classes_merged, again.classes_added), (2, 0, 0), "{again:?}");
     // Without the aliases they would be placed again by similarity.
@@ -605,7 +609,11 @@ fn a_restored_gallery_places_a_re_sent_class_by_its_key() {
     assert_eq!(forgot.merge(SimTime(3000), &to_a).classes_merged, 2);
     // An alias of a class the state does not hold is dropped.
     let mut stale = state.clone();
-    stale.aliases.push((ClassKey { origin: RobotId(3), counter: 0 }, ClassKey { origin: RobotId(1), counter: 99 }));
+    stale.aliases.push(crate::engine::Alias {
+        remote: ClassKey { origin: RobotId(3), counter: 0 },
+        local: ClassKey { origin: RobotId(1), counter: 99 },
+        fused: 0,
+    });
     let mut s = gallery(small_cfg());
     s.restore(SimTime(2001), &stale).unwrap();
     assert_eq!(s.export().aliases, state.aliases);
