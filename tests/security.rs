@@ -3,10 +3,12 @@
 //! deny-by-default access-control policy) the swarm computes what it computes unsecured. The
 //! deploy/zenoh configs parse.
 //!
-//! Mutual TLS is not exercised here: on this machine a debug-build daemon aborted inside rustls
-//! (an unsafe-precondition check while dropping a handshake's `ClientExtensions`) when a peer
-//! without a certificate tried to connect, and TLS links made the lockstep run 10-15x slower
-//! (see the project notes).
+//! Encrypted links are tested over QUIC (zenoh's QUIC link is quinn: TLS 1.3 inside), with
+//! certificates made here by rcgen: under mutual TLS a stranger without a client certificate, or
+//! with one from another CA, cannot join or inject, and one with the swarm CA's can. zenoh's `tls/`
+//! link is not used: in zenoh 1.10.2 its reader and writer share one rustls connection through
+//! an `UnsafeCell` (eclipse-zenoh/zenoh#2557, open), a data race that killed daemons here (SIGILL
+//! in `rustls::Error::clone`, called from `ConnectionCommon::write` on zenoh's `tx-0` thread).
 
 #![allow(clippy::unwrap_used)] // a test: a failed unwrap is a failed test
 #![allow(clippy::disallowed_methods)] // the stranger's wait is bounded in wall time
@@ -149,6 +151,79 @@ fn under_the_access_control_policy_the_swarm_works_and_other_keys_are_dropped() 
         o.close().await.unwrap();
         g.close().await.unwrap();
     });
+}
+
+/// A CA made here, and the PEM files of a certificate it signed for 127.0.0.1.
+struct Issued {
+    ca: PathBuf,
+    cert: PathBuf,
+    key: PathBuf,
+}
+
+fn issue(dir: &Path, name: &str) -> Issued {
+    let mut ca_params = rcgen::CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca_params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+    ca_params.distinguished_name.push(rcgen::DnType::CommonName, format!("{name} CA"));
+    let ca_key = rcgen::KeyPair::generate().unwrap();
+    let ca_cert = ca_params.self_signed(&ca_key).unwrap();
+    let issuer = rcgen::Issuer::new(ca_params, ca_key);
+    let mut params = rcgen::CertificateParams::new(vec!["127.0.0.1".to_string(), "localhost".to_string()]).unwrap();
+    params.distinguished_name.push(rcgen::DnType::CommonName, format!("{name} robot"));
+    let key = rcgen::KeyPair::generate().unwrap();
+    let cert = params.signed_by(&key, &issuer).unwrap();
+    Issued {
+        ca: write(dir, &format!("{name}-ca.pem"), &ca_cert.pem()),
+        cert: write(dir, &format!("{name}.pem"), &cert.pem()),
+        key: write(dir, &format!("{name}.key"), &key.serialize_pem()),
+    }
+}
+
+/// deploy/zenoh/mtls.json5's settings, with these files.
+fn mtls(trust: &Path, own: &Issued) -> String {
+    format!(
+        r#"{{ transport: {{ link: {{ tls: {{ root_ca_certificate: "{}", listen_private_key: "{k}", listen_certificate: "{c}",
+            enable_mtls: true, connect_private_key: "{k}", connect_certificate: "{c}", verify_name_on_connect: true }} }} }} }}"#,
+        trust.display(),
+        k = own.key.display(),
+        c = own.cert.display()
+    )
+}
+
+/// The swarm over QUIC under mutual TLS, with its CA; `stranger` gets the swarm CA's files and
+/// writes the stranger's config.
+fn quic_run(run: &str, stranger: impl FnOnce(&Path, &Issued) -> String) -> (usize, f64) {
+    let dir = scratch(run);
+    let swarm_ca = issue(&dir, "swarm");
+    let file = write(&dir, "zenoh.json5", &mtls(&swarm_ca.ca, &swarm_ca));
+    let opts = SocketOptions { zenoh_config: Some(file), scheme: "quic".into(), ..options(&format!("{run}-run")) };
+    let conf = stranger(&dir, &swarm_ca);
+    secured_run(opts, &conf)
+}
+
+#[test]
+fn under_mutual_tls_over_quic_a_stranger_without_a_client_certificate_cannot_join() {
+    // It trusts the swarm's CA (so it would accept the robots), but has nothing to show.
+    let (peers, refused) = quic_run("mtls-none", |_, swarm| {
+        format!(r#"{{ transport: {{ link: {{ tls: {{ root_ca_certificate: "{}" }} }} }} }}"#, swarm.ca.display())
+    });
+    assert_eq!(peers, 0, "the stranger joined");
+    assert_eq!(refused, 0.0, "a stranger's message reached a daemon");
+}
+
+#[test]
+fn under_mutual_tls_over_quic_a_certificate_from_another_ca_cannot_join() {
+    let (peers, refused) = quic_run("mtls-other", |dir, swarm| mtls(&swarm.ca, &issue(dir, "other")));
+    assert_eq!(peers, 0, "the stranger joined");
+    assert_eq!(refused, 0.0, "a stranger's message reached a daemon");
+}
+
+#[test]
+fn under_mutual_tls_over_quic_the_swarm_works_and_a_certificate_of_its_ca_is_heard() {
+    // The control of the two tests above, and the swarm over QUIC equals the in-process one
+    // (asserted inside secured_run).
+    let (peers, refused) = quic_run("mtls-ok", |_, swarm| mtls(&swarm.ca, swarm));
+    assert!(peers >= 1);
+    assert!(refused >= 1.0, "{refused}");
 }
 
 #[test]
