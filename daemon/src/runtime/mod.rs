@@ -86,6 +86,17 @@ pub async fn open_zenoh(cfg: &crate::config::ZenohSettings) -> anyhow::Result<ze
     for (key, value) in cfg.effective() {
         zc.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))?;
     }
+    // zenoh 1.10.2's tls/ link reads and writes one rustls connection from two tasks without a
+    // lock (eclipse-zenoh/zenoh#2557): a data race that killed daemons here within a minute.
+    for key in ["listen/endpoints", "connect/endpoints"] {
+        if zc.get_json(key).is_ok_and(|v| v.contains("\"tls/")) {
+            tracing::warn!(
+                key,
+                "tls/ links are unsound in zenoh 1.10.2 (eclipse-zenoh/zenoh#2557) and crash daemons: use quic/ \
+                 endpoints, which take the same transport.link.tls settings"
+            );
+        }
+    }
     zenoh::open(zc).await.map_err(|e| anyhow::anyhow!("cannot open the zenoh session: {e}"))
 }
 
