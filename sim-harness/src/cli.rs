@@ -498,10 +498,10 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
     writeln!(stdout, "method            {} (comm {:?}, optimize {})", r.method, r.comm, r.optimize)?;
     writeln!(
         stdout,
-        "simulated         {:.0} s in {:.1} s wall ({:.0}x real time)",
+        "simulated         {:.0} s in {:.1} s wall ({} real time)",
         r.duration_secs,
         r.wall_secs,
-        r.duration_secs / r.wall_secs.max(1e-9)
+        speed_of(r.duration_secs / r.wall_secs.max(1e-9))
     )?;
     writeln!(stdout, "CMC@1 / @5 / @10  {:.3} / {:.3} / {:.3}", r.cmc1, r.cmc5, r.cmc10)?;
     writeln!(stdout, "mAP               {:.3}", r.map)?;
@@ -674,4 +674,20 @@ fn number_or_word(flag: &str, v: &str, unit: &str, word: &str, bad: &mut Vec<Str
         return None;
     }
     v.parse::<f64>().map_err(|_| bad.push(format!("{flag}: {v:?} is neither a number of {unit} nor \"{word}\""))).ok()
+}
+
+/// Simulated seconds per wall second, as the summary prints it: whole from 10x up, else with
+/// two decimals, so that a swarm slower than real time does not read "0x".
+fn speed_of(ratio: f64) -> String {
+    if ratio >= 10.0 { format!("{ratio:.0}x") } else { format!("{ratio:.2}x") }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_speed_below_real_time_does_not_read_zero() {
+        assert_eq!(super::speed_of(30.0 / 100.6), "0.30x");
+        assert_eq!(super::speed_of(1.54), "1.54x");
+        assert_eq!(super::speed_of(124.4), "124x");
+    }
 }
