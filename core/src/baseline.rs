@@ -524,9 +524,14 @@ impl Engine for BaselineGallery {
                 from_peers,
             });
         }
+        let mut evicted = 0;
+        let mut listed = std::collections::HashSet::with_capacity(snap.classes.len());
         for c in &snap.classes {
             let bad = |reason: String| RestoreError::BadClass { class: format!("{:?}", c.key), reason };
             let Some(&i) = index.get(&c.key) else { return Err(bad("members without absorbed mass".into())) };
+            if !listed.insert(c.key) {
+                return Err(bad("listed twice".into()));
+            }
             if c.embeddings.len() != c.members.len() * d {
                 return Err(bad(format!("{} members but {} values", c.members.len(), c.embeddings.len())));
             }
@@ -541,12 +546,13 @@ impl Engine for BaselineGallery {
                 // Written under a larger memory_per_cluster: the newest stay, as on ingestion.
                 if members.len() > self.cfg.memory_per_cluster {
                     members.pop_front();
-                    self.stats.evictions += 1;
+                    evicted += 1;
                 }
             }
         }
         let own_max = clusters.iter().filter(|c| c.key.origin == self.robot).map(|c| c.key.counter + 1).max();
         self.next_counter = state.next_counter.max(own_max.unwrap_or(0));
+        self.stats.evictions += evicted;
         for key in &state.seen {
             self.seen.insert(*key);
         }
@@ -735,6 +741,12 @@ mod tests {
                 t.masses.push(again);
                 t
             }),
+            ("members twice", {
+                let mut t = state.clone();
+                let again = t.snapshot.classes[0].clone();
+                t.snapshot.classes.push(again);
+                t
+            }),
             ("orphan members", {
                 let mut t = state.clone();
                 t.masses.remove(0);
@@ -744,7 +756,7 @@ mod tests {
             let mut g = fresh();
             assert!(matches!(g.restore(SimTime(0), &broken), Err(RestoreError::BadClass { .. })), "{what}");
             assert_eq!((g.class_count(), g.sample_count(), g.masses().len()), (0, 0, 0), "{what}");
-            assert!(g.aliases().is_empty(), "{what}");
+            assert!(g.aliases().is_empty() && g.seen().is_empty() && g.stats().evictions == 0, "{what}");
         }
         // Restored under a smaller memory: the newest members stay.
         let mut small = BaselineGallery::new(
