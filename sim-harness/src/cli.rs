@@ -157,7 +157,8 @@ pub struct RunArgs {
     /// world connects to this zenoh endpoint (repeatable), e.g. tcp/router:7447.
     #[arg(long, conflicts_with_all = ["inprocess", "daemon"])]
     pub attach: Vec<String>,
-    /// Link protocol of every endpoint (tcp, tls, quic), on 127.0.0.1.
+    /// Link protocol of every endpoint (tcp, tls, quic), on 127.0.0.1. For encrypted links use
+    /// quic: zenoh 1.10.2's tls link is unsound (eclipse-zenoh/zenoh#2557) and crashes daemons.
     #[arg(long, default_value = "tcp", value_parser = ["tcp", "tls", "quic"], conflicts_with = "inprocess")]
     pub scheme: String,
     /// A daemon that does not acknowledge a step within this many seconds is dead.
