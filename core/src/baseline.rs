@@ -480,12 +480,7 @@ impl Engine for BaselineGallery {
     /// anew) and the publication stamps (a new incarnation offers everything again).
     fn restore(&mut self, _now: SimTime, state: &GalleryState) -> Result<(), RestoreError> {
         let snap = &state.snapshot;
-        if snap.robot != self.robot {
-            return Err(RestoreError::WrongRobot { found: snap.robot.0, want: self.robot.0 });
-        }
-        if snap.dim != self.dim {
-            return Err(RestoreError::WrongDim { found: snap.dim, want: self.dim });
-        }
+        state.check_owner(self.robot, self.dim)?;
         if !self.clusters.is_empty() {
             return Err(RestoreError::NotEmpty);
         }

@@ -188,6 +188,20 @@ pub struct GalleryState {
     pub seen: Vec<(RobotId, ObservationId)>,
 }
 
+impl GalleryState {
+    /// Whether this state is robot `robot`'s, of `dim`-d vectors: what every restore checks
+    /// first.
+    pub fn check_owner(&self, robot: RobotId, dim: usize) -> Result<(), RestoreError> {
+        if self.snapshot.robot != robot {
+            return Err(RestoreError::WrongRobot { found: self.snapshot.robot.0, want: robot.0 });
+        }
+        if self.snapshot.dim != dim {
+            return Err(RestoreError::WrongDim { found: self.snapshot.dim, want: dim });
+        }
+        Ok(())
+    }
+}
+
 /// A remote class placed in a local one.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Alias {

@@ -69,12 +69,7 @@ impl SwarmReidGallery {
 
     pub(super) fn restore_from(&mut self, now: SimTime, state: &GalleryState) -> Result<(), RestoreError> {
         let snap = &state.snapshot;
-        if snap.robot != self.robot {
-            return Err(RestoreError::WrongRobot { found: snap.robot.0, want: self.robot.0 });
-        }
-        if snap.dim != self.dim {
-            return Err(RestoreError::WrongDim { found: snap.dim, want: self.dim });
-        }
+        state.check_owner(self.robot, self.dim)?;
         if !self.classes.is_empty() || self.candidate_samples > 0 || self.unknowns.len() > 0 {
             return Err(RestoreError::NotEmpty);
         }

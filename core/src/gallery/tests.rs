@@ -51,6 +51,19 @@ fn two_people(g: &mut SwarmReidGallery) -> u64 {
     id
 }
 
+/// Robot 2's gallery of the two people of [`two_people`], seen from its own angle.
+fn robot_two_with_the_same_two_people() -> SwarmReidGallery {
+    let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
+    let mut id = 1000;
+    for k in 0..3 {
+        for axis in [0, 1] {
+            b.observe(SimTime(id), Observation { embedding: at(4, axis, 3, 1.0 + k as f32), meta: meta(id, 2, 17) });
+            id += 1;
+        }
+    }
+    b
+}
+
 #[test]
 fn two_well_separated_people_become_two_classes() {
     let mut g = gallery(small_cfg());
@@ -310,14 +323,7 @@ fn swarm_ids_converge_to_the_smallest_key() {
     // swarm id per person, robot 1's keys (the smaller robot id).
     let mut a = gallery(small_cfg());
     two_people(&mut a);
-    let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
-    let mut id = 1000;
-    for k in 0..3 {
-        for axis in [0, 1] {
-            b.observe(SimTime(id), Observation { embedding: at(4, axis, 3, 1.0 + k as f32), meta: meta(id, 2, 17) });
-            id += 1;
-        }
-    }
+    let mut b = robot_two_with_the_same_two_people();
     assert_eq!(b.class_count(), 2);
     let to_a = offer_all(&mut b);
     let to_b = offer_all(&mut a);
@@ -580,14 +586,7 @@ fn a_restored_gallery_places_a_re_sent_class_by_its_key() {
     // Robot 1 fused robot 2's two classes into its own: robot 2's keys are aliases.
     let mut a = gallery(small_cfg());
     two_people(&mut a);
-    let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
-    let mut id = 1000;
-    for k in 0..3 {
-        for axis in [0, 1] {
-            b.observe(SimTime(id), Observation { embedding: at(4, axis, 3, 1.0 + k as f32), meta: meta(id, 2, 17) });
-            id += 1;
-        }
-    }
+    let mut b = robot_two_with_the_same_two_people();
     let to_a = offer_all(&mut b);
     assert_eq!(a.merge(SimTime(2000), &to_a).classes_merged, 2);
     let state = a.export();
