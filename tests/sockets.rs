@@ -129,3 +129,74 @@ fn the_world_attaches_to_daemons_it_did_not_start() {
     in_process.wall_secs = 0.0;
     assert_eq!(attached, in_process);
 }
+
+/// The compose and Kubernetes shape: a `swarm-reid-daemon router`, four daemons that know only
+/// the router and find each other by gossip, all under user/password authentication, where two
+/// peers dialling each other at once could end up unconnected (eclipse-zenoh/zenoh#2577) unless
+/// only the greater id dials. The world attaches to the router; the swarm computes what the
+/// in-process swarm computes.
+#[test]
+fn a_router_swarm_under_auth_equals_the_in_process_swarm() {
+    use std::io::BufRead;
+    use std::process::{Command, Stdio};
+    use swarm_reid_sim::fleet::sockets::{Mesh, SocketOptions, daemon_config};
+    let cfg = short(4, 120.0);
+    let dir = swarm_reid_e2e::scratch("router");
+    let users = dir.join("users.txt");
+    std::fs::write(&users, "robot:s3cret\n").unwrap();
+    let zconf = dir.join("zenoh.json5");
+    let auth = format!(
+        r#"{{ transport: {{ auth: {{ usrpwd: {{ user: "robot", password: "s3cret", dictionary_file: "{}" }} }} }} }}"#,
+        users.display()
+    );
+    std::fs::write(&zconf, auth).unwrap();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let router_at = format!("tcp/127.0.0.1:{port}");
+    let me = std::process::id().to_string();
+    // Every child stops with this test's thread, however the test ends (--exit-with-parent).
+    let ready_line = |cmd: &mut Command| {
+        let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+        let mut line = String::new();
+        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        (child, line)
+    };
+    let (router, line) = ready_line(
+        Command::new(swarm_reid_e2e::daemon())
+            .args(["router", "--listen", &router_at, "--exit-with-parent", &me, "--set"])
+            .arg(format!("zenoh.config_file = {:?}", zconf.display().to_string())),
+    );
+    assert!(line.contains("\"router\""), "{line}");
+    let mut children = vec![router];
+    let secured = SocketOptions { zenoh_config: Some(zconf.clone()), ..options("router-opts") };
+    for r in 0..4u32 {
+        let file = dir.join(format!("robot-{r}.toml"));
+        let text = daemon_config(&cfg, r, &router_at, &Mesh::gossip("tcp"), &dir.join("snapshots"), &secured).unwrap();
+        std::fs::write(&file, text).unwrap();
+        let (child, line) = ready_line(
+            Command::new(swarm_reid_e2e::daemon()).arg("--config").arg(&file).args(["--exit-with-parent", &me]),
+        );
+        assert!(line.contains("ready"), "robot {r}: {line}");
+        children.push(child);
+    }
+    let opts = SocketOptions { attach: Some(vec![router_at]), ..secured };
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
+    let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
+    let mut routed = swarm::drive(&cfg, &mut world, &mut fleet, &mut |_| {});
+    let galleries = fleet.snapshots();
+    assert!(fleet.shutdown().dead.is_empty());
+    drop(fleet);
+    for mut c in children {
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let mut local = InProcessFleet::new(&cfg, poses);
+    let mut in_process = swarm::drive(&cfg, &mut world, &mut local, &mut |_| {});
+    assert!(in_process.meetings > 0, "{in_process:?}");
+    assert_eq!(galleries, local.snapshots());
+    routed.wall_secs = 0.0;
+    in_process.wall_secs = 0.0;
+    routed.sockets = None;
+    assert_eq!(routed, in_process);
+}

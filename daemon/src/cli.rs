@@ -16,32 +16,32 @@ pub struct Args {
     #[command(subcommand)]
     pub command: Option<Command>,
     /// TOML config file (see deploy/robot.toml).
-    #[arg(long)]
+    #[arg(long, global = true)]
     pub config: Option<PathBuf>,
     #[arg(long)]
     pub robot_id: Option<u32>,
     /// zenoh endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:0.
-    #[arg(long)]
+    #[arg(long, global = true)]
     pub listen: Vec<String>,
     /// zenoh seed peer or router (repeatable).
-    #[arg(long)]
+    #[arg(long, global = true)]
     pub connect: Vec<String>,
     /// Prometheus endpoint address, e.g. 127.0.0.1:9464 (port 0: any free port).
     #[arg(long)]
     pub metrics_listen: Option<String>,
     #[arg(long)]
     pub snapshot_dir: Option<PathBuf>,
-    #[arg(long, value_parser = ["plain", "json"])]
+    #[arg(long, value_parser = ["plain", "json"], global = true)]
     pub log_format: Option<String>,
     /// Any config key, dotted: --set gallery.dbscan_eps=0.12 (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
+    #[arg(long = "set", value_name = "KEY=VALUE", global = true)]
     pub set: Vec<String>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
     /// Stop (as on SIGTERM) when process PID, the one that started this daemon, dies: the
     /// Linux parent-death signal. A harness passes its own pid, so that no daemon outlives it.
-    #[arg(long, value_name = "PID")]
+    #[arg(long, value_name = "PID", global = true)]
     pub exit_with_parent: Option<u32>,
 }
 
@@ -60,6 +60,10 @@ pub fn exit_with_parent(parent: Option<u32>) -> anyhow::Result<()> {
 
 #[derive(Debug, clap::Subcommand)]
 pub enum Command {
+    /// Run a zenoh router instead of a robot: the rendezvous that a swarm's daemons connect to
+    /// (`--listen tcp/0.0.0.0:7447`). Only the `[zenoh]` settings apply; multicast scouting
+    /// stays off unless set.
+    Router,
     /// Run the perception (detector, and the embedder with --embed) on one image and print the
     /// people found, with their joints. Models and thresholds come from [perception].
     Detect {

@@ -14,6 +14,7 @@ use std::path::PathBuf;
 use swarm_reid_core::config::Checker;
 use swarm_reid_core::radio::RadioConfig;
 use swarm_reid_core::{BaselineConfig, ExchangeConfig, GalleryConfig, Method, NodeConfig};
+use swarm_reid_proto::contract::ZENOH_AUTOCONNECT;
 
 use crate::ingest::{PoseConfig, SourceConfig};
 use crate::perception::PerceptionConfig;
@@ -72,9 +73,17 @@ impl ZenohSettings {
         put("scouting/gossip/enabled", self.gossip.map(|v| js(&v)), "true".into());
         out.push(("scouting/multicast/enabled", self.multicast.map_or("false".into(), |v| js(&v))));
         out.push(("scouting/multicast/interface", self.multicast_interface.as_ref().map_or(js(&"lo"), js)));
+        // Only the peer with the greater id dials a peer it learns of, by gossip or multicast:
+        // two peers that dial each other at once under user/password auth can end up
+        // unconnected for good in zenoh 1.10 (eclipse-zenoh/zenoh#2577). Always set, file or
+        // not, since a file written for TLS or auth rarely thinks of it.
+        for key in ["scouting/gossip/autoconnect_strategy", "scouting/multicast/autoconnect_strategy"] {
+            out.push((key, ZENOH_AUTOCONNECT.into()));
+        }
         out
     }
 }
+
 
 /// The radio gate and its seed (the seed of the run, so that every daemon and the in-process
 /// swarm drop the same messages).
@@ -407,6 +416,8 @@ mod tests {
                 ("connect/endpoints", r#"["tls/127.0.0.1:7447"]"#),
                 ("scouting/multicast/enabled", "false"),
                 ("scouting/multicast/interface", r#""lo""#),
+                ("scouting/gossip/autoconnect_strategy", ZENOH_AUTOCONNECT),
+                ("scouting/multicast/autoconnect_strategy", ZENOH_AUTOCONNECT),
             ])
         );
         let on = ZenohSettings { multicast: Some(true), multicast_interface: Some("wlan0".into()), ..with_file };

@@ -15,6 +15,7 @@ pub mod metrics;
 pub mod output;
 pub mod perception;
 pub mod persist;
+pub mod router;
 pub mod runtime;
 
 pub use config::{DaemonConfig, Layers};

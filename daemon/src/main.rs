@@ -16,6 +16,7 @@ fn main() -> ExitCode {
         return detect::detect(&cfg, image, draw.as_deref(), *embed, *json)
             .map_or_else(|e| fail(1, &e), |()| ExitCode::SUCCESS);
     }
+    let router = matches!(args.command, Some(Command::Router));
     if args.print_config {
         return cli::config_toml(&cfg).map_or_else(
             |e| fail(1, &e),
@@ -41,7 +42,11 @@ fn main() -> ExitCode {
             cli::wait_for_signal().await;
             signal.cancel();
         });
-        swarm_reid_daemon::run(cfg, shutdown, cli::announce).await
+        if router {
+            swarm_reid_daemon::router::run(&cfg.zenoh, shutdown).await
+        } else {
+            swarm_reid_daemon::run(cfg, shutdown, cli::announce).await
+        }
     });
     match result {
         Ok(()) => ExitCode::SUCCESS,

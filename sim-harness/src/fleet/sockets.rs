@@ -275,6 +275,7 @@ impl SocketFleet {
                 ("connect/endpoints", connect.as_str()),
                 ("scouting/multicast/enabled", "false"),
                 ("scouting/gossip/enabled", "true"),
+                ("scouting/gossip/autoconnect_strategy", wire::contract::ZENOH_AUTOCONNECT),
             ] {
                 zc.insert_json5(k, v).map_err(|e| anyhow::anyhow!("zenoh config {k}: {e}"))?;
             }
