@@ -69,9 +69,34 @@ fn the_systemd_unit_verifies() {
 
 #[test]
 fn the_compose_swarm_is_consistent() {
+    compose_swarm("compose.yaml", "prometheus.yml", "tcp/router:7447", &|name, _| format!("{name}:9464"));
+}
+
+/// The podman swarm that `deploy/smoke.sh` starts: the same swarm on the host's loopback, each
+/// robot's metrics on a port of its own.
+#[test]
+fn the_podman_swarm_is_consistent_and_stays_on_loopback() {
+    compose_swarm("podman.yaml", "prometheus-host.yml", "tcp/127.0.0.1:7447", &|_, env| {
+        env["SWARM_REID_METRICS_LISTEN"].as_str().unwrap().to_string()
+    });
+    let doc = yaml(&deploy().join("compose/podman.yaml"));
+    for (name, s) in doc[0]["services"].as_object().unwrap() {
+        assert_eq!(s["network_mode"], "host", "{name}");
+        let env = s["environment"].as_object().map(|e| e.values().filter_map(|v| v.as_str()).collect::<Vec<_>>());
+        let args: Vec<&str> = s["command"].as_array().into_iter().flatten().filter_map(|v| v.as_str()).collect();
+        for text in env.unwrap_or_default().into_iter().chain(args) {
+            assert!(!text.contains("0.0.0.0"), "{name} listens beyond loopback: {text}");
+        }
+    }
+}
+
+/// A compose file's robots are 0..N, connect to `connect`, are all driven by the world, and are
+/// all scraped by the Prometheus config `prom` (a robot's target from its name and environment).
+fn compose_swarm(file: &str, prom: &str, connect: &str, target_of: &dyn Fn(&str, &serde_json::Value) -> String) {
     // Debian's docker-compose validates the file without a container daemon.
-    run(Command::new("docker-compose").arg("-f").arg(deploy().join("compose/compose.yaml")).args(["config", "-q"]));
-    let doc = yaml(&deploy().join("compose/compose.yaml"));
+    run(Command::new("docker-compose").arg("-f").arg(deploy().join("compose").join(file)).args(["config", "-q"]));
+    run(Command::new("promtool").arg("check").arg("config").arg(deploy().join("compose").join(prom)));
+    let doc = yaml(&deploy().join("compose").join(file));
     let services = doc[0]["services"].as_object().unwrap();
     let robots: Vec<(&String, &serde_json::Value)> = services.iter().filter(|(k, _)| k.starts_with("robot-")).collect();
     assert!(robots.len() >= 2);
@@ -80,15 +105,18 @@ fn the_compose_swarm_is_consistent() {
         .map(|(_, s)| s["environment"]["SWARM_REID_ROBOT_ID"].as_str().unwrap().parse().unwrap())
         .collect();
     ids.sort();
-    assert_eq!(ids, (0..robots.len() as u64).collect::<Vec<_>>(), "robot ids 0..N, one per service");
+    assert_eq!(ids, (0..robots.len() as u64).collect::<Vec<_>>(), "{file}: robot ids 0..N, one per service");
     for (name, s) in &robots {
-        assert_eq!(s["environment"]["SWARM_REID_ZENOH__CONNECT"], "[\"tcp/router:7447\"]", "{name}");
+        assert_eq!(s["environment"]["SWARM_REID_ZENOH__CONNECT"], format!("[\"{connect}\"]"), "{file} {name}");
     }
+    let router: Vec<&str> =
+        services["router"]["entrypoint"].as_array().unwrap().iter().filter_map(|v| v.as_str()).collect();
+    assert_eq!(router.last(), Some(&"router"), "{file}: the router is the daemon in router mode");
     let world = services["world"]["command"].as_array().unwrap();
     let n = world.iter().position(|a| a == "--robots").map(|i| world[i + 1].as_str().unwrap().to_string());
-    assert_eq!(n, Some(robots.len().to_string()), "the world drives every robot service");
+    assert_eq!(n, Some(robots.len().to_string()), "{file}: the world drives every robot service");
     assert!(world.iter().any(|a| a == "--attach"));
-    let prom = yaml(&deploy().join("compose/prometheus.yml"));
+    let prom = yaml(&deploy().join("compose").join(prom));
     let mut targets: Vec<String> = prom[0]["scrape_configs"][0]["static_configs"][0]["targets"]
         .as_array()
         .unwrap()
@@ -96,9 +124,11 @@ fn the_compose_swarm_is_consistent() {
         .map(|t| t.as_str().unwrap().to_string())
         .collect();
     targets.sort();
-    let mut want: Vec<String> = robots.iter().map(|(k, _)| format!("{k}:9464")).collect();
+    let mut want: Vec<String> = robots.iter().map(|(k, s)| target_of(k, &s["environment"])).collect();
     want.sort();
-    assert_eq!(targets, want, "Prometheus scrapes every robot");
+    want.dedup();
+    assert_eq!(want.len(), robots.len(), "{file}: one metrics address per robot");
+    assert_eq!(targets, want, "{file}: Prometheus scrapes every robot");
 }
 
 #[test]

@@ -84,7 +84,6 @@ impl ZenohSettings {
     }
 }
 
-
 /// The radio gate and its seed (the seed of the run, so that every daemon and the in-process
 /// swarm drop the same messages).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -1,5 +1,6 @@
 # A local swarm: one zenoh router, four robot daemons, the harness's world driving them, and
-# Prometheus + Grafana. From the repository root:
+# Prometheus + Grafana, for Docker (podman.yaml is the same swarm for podman with no registry,
+# started for real by deploy/smoke.sh). From the repository root:
 #   docker compose -p swarm-reid -f deploy/compose/compose.yaml up --build
 # Grafana: http://localhost:3000 (dashboard "Swarm-ReID"); Prometheus: http://localhost:9090.
 # The daemons' settings must match the world's run (seed, radio, gallery): both use defaults
@@ -20,8 +21,10 @@ x-daemon-env: &daemon-env
 
 services:
   router:
-    image: eclipse/zenoh:1.10.2
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    # The daemon in router mode (the swarm's own zenoh version; multicast scouting off).
+    image: swarm-reid:latest
+    entrypoint: ["swarm-reid-daemon", "router"]
+    command: ["--listen", "tcp/0.0.0.0:7447"]
     ports: ["7447:7447"]
 
   robot-0:

@@ -11,9 +11,11 @@ spec:
       labels: { app: zenoh-router }
     spec:
       containers:
-        - name: zenohd
-          image: eclipse/zenoh:1.10.2
-          args: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+        # The daemon's image in router mode: the swarm's own zenoh version, multicast off.
+        - name: router
+          image: swarm-reid
+          command: ["swarm-reid-daemon", "router"]
+          args: ["--listen", "tcp/0.0.0.0:7447"]
           ports:
             - { name: zenoh, containerPort: 7447 }
           readinessProbe:

@@ -464,11 +464,17 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
                 run_dir.clone(),
             )
         };
+        let attached = opts.attach.is_some();
         let r = swarm::run_sockets(
             &cfg,
             opts,
             |urls| {
                 bar.suspend(|| {
+                    if attached {
+                        // Their logs and metrics are wherever they were started.
+                        eprintln!("{} daemons attached", urls.len());
+                        return;
+                    }
                     eprintln!("{} daemons up (logs and snapshots in {}); metrics:", urls.len(), run_dir.display());
                     for (i, u) in urls.iter().enumerate() {
                         eprintln!("  robot {i}: {u}");
@@ -553,8 +559,11 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
     }
     if let Some(s) = &r.sockets {
         writeln!(stdout, "step latency      p50 {:.2} ms, p99 {:.2} ms", s.step_p50_ms, s.step_p99_ms)?;
-        let rss: Vec<String> = s.daemon_peak_rss_mb.iter().map(|m| format!("{m:.0}")).collect();
-        writeln!(stdout, "daemon peak RSS   {} MB", rss.join(" / "))?;
+        // Attached daemons are not this process's children: their memory is not known here.
+        if s.daemon_peak_rss_mb.iter().any(|&m| m > 0.0) {
+            let rss: Vec<String> = s.daemon_peak_rss_mb.iter().map(|m| format!("{m:.0}")).collect();
+            writeln!(stdout, "daemon peak RSS   {} MB", rss.join(" / "))?;
+        }
         if !s.dead.is_empty() {
             writeln!(stdout, "dead robots       {:?}", s.dead)?;
         }
