@@ -149,6 +149,14 @@ pub struct RunArgs {
     /// Pace the simulated clock to the wall clock (for demos).
     #[arg(long, conflicts_with = "inprocess")]
     pub realtime: bool,
+    /// The asynchronous swarm: no lockstep. The world publishes each robot's observations and
+    /// pose when their time comes on a clock --time-scale times the wall clock, and waits for
+    /// no one; the daemons run free on a clock of the same rate.
+    #[arg(long = "async", conflicts_with_all = ["inprocess", "realtime"])]
+    pub asynchronous: bool,
+    /// --async: simulated seconds per wall second (K).
+    #[arg(long, default_value_t = 1.0, requires = "asynchronous")]
+    pub time_scale: f64,
     /// zenoh's own JSON5 config for the world and every daemon (TLS, user/password, access
     /// control; see deploy/zenoh/).
     #[arg(long, conflicts_with = "inprocess")]
@@ -447,6 +455,9 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         if !(args.ack_timeout > 0.0 && args.ack_timeout.is_finite()) {
             anyhow::bail!("--ack-timeout must be a positive number of seconds");
         }
+        if !(args.time_scale > 0.0 && args.time_scale <= 10_000.0) {
+            anyhow::bail!("--time-scale must be above 0 and at most 10000 (simulated seconds per wall second)");
+        }
         // A SIGTERM (kill, systemd, a CI time-out) stops the daemons this run started.
         crate::fleet::cleanup::stop_on_signal().context("cannot watch for signals")?;
         let run_dir = match &args.run_dir {
@@ -455,6 +466,7 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         };
         let opts = crate::fleet::SocketOptions {
             realtime: args.realtime,
+            time_scale: args.asynchronous.then_some(args.time_scale),
             ack_timeout: std::time::Duration::from_secs_f64(args.ack_timeout),
             zenoh_config: args.zenoh_config.clone(),
             scheme: args.scheme.clone(),
@@ -558,7 +570,9 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         }
     }
     if let Some(s) = &r.sockets {
-        writeln!(stdout, "step latency      p50 {:.2} ms, p99 {:.2} ms", s.step_p50_ms, s.step_p99_ms)?;
+        if s.time_scale.is_none() {
+            writeln!(stdout, "step latency      p50 {:.2} ms, p99 {:.2} ms", s.step_p50_ms, s.step_p99_ms)?;
+        }
         // Attached daemons are not this process's children: their memory is not known here.
         if s.daemon_peak_rss_mb.iter().any(|&m| m > 0.0) {
             let rss: Vec<String> = s.daemon_peak_rss_mb.iter().map(|m| format!("{m:.0}")).collect();
@@ -566,6 +580,16 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         }
         if !s.dead.is_empty() {
             writeln!(stdout, "dead robots       {:?}", s.dead)?;
+        }
+        if let Some(k) = s.time_scale {
+            writeln!(
+                stdout,
+                "asynchronous      K = {k}: steps acknowledged {:.1} / {:.1} / {:.1} ms after due (p50 / p99 / max), the world late by {:.1} ms (p99)",
+                s.ack_lag_p50_ms, s.ack_lag_p99_ms, s.ack_lag_max_ms, s.world_late_p99_ms
+            )?;
+            if !s.unfinished.is_empty() {
+                writeln!(stdout, "unfinished        robots {:?} had not acknowledged the last step", s.unfinished)?;
+            }
         }
     }
     Ok(())

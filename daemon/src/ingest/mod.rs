@@ -26,6 +26,8 @@ pub enum SourceKind {
     /// The simulated world's lockstep steps (the harness).
     #[default]
     World,
+    /// The simulated world's steps on its own clock, nothing waiting (`swarm-sim run --async`).
+    WorldAsync,
     /// Image files of a folder, in name order.
     Images,
     /// `sensor_msgs/Image` over zenoh.
@@ -60,8 +62,10 @@ pub struct SourceConfig {
     pub height: u32,
     /// Frames waiting for perception; when full, the oldest is dropped (and counted).
     pub queue: usize,
-    /// Wall-clock period of the beacons in a free-running daemon.
+    /// Period of the beacons in a free-running daemon, in seconds of its clock.
     pub beacon_every_secs: f64,
+    /// `world-async`: the clock's rate, simulated seconds per wall second (the world's K).
+    pub time_scale: f64,
 }
 
 impl Default for SourceConfig {
@@ -80,7 +84,15 @@ impl Default for SourceConfig {
             height: 480,
             queue: 2,
             beacon_every_secs: 1.0,
+            time_scale: 1.0,
         }
+    }
+}
+
+impl SourceKind {
+    /// Driven by the simulated world (no camera, no perception).
+    pub fn is_world(self) -> bool {
+        matches!(self, SourceKind::World | SourceKind::WorldAsync)
     }
 }
 
@@ -89,6 +101,12 @@ impl SourceConfig {
         c.range_open_low("rate_hz", self.rate_hz, 0.0, 1000.0);
         c.range("queue", self.queue as f64, 1.0, 1024.0);
         c.range_open_low("beacon_every_secs", self.beacon_every_secs, 0.0, 3600.0);
+        c.range_open_low("time_scale", self.time_scale, 0.0, 10_000.0);
+        c.check(
+            self.time_scale == 1.0 || self.kind == SourceKind::WorldAsync,
+            "time_scale",
+            "only kind = \"world-async\" runs on a scaled clock (a camera's is the wall clock)",
+        );
         c.range("width", f64::from(self.width), 1.0, 16_384.0);
         c.range("height", f64::from(self.height), 1.0, 16_384.0);
         c.check(self.kind != SourceKind::Images || self.folder.is_some(), "folder", "kind = \"images\" needs a folder");

@@ -10,17 +10,16 @@
 
 use super::forward::{self, Event, LogOnce, Perceived};
 use super::people::Seen;
-use super::{Daemon, Mode};
+use super::{Daemon, Mode, clock::Clock};
 use crate::config::DaemonConfig;
 use crate::ingest::{self, FrameQueue, Pixels, RawFrame, SourceKind};
 use crate::metrics::{Metrics, ReasonLabel};
 use anyhow::Context;
 use std::collections::HashMap;
 use std::sync::Arc;
-use swarm_reid_core::{Decision, Observation, ObservationId, Outgoing, Pose, RobotId, SampleMeta, SimTime};
-use swarm_reid_proto::{self as wire, Message, convert};
+use swarm_reid_core::{Decision, Observation, ObservationId, Pose, RobotId, SampleMeta, SimTime};
+use swarm_reid_proto::{self as wire, convert};
 use tokio::sync::mpsc;
-use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
@@ -52,7 +51,8 @@ const TRACK_MEMORY_US: u64 = 60_000_000;
 impl Camera {
     pub fn new(resumed_at: SimTime, pose: Pose, sample_every_secs: f64) -> Camera {
         Camera {
-            clock: Clock { started: Instant::now(), base: resumed_at },
+            // The wall clock since start, continuing a resumed snapshot's time.
+            clock: Clock::starting_at(resumed_at, 1.0),
             pose,
             beacons_sent: 0,
             frames_done: 0,
@@ -71,24 +71,11 @@ impl Camera {
     }
 }
 
-/// The wall clock since start, continuing a resumed snapshot's time.
-#[derive(Clone, Copy, Debug)]
-struct Clock {
-    started: Instant,
-    base: SimTime,
-}
-
-impl Clock {
-    fn now(&self) -> SimTime {
-        SimTime(self.base.0 + self.started.elapsed().as_micros() as u64)
-    }
-}
-
 impl Daemon {
     fn camera(&mut self) -> Option<&mut Camera> {
         match &mut self.mode {
             Mode::Camera(c) => Some(c),
-            Mode::Lockstep(_) => None,
+            _ => None,
         }
     }
 
@@ -195,51 +182,14 @@ impl Daemon {
         let now = cam.clock.now();
         let pose = cam.pose;
         cam.beacons_sent += 1;
-        let step = cam.beacons_sent;
-        self.node.set_pose(pose);
-        let digest = convert::digest_to_wire(&self.node.beacon().digest);
-        let beacon = Message::Beacon(wire::Beacon {
-            from: self.me,
-            step,
-            now_us: now.0,
-            pose: convert::pose_to_wire(pose),
-            digest,
-        });
-        self.publish_beacon(&beacon).await;
-        self.camera_step(now, pose, Vec::new()).await;
-        self.update_gauges();
+        let (beacon, frames) = (cam.beacons_sent, cam.frames_done);
+        self.beacon_and_tick(now, pose, beacon, frames).await;
     }
 
     /// The node's step on the wall clock: observations in, due offers out; its decisions.
     async fn camera_step(&mut self, now: SimTime, pose: Pose, observations: Vec<Observation>) -> Vec<Decision> {
-        self.last_now = now;
-        let had = !observations.is_empty();
-        self.metrics.observations.inc_by(observations.len() as u64);
-        let start = Instant::now();
-        let (decisions, out) = self.node.on_step(now, pose, observations);
-        if had {
-            self.metrics.stage("gallery", start.elapsed());
-            self.dirty = true;
-        }
-        self.count_decisions(&decisions);
         let step = self.camera().map_or(0, |c| c.frames_done);
-        let mut rest = Vec::new();
-        for o in out {
-            match o {
-                Outgoing::Offer { to, offer } => {
-                    let msg = Message::Exchange(wire::Exchange {
-                        from: self.me,
-                        to: to.0,
-                        step,
-                        offer: Some(convert::offer_to_wire(&offer)),
-                    });
-                    self.put_exchange(to.0, &msg, "offer").await;
-                }
-                other => rest.push(other),
-            }
-        }
-        self.record_meetings(rest);
-        decisions
+        self.free_step(now, pose, observations, step).await
     }
 }
 
@@ -258,7 +208,7 @@ pub async fn start(
     let queue = Arc::new(FrameQueue::new(cfg.source.queue));
     let zerr = |what: &str, e: zenoh::Error| anyhow::anyhow!("zenoh: {what}: {e}");
     match cfg.source.kind {
-        SourceKind::World => return Ok(()),
+        SourceKind::World | SourceKind::WorldAsync => return Ok(()),
         SourceKind::Images => {
             tasks.spawn(ingest::run_folder(cfg.source.clone(), queue.clone(), metrics.clone(), stop.clone()));
         }

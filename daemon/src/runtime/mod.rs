@@ -5,16 +5,20 @@
 //! one bounded channel; the loop owns the node and everything it decides (dora's daemon,
 //! STYLE.md section 3). The loop never waits on anything only it can serve, nor on a subscriber.
 //!
-//! A daemon runs in one of two modes, fixed at start by its source:
+//! A daemon runs in one of three modes, fixed at start by its source:
 //! - **lockstep** (`source.kind = "world"`): the world is the time master; [`lockstep`] is the
 //!   step protocol as a state machine with no I/O, [`world`] carries out what it decides;
+//! - **asynchronous world** (`"world-async"`): the world's steps taken as they come, on a clock
+//!   K times the wall clock, beacons on a timer, nothing waits for anyone ([`free`]);
 //! - **camera**: free-running on the wall clock, frames from a camera source ([`camera`]).
 //!
 //! Both publish every processed frame's people and decisions, and answer identity queries
 //! ([`people`]); both answer snapshot queries and persist snapshots ([`snapshots`]).
 
 mod camera;
+mod clock;
 pub mod forward;
+mod free;
 pub mod lockstep;
 mod people;
 mod snapshots;
@@ -32,7 +36,7 @@ use people::People;
 use std::sync::Arc;
 use std::time::Duration;
 use swarm_reid_core::radio::Radio;
-use swarm_reid_core::{Decision, Node, Outgoing, Pose, RejectReason, RobotId, SimTime};
+use swarm_reid_core::{Decision, Node, Observation, Outgoing, Pose, RejectReason, RobotId, SimTime};
 use swarm_reid_proto::convert;
 use swarm_reid_proto::{self as wire, Message, keys};
 use tokio::sync::mpsc;
@@ -49,6 +53,7 @@ pub use swarm_reid_proto::contract::Ready;
 enum Mode {
     // Boxed only to keep the enum small (clippy); one per daemon.
     Lockstep(Box<Lockstep>),
+    Free(free::Free),
     Camera(Camera),
 }
 
@@ -63,7 +68,7 @@ struct Daemon {
     beacon_pub: zenoh::pubsub::Publisher<'static>,
     ack_pub: zenoh::pubsub::Publisher<'static>,
     people: People,
-    /// Meetings of the open lockstep step, for its acknowledgement.
+    /// Meetings since the last acknowledgement (lockstep and asynchronous world).
     meetings: Vec<wire::MeetingEvent>,
     last_now: SimTime,
     dirty: bool,
@@ -106,8 +111,8 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     let me = cfg.robot_id;
     let metrics = Arc::new(Metrics::new(cfg.method.as_str()));
     let engine = cfg.method.engine(RobotId(me), cfg.dim, &cfg.gallery, &cfg.baseline, &cfg.exchange);
-    let free_running = cfg.source.kind != SourceKind::World;
-    let start_pose = if free_running { cfg.pose.fixed() } else { Pose::default() };
+    let camera_source = !cfg.source.kind.is_world();
+    let start_pose = if camera_source { cfg.pose.fixed() } else { Pose::default() };
     // The simulated radio (when on) lives in the node; on a real robot the real radio is the
     // gate.
     let radio = cfg.gate.enabled.then(|| Radio::new(cfg.gate.radio.clone(), cfg.gate.seed));
@@ -126,7 +131,7 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     }
     let resumed_classes = node.engine().class_count();
     // A camera source needs its models: loaded and checked now, one clear error otherwise.
-    let perception = if free_running {
+    let perception = if camera_source {
         let (pc, dim) = (cfg.perception.clone(), cfg.dim);
         let opened = tokio::task::spawn_blocking(move || crate::perception::Perception::open(&pc, dim))
             .await
@@ -162,7 +167,7 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
 
     // Producers: subscribers decode off the loop and forward on the bounded channel.
     let mut subscribed = vec![(keys::BEACON_ALL.to_string(), "beacon"), (keys::exchange_to(me), "exchange")];
-    if !free_running {
+    if !camera_source {
         subscribed.push((keys::step(me), "step"));
     }
     for (key, kind) in subscribed {
@@ -207,11 +212,11 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     // Last: peers that see the token can reach every key above.
     let token = session.liveliness().declare_token(keys::alive(me)).await.map_err(|e| zerr("liveliness token", e))?;
 
-    let mode = if free_running {
-        Mode::Camera(Camera::new(resumed_now, start_pose, cfg.perception.sample_every_secs))
-    } else {
+    let mode = match cfg.source.kind {
         // Step numbers belong to one run of the world; a resumed gallery joins the next run.
-        Mode::Lockstep(Box::new(Lockstep::new(me, Duration::from_secs_f64(cfg.step_wait_secs))))
+        SourceKind::World => Mode::Lockstep(Box::new(Lockstep::new(me, Duration::from_secs_f64(cfg.step_wait_secs)))),
+        SourceKind::WorldAsync => Mode::Free(free::Free::new(cfg.source.time_scale)),
+        _ => Mode::Camera(Camera::new(resumed_now, start_pose, cfg.perception.sample_every_secs)),
     };
     let mut d = Daemon {
         me,
@@ -240,17 +245,24 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     let mut snapshot_tick = tokio::time::interval(Duration::from_secs_f64(d.cfg.snapshot_every_secs));
     snapshot_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut write_in_flight: Option<tokio::task::JoinHandle<()>> = None;
-    // Camera mode: beacons on the wall clock, and with each one the node's due offers.
-    let mut beacon_tick = tokio::time::interval(Duration::from_secs_f64(d.cfg.source.beacon_every_secs));
+    // Free-running modes: beacons on the (scaled) clock, and with each one the node's due offers.
+    let beacon_wall_secs = match d.mode {
+        Mode::Free(_) => d.cfg.source.beacon_every_secs / d.cfg.source.time_scale,
+        _ => d.cfg.source.beacon_every_secs,
+    };
+    let mut beacon_tick = tokio::time::interval(Duration::from_secs_f64(beacon_wall_secs));
     beacon_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
-        let (deadline, camera) = match &d.mode {
+        let (deadline, ticking) = match &d.mode {
             Mode::Lockstep(m) => (m.deadline(), false),
-            Mode::Camera(_) => (None, true),
+            Mode::Free(_) | Mode::Camera(_) => (None, true),
         };
         tokio::select! {
             _ = shutdown.cancelled() => break,
-            _ = beacon_tick.tick(), if camera => d.camera_tick().await,
+            _ = beacon_tick.tick(), if ticking => match d.mode {
+                Mode::Free(_) => d.free_tick().await,
+                _ => d.camera_tick().await,
+            },
             ev = rx.recv() => match ev {
                 Some(ev) => d.handle(ev).await,
                 None => break,
@@ -308,13 +320,14 @@ impl Daemon {
         match ev {
             Event::SnapshotQuery(q) => self.reply_snapshot(q),
             Event::IdentityQuery(q) => self.people.reply(q, self.node.engine(), &self.tasks),
-            Event::PeerAlive(p) => {
-                if let Mode::Lockstep(m) = &mut self.mode {
-                    m.peer_alive(p);
-                }
-            }
+            Event::PeerAlive(p) => match &mut self.mode {
+                Mode::Lockstep(m) => m.peer_alive(p),
+                Mode::Free(f) => f.peer_alive(p),
+                Mode::Camera(_) => {}
+            },
             ev => match self.mode {
                 Mode::Lockstep(_) => self.on_lockstep_event(ev).await,
+                Mode::Free(_) => self.on_free_event(ev).await,
                 Mode::Camera(_) => self.on_camera_event(ev).await,
             },
         }
@@ -328,10 +341,11 @@ impl Daemon {
         }
     }
 
-    /// The last lockstep step done (0 in camera mode): what a snapshot records.
+    /// The last world step done (0 in camera mode): what a snapshot records.
     fn last_step(&self) -> u64 {
         match &self.mode {
             Mode::Lockstep(m) => m.last_done(),
+            Mode::Free(f) => f.last_step(),
             Mode::Camera(_) => 0,
         }
     }
@@ -397,7 +411,7 @@ impl Daemon {
         }
     }
 
-    /// Count meetings; in lockstep, keep them for the next acknowledgement (a meeting that ends
+    /// Count meetings; with a world, keep them for the next acknowledgement (a meeting that ends
     /// between steps, when a peer's liveliness goes, is reported with the next step).
     ///
     /// Not "while a step is open": the machine runs ahead of the actions it returns. When every
@@ -405,7 +419,7 @@ impl Daemon {
     /// and the step is already closed while `Run` records its meetings (seen under load as
     /// meetings missing from the socket swarm's log).
     fn record_meetings(&mut self, out: Vec<Outgoing>) {
-        let keep = matches!(&self.mode, Mode::Lockstep(_));
+        let keep = matches!(&self.mode, Mode::Lockstep(_) | Mode::Free(_));
         for o in out {
             let ev = match o {
                 Outgoing::MeetingStarted { peer, at } => {
@@ -422,6 +436,55 @@ impl Daemon {
                 self.meetings.push(ev);
             }
         }
+    }
+
+    /// A free-running daemon's beacon (with the digest as it stands), then the node's step
+    /// without observations: due offers out, silent peers timed out.
+    async fn beacon_and_tick(&mut self, now: SimTime, pose: Pose, beacon_no: u64, step: u64) {
+        self.node.set_pose(pose);
+        let digest = convert::digest_to_wire(&self.node.beacon().digest);
+        let beacon = Message::Beacon(wire::Beacon {
+            from: self.me,
+            step: beacon_no,
+            now_us: now.0,
+            pose: convert::pose_to_wire(pose),
+            digest,
+        });
+        self.publish_beacon(&beacon).await;
+        self.free_step(now, pose, Vec::new(), step).await;
+        self.update_gauges();
+    }
+
+    /// A free-running node step (camera or asynchronous world): observations in, the offers due
+    /// sent at once (exchange messages numbered `step`), meetings recorded; its decisions.
+    async fn free_step(&mut self, now: SimTime, pose: Pose, observations: Vec<Observation>, step: u64) -> Vec<Decision> {
+        self.last_now = now;
+        let had = !observations.is_empty();
+        self.metrics.observations.inc_by(observations.len() as u64);
+        let start = Instant::now();
+        let (decisions, out) = self.node.on_step(now, pose, observations);
+        if had {
+            self.metrics.stage("gallery", start.elapsed());
+            self.dirty = true;
+        }
+        self.count_decisions(&decisions);
+        let mut rest = Vec::new();
+        for o in out {
+            match o {
+                Outgoing::Offer { to, offer } => {
+                    let msg = Message::Exchange(wire::Exchange {
+                        from: self.me,
+                        to: to.0,
+                        step,
+                        offer: Some(convert::offer_to_wire(&offer)),
+                    });
+                    self.put_exchange(to.0, &msg, "offer").await;
+                }
+                other => rest.push(other),
+            }
+        }
+        self.record_meetings(rest);
+        decisions
     }
 
     fn update_gauges(&self) {

@@ -13,7 +13,7 @@ impl Daemon {
     fn machine(&mut self) -> Option<&mut Lockstep> {
         match &mut self.mode {
             Mode::Lockstep(m) => Some(m),
-            Mode::Camera(_) => None,
+            _ => None,
         }
     }
 
@@ -144,7 +144,7 @@ impl Daemon {
         }
     }
 
-    async fn send_ack(&mut self, step: u64, meetings: Vec<wire::MeetingEvent>, peers_missed: Vec<u32>) {
+    pub(super) async fn send_ack(&mut self, step: u64, meetings: Vec<wire::MeetingEvent>, peers_missed: Vec<u32>) {
         let traffic = self.node.stats().traffic;
         let msg = Message::Ack(wire::Ack { robot: self.me, step, meetings, traffic, peers_missed });
         publish(&self.ack_pub, &msg, &self.metrics).await;

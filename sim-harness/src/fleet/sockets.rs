@@ -36,6 +36,10 @@ pub struct SocketOptions {
     pub run_dir: PathBuf,
     /// Pace simulated time to the wall clock.
     pub realtime: bool,
+    /// The asynchronous swarm (`Some(K)`): the world publishes each step when its time comes on
+    /// a clock K times the wall clock and waits for no one; the daemons run free on a clock of
+    /// the same rate (`source.kind = "world-async"`). `None`: lockstep.
+    pub time_scale: Option<f64>,
     /// A robot silent this long after a step is dead.
     pub ack_timeout: Duration,
     /// Wall-clock period of each daemon's snapshot writes.
@@ -58,6 +62,7 @@ impl SocketOptions {
             daemon,
             run_dir,
             realtime: false,
+            time_scale: None,
             ack_timeout: Duration::from_secs(10),
             snapshot_every_secs: 5.0,
             zenoh_config: None,
@@ -101,6 +106,25 @@ pub struct SocketStats {
     pub people_frames_missing: u64,
     #[serde(default)]
     pub people_frames_malformed: u64,
+    /// The asynchronous swarm's clock rate (`None`: lockstep).
+    #[serde(default)]
+    pub time_scale: Option<f64>,
+    /// Asynchronous swarm: how far behind its due time (simulated time / K on the wall clock)
+    /// a step was acknowledged, wall milliseconds, over every robot's acknowledgements: what a
+    /// daemon's lag behind the world is.
+    #[serde(default)]
+    pub ack_lag_p50_ms: f64,
+    #[serde(default)]
+    pub ack_lag_p99_ms: f64,
+    #[serde(default)]
+    pub ack_lag_max_ms: f64,
+    /// Asynchronous swarm: how late the world itself published its steps (p99, wall ms).
+    #[serde(default)]
+    pub world_late_p99_ms: f64,
+    /// Asynchronous swarm: acknowledgements of the last step still missing when the world stopped
+    /// waiting for them.
+    #[serde(default)]
+    pub unfinished: Vec<u32>,
 }
 
 /// What the daemons' people frames said, as they arrive (a zenoh callback fills it).
@@ -155,6 +179,12 @@ pub struct SocketFleet {
     step: u64,
     open: BTreeMap<(u32, u32), f64>,
     step_ms: Vec<f64>,
+    /// Asynchronous swarm: when each step was due on the wall clock, until every live robot has
+    /// acknowledged it; the acknowledgements' lag and the world's own.
+    due: BTreeMap<u64, (std::time::Instant, BTreeSet<u32>)>,
+    lag_ms: Vec<f64>,
+    world_late_ms: Vec<f64>,
+    unfinished: Vec<u32>,
     started: std::time::Instant,
     dim: usize,
     locator: String,
@@ -223,6 +253,14 @@ pub fn daemon_config(
     z.insert("multicast".into(), toml::Value::Boolean(false));
     z.insert("gossip".into(), toml::Value::Boolean(mesh.gossip));
     t.insert("zenoh".into(), toml::Value::Table(z));
+    if let Some(k) = opts.time_scale {
+        // Free-running on the world's clock rate, a beacon every world step as in lockstep.
+        let mut source = toml::Table::new();
+        source.insert("kind".into(), toml::Value::String("world-async".into()));
+        source.insert("time_scale".into(), toml::Value::Float(k));
+        source.insert("beacon_every_secs".into(), toml::Value::Float(cfg.world.dt_secs));
+        t.insert("source".into(), toml::Value::Table(source));
+    }
     t.insert("gallery".into(), v(&cfg.gallery)?);
     t.insert("baseline".into(), v(&cfg.baseline)?);
     t.insert("exchange".into(), v(&cfg.exchange)?);
@@ -382,6 +420,10 @@ impl SocketFleet {
             step: 0,
             open: BTreeMap::new(),
             step_ms: Vec::new(),
+            due: BTreeMap::new(),
+            lag_ms: Vec::new(),
+            world_late_ms: Vec::new(),
+            unfinished: Vec::new(),
             started: std::time::Instant::now(),
             dim: cfg.world.dim,
             locator,
@@ -452,22 +494,7 @@ impl SocketFleet {
         obs: &mut BTreeMap<u32, Vec<swarm_reid_core::Observation>>,
         timeout: Duration,
     ) -> anyhow::Result<BTreeMap<u32, wire::Ack>> {
-        let live = self.live();
-        for &r in &live {
-            let observations = obs.remove(&r).unwrap_or_default().iter().map(convert::observation_to_wire).collect();
-            let msg = Message::Step(wire::Step {
-                step: k,
-                now_us: now.0,
-                pose: convert::pose_to_wire(poses[r as usize]),
-                observations,
-                live: live.clone(),
-            });
-            self.session
-                .put(keys::step(r), wire::encode(&msg))
-                .congestion_control(CongestionControl::Block)
-                .await
-                .map_err(|e| anyhow::anyhow!("step to robot {r}: {e}"))?;
-        }
+        let live = self.publish_step(k, now, poses, obs).await?;
         let mut waiting: BTreeSet<u32> = live.iter().copied().collect();
         let mut acks = BTreeMap::new();
         let deadline = tokio::time::Instant::now() + timeout;
@@ -502,6 +529,33 @@ impl SocketFleet {
         Ok(acks)
     }
 
+    /// Publish step `k` to every live robot (`obs` is consumed); the robots it went to.
+    async fn publish_step(
+        &mut self,
+        k: u64,
+        now: SimTime,
+        poses: &[Pose],
+        obs: &mut BTreeMap<u32, Vec<swarm_reid_core::Observation>>,
+    ) -> anyhow::Result<Vec<u32>> {
+        let live = self.live();
+        for &r in &live {
+            let observations = obs.remove(&r).unwrap_or_default().iter().map(convert::observation_to_wire).collect();
+            let msg = Message::Step(wire::Step {
+                step: k,
+                now_us: now.0,
+                pose: convert::pose_to_wire(poses[r as usize]),
+                observations,
+                live: live.clone(),
+            });
+            self.session
+                .put(keys::step(r), wire::encode(&msg))
+                .congestion_control(CongestionControl::Block)
+                .await
+                .map_err(|e| anyhow::anyhow!("step to robot {r}: {e}"))?;
+        }
+        Ok(live)
+    }
+
     /// A robot marked dead whose liveliness token is back (restarted, or its link healed)
     /// takes part again from the next step, counted in [`SocketStats::readmitted`].
     fn readmit(&mut self, r: u32) {
@@ -516,6 +570,107 @@ impl SocketFleet {
         if let Some(robot) = self.robots.iter_mut().find(|x| x.id == r && x.alive) {
             robot.alive = false;
             eprintln!("robot {r} is dead: {why}; the run goes on without it");
+        }
+        for (_, waiting) in self.due.values_mut() {
+            waiting.remove(&r);
+        }
+        self.due.retain(|_, (_, waiting)| !waiting.is_empty());
+    }
+
+    /// A robot's acknowledgement: its steps, traffic and meetings (those ended go to `ended`).
+    fn take_ack(&mut self, a: wire::Ack, ended: &mut Vec<MeetingRecord>) {
+        let r = a.robot;
+        *self.acked.entry(r).or_default() += 1;
+        if let Some(robot) = self.robots.iter_mut().find(|x| x.id == r) {
+            robot.traffic = a.traffic;
+        }
+        for ev in a.meetings {
+            match ev {
+                wire::MeetingEvent::Started { peer, at_us } if r < peer => {
+                    self.open.insert((r, peer), SimTime(at_us).as_secs_f64());
+                }
+                wire::MeetingEvent::Ended { peer, at_us, .. } if r < peer => {
+                    if let Some(started) = self.open.remove(&(r, peer)) {
+                        ended.push(MeetingRecord { a: r, b: peer, started, ended: SimTime(at_us).as_secs_f64() });
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+
+    /// Asynchronous swarm: publish step `k` when its time comes (simulated time / K after the
+    /// start), taking acknowledgements and liveliness changes as they arrive until then. Waits
+    /// for no robot.
+    #[allow(clippy::disallowed_methods)] // the wall clock is this mode's time base
+    fn step_async(
+        &mut self,
+        k: u64,
+        now: SimTime,
+        poses: &[Pose],
+        obs: &mut BTreeMap<u32, Vec<swarm_reid_core::Observation>>,
+        scale: f64,
+    ) -> Vec<MeetingRecord> {
+        let due = self.started + Duration::from_secs_f64(now.as_secs_f64() / scale);
+        let ended = self.receive_until(due);
+        self.world_late_ms.push(std::time::Instant::now().saturating_duration_since(due).as_secs_f64() * 1e3);
+        match self.rt.handle().clone().block_on(self.publish_step(k, now, poses, obs)) {
+            Ok(live) => {
+                self.due.insert(k, (due, live.into_iter().collect()));
+            }
+            Err(e) => eprintln!("step {k}: {e:#}"),
+        }
+        ended
+    }
+
+    /// Asynchronous swarm: take acknowledgements and liveliness changes as they arrive, until
+    /// `deadline` (at least what has already arrived); each acknowledgement's lag behind its
+    /// step's due time is recorded on arrival.
+    #[allow(clippy::disallowed_methods)] // the lag is measured on the wall clock
+    fn receive_until(&mut self, deadline: std::time::Instant) -> Vec<MeetingRecord> {
+        let mut ended = Vec::new();
+        let until = tokio::time::Instant::from_std(deadline);
+        let rt = self.rt.handle().clone();
+        loop {
+            enum Got {
+                Ack(zenoh::sample::Sample),
+                Alive(zenoh::sample::Sample),
+                Time,
+            }
+            let got = rt.block_on(async {
+                tokio::select! {
+                    biased;
+                    s = self.acks.recv_async() => s.map_or(Got::Time, Got::Ack),
+                    s = self.alive.recv_async() => s.map_or(Got::Time, Got::Alive),
+                    _ = tokio::time::sleep_until(until) => Got::Time,
+                }
+            });
+            match got {
+                Got::Time => return ended,
+                Got::Alive(s) => {
+                    let Some(r) = keys::robot_of(s.key_expr().as_str()) else { continue };
+                    if s.kind() == SampleKind::Delete {
+                        self.mark_dead(r, "its liveliness token is gone");
+                    } else {
+                        self.readmit(r);
+                    }
+                }
+                Got::Ack(s) => match wire::decode(&s.payload().to_bytes()) {
+                    Ok(Message::Ack(a)) if a.step > 0 => {
+                        if let Some((due, waiting)) = self.due.get_mut(&a.step)
+                            && waiting.remove(&a.robot)
+                        {
+                            self.lag_ms.push(std::time::Instant::now().saturating_duration_since(*due).as_secs_f64() * 1e3);
+                            if waiting.is_empty() {
+                                self.due.remove(&a.step);
+                            }
+                        }
+                        self.take_ack(a, &mut ended);
+                    }
+                    Ok(_) => {} // a probe's
+                    Err(e) => tracing::warn!(error = %e, "a malformed ack"),
+                },
+            }
         }
     }
 
@@ -579,9 +734,14 @@ impl SocketFleet {
             }
             super::cleanup::unregister(child.id());
         }
-        let mut ms = self.step_ms.clone();
-        ms.sort_by(f64::total_cmp);
-        let pct = |p: f64| if ms.is_empty() { 0.0 } else { ms[((ms.len() - 1) as f64 * p).round() as usize] };
+        let sorted = |v: &[f64]| {
+            let mut v = v.to_vec();
+            v.sort_by(f64::total_cmp);
+            v
+        };
+        let at = |v: &[f64], p: f64| if v.is_empty() { 0.0 } else { v[((v.len() - 1) as f64 * p).round() as usize] };
+        let (ms, lag, late) = (sorted(&self.step_ms), sorted(&self.lag_ms), sorted(&self.world_late_ms));
+        let pct = |p: f64| at(&ms, p);
         SocketStats {
             metrics_urls: self.metrics_urls(),
             dead: self.robots.iter().filter(|r| !r.alive).map(|r| r.id).collect(),
@@ -591,6 +751,12 @@ impl SocketFleet {
             daemon_peak_rss_mb: self.robots.iter().map(|r| r.peak_rss_mb).collect(),
             people_frames_missing: self.people_missing,
             people_frames_malformed: self.people.lock().map_or(0, |l| l.malformed),
+            time_scale: self.opts.time_scale,
+            ack_lag_p50_ms: at(&lag, 0.5),
+            ack_lag_p99_ms: at(&lag, 0.99),
+            ack_lag_max_ms: at(&lag, 1.0),
+            world_late_p99_ms: at(&late, 0.99),
+            unfinished: self.unfinished.clone(),
         }
     }
 
@@ -630,6 +796,9 @@ impl Fleet for SocketFleet {
             poses[s.robot.0 as usize] = s.pose;
             obs.insert(s.robot.0, s.observations);
         }
+        if let Some(scale) = self.opts.time_scale {
+            return self.step_async(k, now, &poses, &mut obs, scale);
+        }
         let t0 = std::time::Instant::now();
         let timeout = self.opts.ack_timeout;
         let acks = self.rt.handle().clone().block_on(self.exchange_step(k, now, &poses, &mut obs, timeout));
@@ -642,24 +811,8 @@ impl Fleet for SocketFleet {
             }
         };
         let mut ended = Vec::new();
-        for (r, a) in acks {
-            *self.acked.entry(r).or_default() += 1;
-            if let Some(robot) = self.robots.iter_mut().find(|x| x.id == r) {
-                robot.traffic = a.traffic;
-            }
-            for ev in a.meetings {
-                match ev {
-                    wire::MeetingEvent::Started { peer, at_us } if r < peer => {
-                        self.open.insert((r, peer), SimTime(at_us).as_secs_f64());
-                    }
-                    wire::MeetingEvent::Ended { peer, at_us, .. } if r < peer => {
-                        if let Some(started) = self.open.remove(&(r, peer)) {
-                            ended.push(MeetingRecord { a: r, b: peer, started, ended: SimTime(at_us).as_secs_f64() });
-                        }
-                    }
-                    _ => {}
-                }
-            }
+        for (_, a) in acks {
+            self.take_ack(a, &mut ended);
         }
         ended
     }
@@ -668,8 +821,24 @@ impl Fleet for SocketFleet {
         (0..self.robots.len()).map(|r| self.fetch(r)).collect()
     }
 
+    #[allow(clippy::disallowed_methods)] // a bounded wall-clock wait for the last acknowledgements
     fn close(&mut self, now: SimTime) -> Vec<MeetingRecord> {
-        close_meetings(&mut self.open, now)
+        let mut ended = Vec::new();
+        if self.opts.time_scale.is_some() {
+            // The world is done; the daemons finish what they were given (bounded), so that the
+            // galleries scored hold every observation, as in lockstep.
+            let deadline = std::time::Instant::now() + self.opts.ack_timeout;
+            while !self.due.is_empty() && std::time::Instant::now() < deadline {
+                ended.extend(self.receive_until((std::time::Instant::now() + Duration::from_millis(20)).min(deadline)));
+            }
+            let mut unfinished: BTreeSet<u32> = BTreeSet::new();
+            for (_, waiting) in self.due.values() {
+                unfinished.extend(waiting);
+            }
+            self.unfinished = unfinished.into_iter().collect();
+        }
+        ended.extend(close_meetings(&mut self.open, now));
+        ended
     }
 
     #[allow(clippy::disallowed_methods)] // a bounded wall-clock wait for frames in flight
