@@ -200,3 +200,42 @@ fn a_router_swarm_under_auth_equals_the_in_process_swarm() {
     routed.sockets = None;
     assert_eq!(routed, in_process);
 }
+
+/// The asynchronous swarm (`--async`): the world publishes on a clock 20 times the wall clock
+/// and waits for no one, the daemons run free on their own clocks of that rate. Their galleries
+/// are not the lockstep ones (messages arrive when they arrive), but they take every step, meet,
+/// exchange, and score near the lockstep swarm (the in-process one, equal to it by the test
+/// above) on the same world and queries.
+#[test]
+fn an_asynchronous_swarm_runs_free_and_scores_near_the_lockstep_one() {
+    let cfg = short(4, 240.0);
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
+    let opts = swarm_reid_sim::fleet::sockets::SocketOptions { time_scale: Some(20.0), ..options("async") };
+    let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
+    let free = swarm::drive(&cfg, &mut world, &mut fleet, &mut |_| {});
+    let stats = fleet.shutdown();
+    assert!(stats.dead.is_empty() && stats.unfinished.is_empty(), "{stats:?}");
+    assert_eq!(stats.time_scale, Some(20.0));
+    assert!(stats.ack_lag_p50_ms > 0.0, "{stats:?}");
+    let mut world = World::new(cfg.world.clone(), cfg.seed);
+    let mut local = InProcessFleet::new(&cfg, poses);
+    let lockstep = swarm::drive(&cfg, &mut world, &mut local, &mut |_| {});
+    assert_eq!(free.query_set, lockstep.query_set, "the same world and queries");
+    assert_eq!(free.observations, lockstep.observations);
+    assert!(free.meetings > 0 && free.offers > 0 && free.id_decisions > 0, "{free:?}");
+    assert!(free.swarm_id_agreement.is_some(), "{free:?}");
+    let gap = (free.strict_cmc1 - lockstep.strict_cmc1).abs();
+    eprintln!(
+        "async strict CMC@1 {:.3} / mAP {:.3}, lockstep {:.3} / {:.3}; meetings {} / {}; offers {} / {}",
+        free.strict_cmc1,
+        free.strict_map,
+        lockstep.strict_cmc1,
+        lockstep.strict_map,
+        free.meetings,
+        lockstep.meetings,
+        free.offers,
+        lockstep.offers
+    );
+    assert!(gap < 0.15, "async {} against lockstep {}", free.strict_cmc1, lockstep.strict_cmc1);
+}
