@@ -404,6 +404,14 @@ pub mod keys {
         format!("{ROOT}/{robot}/beacon")
     }
     pub const BEACON_ALL: &str = "swarm/*/beacon";
+    /// `from`'s beacon to `to` alone (lockstep: only to the robots in reach, as a radio would).
+    pub fn beacon_to(from: u32, to: u32) -> String {
+        format!("{ROOT}/{from}/beacon/{to}")
+    }
+    /// Every beacon addressed to `to`.
+    pub fn beacons_to(to: u32) -> String {
+        format!("{ROOT}/*/beacon/{to}")
+    }
     /// `from`'s exchange message to `to`.
     pub fn exchange(to: u32, from: u32) -> String {
         format!("{ROOT}/{to}/exchange/{from}")

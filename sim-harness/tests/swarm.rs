@@ -378,3 +378,45 @@ fn published_swarm_ids_agree_with_the_final_galleries() {
     // Most keep the id they were published with.
     assert!(lowered * 2 < checked, "{lowered} of {checked} lowered since");
 }
+
+/// The world's reach (beacons and exchanges only between robots within R_c and a margin)
+/// changes no decision: with it and with every beacon delivered to every robot, the galleries,
+/// meetings and offers are the same, on a wide arena where most pairs are out of reach most of
+/// the time, under loss and a slow link. Only the count of beacons lost falls: those of robots
+/// out of reach are never sent.
+#[test]
+fn reach_changes_no_decision() {
+    use swarm_reid_core::Pose;
+    use swarm_reid_sim::fleet::{Fleet, InProcessFleet, reach_m};
+    let mut cfg = short(Strategy::Both);
+    cfg.world.robots = 10;
+    cfg.world.arena_w_m = 40.0;
+    cfg.world.arena_h_m = 30.0;
+    cfg.duration_secs = 600.0;
+    cfg.radio.radius_m = Some(6.0);
+    cfg.radio.packet_loss = 0.1;
+    cfg.radio.link_bytes_per_sec = Some(20e3);
+    let reach = reach_m(&cfg);
+    assert!(reach.is_some_and(|m| m < 60.0), "{reach:?}");
+    let run = |reach: Option<f64>| {
+        let mut world = World::new(cfg.world.clone(), cfg.seed);
+        let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
+        let mut fleet = InProcessFleet::with_reach(&cfg, poses, reach);
+        let mut report = swarm::drive(&cfg, &mut world, &mut fleet, &mut |_| {});
+        report.wall_secs = 0.0;
+        (report, fleet.snapshots(), fleet.traffic())
+    };
+    let (near, near_galleries, near_traffic) = run(reach);
+    let (all, all_galleries, all_traffic) = run(None);
+    eprintln!("{} meetings, {} offers", all.meetings, all.offers);
+    assert!(all.meetings > 30 && all.offers > 100, "{all:?}");
+    assert_eq!(near_galleries, all_galleries);
+    assert_eq!(near.meeting_log, all.meeting_log);
+    assert_eq!(near, all);
+    assert_eq!(near_traffic.beacons_delivered, all_traffic.beacons_delivered);
+    assert!(near_traffic.beacons_lost < all_traffic.beacons_lost / 2, "{near_traffic:?} against {all_traffic:?}");
+    assert_eq!(
+        (near_traffic.offer_bytes, near_traffic.bytes_dropped),
+        (all_traffic.offer_bytes, all_traffic.bytes_dropped)
+    );
+}

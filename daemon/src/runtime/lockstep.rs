@@ -33,8 +33,9 @@ pub const PROBE_WAIT: Duration = Duration::from_millis(300);
 pub enum Action {
     /// The world started a new run: forget the peers (their meetings belong to the old run).
     NewRun,
-    /// Publish this robot's beacon of `step` (with the digest as it stands now).
-    Beacon { step: u64, now_us: u64, pose: wire::Pose },
+    /// Send this robot's beacon of `step` (with the digest as it stands now) to each of `to`:
+    /// the peers the world lists for this step (those in reach).
+    Beacon { step: u64, now_us: u64, pose: wire::Pose, to: Vec<u32> },
     /// The wait of `step` expired without these peers.
     Late { step: u64, peers: Vec<u32> },
     /// The probe is over: acknowledge step 0 with the peers not heard.
@@ -160,7 +161,8 @@ impl Lockstep {
             // A new step while one is open: the world gave up on this one; go on with the new.
             tracing::warn!(open = o.step, new = s.step, "a step arrived before the open one finished");
         }
-        out.push(Action::Beacon { step: s.step, now_us: s.now_us, pose: s.pose });
+        let to = s.live.iter().copied().filter(|&p| p != self.me).collect();
+        out.push(Action::Beacon { step: s.step, now_us: s.now_us, pose: s.pose, to });
         let peers = s.live.iter().copied().filter(|&p| p != self.me);
         let (waiting, missed): (BTreeSet<u32>, BTreeSet<u32>) = peers.partition(|p| self.alive.contains(p));
         let wait = if probe { PROBE_WAIT } else { self.wait };
@@ -243,7 +245,10 @@ impl Lockstep {
 
     fn beacons_in(&mut self, now: Instant) -> Action {
         let o = self.open.as_mut().expect("called with a step open");
-        let beacons = self.beacons.remove(&o.step).unwrap_or_default();
+        let mut beacons = self.beacons.remove(&o.step).unwrap_or_default();
+        // Only the peers the world lists (in reach): another's beacon, sent to everyone by an
+        // older or foreign sender, is not this step's.
+        beacons.retain(|p, _| o.live.contains(p));
         if o.step == 0 {
             // The probe: no node, just who was heard.
             let live = o.live.iter().copied().filter(|p| *p != self.me && !beacons.contains_key(p));

@@ -170,6 +170,10 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     if !camera_source {
         subscribed.push((keys::step(me), "step"));
     }
+    if cfg.source.kind == SourceKind::World {
+        // Lockstep beacons come to this robot alone (the world names who is in reach).
+        subscribed.push((keys::beacons_to(me), "beacon"));
+    }
     for (key, kind) in subscribed {
         let sub = session.declare_subscriber(key.clone()).await.map_err(|e| zerr(&key, e))?;
         let on = forward::protocol(me, kind, metrics.clone(), once.clone());
@@ -457,7 +461,13 @@ impl Daemon {
 
     /// A free-running node step (camera or asynchronous world): observations in, the offers due
     /// sent at once (exchange messages numbered `step`), meetings recorded; its decisions.
-    async fn free_step(&mut self, now: SimTime, pose: Pose, observations: Vec<Observation>, step: u64) -> Vec<Decision> {
+    async fn free_step(
+        &mut self,
+        now: SimTime,
+        pose: Pose,
+        observations: Vec<Observation>,
+        step: u64,
+    ) -> Vec<Decision> {
         self.last_now = now;
         let had = !observations.is_empty();
         self.metrics.observations.inc_by(observations.len() as u64);

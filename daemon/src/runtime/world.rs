@@ -6,7 +6,7 @@ use super::people::Seen;
 use super::{Daemon, Mode, publish};
 use std::collections::BTreeMap;
 use swarm_reid_core::{Outgoing, RobotId, SimTime};
-use swarm_reid_proto::{self as wire, Message, convert};
+use swarm_reid_proto::{self as wire, Message, convert, keys};
 use tokio::time::Instant;
 
 impl Daemon {
@@ -57,14 +57,14 @@ impl Daemon {
                     self.node.reset_peers();
                     self.meetings.clear();
                 }
-                Action::Beacon { step, now_us, pose } => {
+                Action::Beacon { step, now_us, pose, to } => {
                     self.metrics.frames.inc();
                     self.last_now = SimTime(now_us);
                     // The digest as it stands before this step: what the in-process swarm's
                     // beacons carry.
                     let digest = convert::digest_to_wire(&self.node.beacon().digest);
                     let beacon = Message::Beacon(wire::Beacon { from: self.me, step, now_us, pose, digest });
-                    self.publish_beacon(&beacon).await;
+                    self.send_beacon(&beacon, &to).await;
                 }
                 Action::Late { step, peers } => {
                     if step > 0 {
@@ -141,6 +141,26 @@ impl Daemon {
             let kind = if offer.is_some() { "offer" } else { "exchange" };
             let msg = Message::Exchange(wire::Exchange { from: self.me, to, step, offer });
             self.put_exchange(to, &msg, kind).await;
+        }
+    }
+
+    /// A lockstep beacon, to each peer in reach alone (one message each, not one to every
+    /// robot of the swarm): counted once per copy sent.
+    async fn send_beacon(&self, msg: &Message, to: &[u32]) {
+        let bytes = wire::encode(msg);
+        for &peer in to {
+            let res = self
+                .session
+                .put(keys::beacon_to(self.me, peer), bytes.clone())
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .await;
+            match res {
+                Ok(()) => self.metrics.message("out", "beacon", "ok", bytes.len()),
+                Err(e) => {
+                    self.metrics.message("out", "beacon", "error", bytes.len());
+                    tracing::warn!(to = peer, error = %e, "beacon not sent");
+                }
+            }
         }
     }
 

@@ -11,12 +11,19 @@ use swarm_reid_core::{GallerySnapshot, Node, Outgoing, Pose, RobotId, SimTime, T
 #[derive(Debug)]
 pub struct InProcessFleet {
     nodes: Vec<Node>,
+    /// The run's [`super::reach_m`]: beacons go only to robots this close.
+    reach: Option<f64>,
     open: BTreeMap<(u32, u32), f64>,
     identities: Vec<Identified>,
 }
 
 impl InProcessFleet {
     pub fn new(cfg: &RunConfig, poses: Vec<Pose>) -> InProcessFleet {
+        InProcessFleet::with_reach(cfg, poses, super::reach_m(cfg))
+    }
+
+    /// With another reach than the run's (`None`: every beacon to every robot).
+    pub fn with_reach(cfg: &RunConfig, poses: Vec<Pose>, reach: Option<f64>) -> InProcessFleet {
         let nodes = (0..poses.len())
             .map(|r| {
                 Node::new(
@@ -27,7 +34,7 @@ impl InProcessFleet {
                 )
             })
             .collect();
-        InProcessFleet { nodes, open: BTreeMap::new(), identities: Vec::new() }
+        InProcessFleet { nodes, reach, open: BTreeMap::new(), identities: Vec::new() }
     }
 }
 
@@ -36,12 +43,13 @@ impl Fleet for InProcessFleet {
         for s in &steps {
             self.nodes[s.robot.0 as usize].set_pose(s.pose);
         }
-        // Beacons: every robot's to every other robot; the receivers' radios gate them.
+        // Beacons: every robot's to every robot in reach; the receivers' radios gate them.
         let beacons: Vec<_> = self.nodes.iter().map(Node::beacon).collect();
-        let n = self.nodes.len();
+        let poses: Vec<Pose> = beacons.iter().map(|b| b.pose).collect();
+        let near = super::neighbours(&poses, self.reach);
         for (a, beacon) in beacons.into_iter().enumerate() {
-            for b in (0..n).filter(|&b| b != a) {
-                self.nodes[b].on_peer(now, RobotId(a as u32), Some(beacon.clone()));
+            for &b in &near[a] {
+                self.nodes[b as usize].on_peer(now, RobotId(a as u32), Some(beacon.clone()));
             }
         }
         let mut ended = Vec::new();

@@ -55,6 +55,36 @@ pub fn identified(robot: u32, ids: &[u64], decisions: &[Decision]) -> impl Itera
     })
 }
 
+/// How far any message can travel in this run: the world's physical layer. Beacons and
+/// exchanges pass only between robots this close, and each node's radio decides among them, so
+/// the traffic of a step grows with the robots in reach, not with the swarm.
+///
+/// A disc of R_c reaches R_c plus what a pair can close within a peer time-out and two steps
+/// (both robots at twice their speed, and a metre): a peer that a node still holds in a meeting
+/// is never one whose beacons stopped coming, so the node decides exactly as if everything were
+/// delivered (`reach_changes_no_decision`, sim-harness tests). The RSSI model and an unlimited
+/// radio have no reach.
+pub fn reach_m(cfg: &crate::run_config::RunConfig) -> Option<f64> {
+    let r = cfg.radio.radius_m?;
+    if cfg.radio.rssi {
+        return None;
+    }
+    let closing = 2.0 * (2.0 * cfg.world.robot_speed_mps) * (cfg.peer_timeout_secs + 2.0 * cfg.world.dt_secs);
+    Some(r + closing + 1.0)
+}
+
+/// For each robot, the others within `reach` of it (every other without a reach).
+pub fn neighbours(poses: &[Pose], reach: Option<f64>) -> Vec<Vec<u32>> {
+    let n = poses.len() as u32;
+    (0..n)
+        .map(|a| {
+            (0..n)
+                .filter(|&b| b != a && reach.is_none_or(|m| poses[a as usize].distance_m(&poses[b as usize]) <= m))
+                .collect()
+        })
+        .collect()
+}
+
 /// The robots, as the world loop sees them.
 pub trait Fleet {
     /// Run one step on every robot; returns meetings that ended during it.

@@ -189,6 +189,8 @@ pub struct SocketFleet {
     dim: usize,
     locator: String,
     endpoints: Vec<String>,
+    /// The run's [`super::reach_m`].
+    reach: Option<f64>,
 }
 
 impl std::fmt::Debug for SocketFleet {
@@ -426,6 +428,7 @@ impl SocketFleet {
             unfinished: Vec::new(),
             started: std::time::Instant::now(),
             dim: cfg.world.dim,
+            reach: super::reach_m(cfg),
             locator,
             endpoints: if spawn { endpoints } else { Vec::new() },
         };
@@ -529,7 +532,9 @@ impl SocketFleet {
         Ok(acks)
     }
 
-    /// Publish step `k` to every live robot (`obs` is consumed); the robots it went to.
+    /// Publish step `k` to every live robot (`obs` is consumed); the robots it went to. Each
+    /// robot's `live` list names the live robots within the run's reach of it (all of them in
+    /// the probe, step 0): the peers it beacons to and waits for.
     async fn publish_step(
         &mut self,
         k: u64,
@@ -538,14 +543,17 @@ impl SocketFleet {
         obs: &mut BTreeMap<u32, Vec<swarm_reid_core::Observation>>,
     ) -> anyhow::Result<Vec<u32>> {
         let live = self.live();
+        let near = super::neighbours(poses, if k == 0 { None } else { self.reach });
         for &r in &live {
             let observations = obs.remove(&r).unwrap_or_default().iter().map(convert::observation_to_wire).collect();
+            let heard: Vec<u32> =
+                live.iter().copied().filter(|&p| p == r || near[r as usize].binary_search(&p).is_ok()).collect();
             let msg = Message::Step(wire::Step {
                 step: k,
                 now_us: now.0,
                 pose: convert::pose_to_wire(poses[r as usize]),
                 observations,
-                live: live.clone(),
+                live: heard,
             });
             self.session
                 .put(keys::step(r), wire::encode(&msg))
@@ -660,7 +668,8 @@ impl SocketFleet {
                         if let Some((due, waiting)) = self.due.get_mut(&a.step)
                             && waiting.remove(&a.robot)
                         {
-                            self.lag_ms.push(std::time::Instant::now().saturating_duration_since(*due).as_secs_f64() * 1e3);
+                            self.lag_ms
+                                .push(std::time::Instant::now().saturating_duration_since(*due).as_secs_f64() * 1e3);
                             if waiting.is_empty() {
                                 self.due.remove(&a.step);
                             }
