@@ -269,6 +269,64 @@ pub fn daemon_config(
     Ok(toml::to_string(&t)?)
 }
 
+/// Start robot `r`'s daemon, listening on a free loopback port and dialling `below` (the robots
+/// before it); its process, its ready line and its endpoint.
+///
+/// A port found free can be taken before the daemon binds it: by the ephemeral source port of
+/// one of the many connections the robots before it open (seen at 64 robots). So the port is
+/// picked just before the start, and a start that fails on an address in use is tried again on
+/// another port, up to 5 times.
+fn spawn_daemon(
+    cfg: &RunConfig,
+    r: u32,
+    seed_locator: &str,
+    below: &[String],
+    snapshots: &Path,
+    opts: &SocketOptions,
+) -> anyhow::Result<(Child, wire::contract::Ready, String)> {
+    let file = opts.run_dir.join(format!("robot-{r}.toml"));
+    let log_path = opts.run_dir.join(format!("robot-{r}.log"));
+    let mut attempt = 0;
+    loop {
+        attempt += 1;
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        let endpoint = format!("{}/127.0.0.1:{port}", opts.scheme);
+        let mesh = Mesh { listen: endpoint.clone(), connect: below.to_vec(), gossip: false };
+        std::fs::write(&file, daemon_config(cfg, r, seed_locator, &mesh, snapshots, opts)?)?;
+        let log = std::fs::File::create(&log_path)?;
+        let mut child = Command::new(&opts.daemon)
+            .arg("--config")
+            .arg(&file)
+            // Stop when this process dies, however it dies (see `cleanup`).
+            .arg("--exit-with-parent")
+            .arg(std::process::id().to_string())
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(log)
+            .spawn()
+            .with_context(|| format!("cannot start {}", opts.daemon.display()))?;
+        super::cleanup::register(child.id());
+        // The first stdout line says where the daemon is; it comes within seconds.
+        let out = child.stdout.take().context("daemon stdout")?;
+        let mut line = String::new();
+        std::io::BufReader::new(out).read_line(&mut line)?;
+        match wire::contract::Ready::from_line(&line) {
+            Ok(ready) => return Ok((child, ready, endpoint)),
+            Err(e) => {
+                let _ = child.kill();
+                let _ = child.wait();
+                super::cleanup::unregister(child.id());
+                let said = std::fs::read_to_string(&log_path).unwrap_or_default();
+                if attempt < 5 && said.contains("Address already in use") {
+                    eprintln!("robot {r}: port {port} was taken before it started; trying another");
+                    continue;
+                }
+                anyhow::bail!("robot {r} did not start ({e}); see {}", log_path.display());
+            }
+        }
+    }
+}
+
 fn peak_rss_mb(pid: u32) -> Option<f64> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
     let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
@@ -343,16 +401,8 @@ impl SocketFleet {
         // the world and every robot below r. (Gossip builds it too, but two peers that learn of
         // each other at once both dial, and with zenoh user/password authentication that
         // collision was seen to leave the pair unconnected for good.)
-        let mut ports = Vec::new();
-        for _ in 0..poses.len() {
-            ports.push(std::net::TcpListener::bind("127.0.0.1:0")?);
-        }
-        let endpoints: Vec<String> = ports
-            .iter()
-            .map(|l| l.local_addr().map(|a| format!("{}/127.0.0.1:{}", opts.scheme, a.port())))
-            .collect::<Result<_, _>>()?;
-        drop(ports);
         let mut robots = Vec::new();
+        let mut endpoints: Vec<String> = Vec::new();
         let spawn = opts.attach.is_none();
         for r in (0..poses.len() as u32).filter(|_| !spawn) {
             robots.push(Robot {
@@ -366,41 +416,12 @@ impl SocketFleet {
             });
         }
         for r in (0..poses.len() as u32).filter(|_| spawn) {
-            let file = opts.run_dir.join(format!("robot-{r}.toml"));
-            let mesh = Mesh {
-                listen: endpoints[r as usize].clone(),
-                connect: endpoints[..r as usize].to_vec(),
-                gossip: false,
-            };
-            std::fs::write(&file, daemon_config(cfg, r, &locator, &mesh, &snapshots, &opts)?)?;
-            let log = std::fs::File::create(opts.run_dir.join(format!("robot-{r}.log")))?;
-            let mut child = Command::new(&opts.daemon)
-                .arg("--config")
-                .arg(&file)
-                // Stop when this process dies, however it dies (see `cleanup`).
-                .arg("--exit-with-parent")
-                .arg(std::process::id().to_string())
-                .stdin(Stdio::null())
-                .stdout(Stdio::piped())
-                .stderr(log)
-                .spawn()
-                .with_context(|| format!("cannot start {}", opts.daemon.display()))?;
-            super::cleanup::register(child.id());
-            // The first stdout line says where the daemon is; it comes within seconds.
-            let out = child.stdout.take().context("daemon stdout")?;
-            let mut line = String::new();
-            std::io::BufReader::new(out).read_line(&mut line)?;
-            let ready = wire::contract::Ready::from_line(&line).map_err(|e| {
-                anyhow::anyhow!(
-                    "robot {r} did not start ({e}); see {}",
-                    opts.run_dir.join(format!("robot-{r}.log")).display()
-                )
-            })?;
-            let metrics_url = ready.metrics_url;
+            let (child, ready, endpoint) = spawn_daemon(cfg, r, &locator, &endpoints, &snapshots, &opts)?;
+            endpoints.push(endpoint);
             robots.push(Robot {
                 id: r,
                 child: Some(child),
-                metrics_url,
+                metrics_url: ready.metrics_url,
                 alive: true,
                 traffic: wire::Traffic::default(),
                 last_snapshot: None,
