@@ -41,6 +41,9 @@ pub enum LogFormat {
 pub struct ZenohSettings {
     /// zenoh's own JSON5 config (TLS, access control, ...), read first.
     pub config_file: Option<PathBuf>,
+    /// `peer` (the default: robots link to each other directly), or `client` (everything goes
+    /// through the router it connects to: a swarm of many robots on one router).
+    pub mode: Option<ZenohMode>,
     /// Endpoints to listen on (default: `tcp/127.0.0.1:0`; a robot sets its radio interface).
     pub listen: Option<Vec<String>>,
     /// Seed peers or a router (default: none).
@@ -54,6 +57,15 @@ pub struct ZenohSettings {
     pub gossip: Option<bool>,
 }
 
+/// The zenoh mode of a daemon.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ZenohMode {
+    #[default]
+    Peer,
+    Client,
+}
+
 impl ZenohSettings {
     /// `(key, JSON5 value)` pairs to write into zenoh's config.
     pub fn effective(&self) -> Vec<(&'static str, String)> {
@@ -62,7 +74,7 @@ impl ZenohSettings {
             serde_json::to_string(v).unwrap_or_default()
         }
         let file = self.config_file.is_some();
-        let mut out = vec![("mode", js(&"peer"))];
+        let mut out = vec![("mode", js(&self.mode.unwrap_or_default()))];
         let mut put = |key: &'static str, v: Option<String>, default: String| match (v, file) {
             (Some(v), _) => out.push((key, v)),
             (None, false) => out.push((key, default)),

@@ -16,7 +16,7 @@ struct RouterReady<'a> {
 
 /// Route until `shutdown`.
 pub async fn run(cfg: &ZenohSettings, shutdown: CancellationToken) -> anyhow::Result<()> {
-    let session = crate::runtime::open_zenoh(cfg, "router").await?;
+    let session = crate::runtime::open_zenoh(cfg, Some("router")).await?;
     let zid = session.zid().to_string();
     let listen = cfg.listen.clone().unwrap_or_default();
     println!("{}", serde_json::to_string(&RouterReady { router: &zid, listen: listen.clone() })?);

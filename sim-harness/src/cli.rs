@@ -135,6 +135,10 @@ pub struct MergeArgs {
     pub out: PathBuf,
 }
 
+/// `--topology auto` starts a router beyond this many robots: at 8 robots the mesh and the
+/// router run alike, at 64 the router is 2x faster (README, "Scale").
+pub const ROUTER_ABOVE_ROBOTS: usize = 16;
+
 #[derive(Debug, Args)]
 pub struct RunArgs {
     /// Run the robots in this process (the fast mode for sweeps) instead of as daemons.
@@ -154,6 +158,11 @@ pub struct RunArgs {
     /// no one; the daemons run free on a clock of the same rate.
     #[arg(long = "async", conflicts_with_all = ["inprocess", "realtime"])]
     pub asynchronous: bool,
+    /// How the daemons and the world connect: `mesh` (every pair linked directly, the harness
+    /// dialling), `router` (zenoh clients of a `swarm-reid-daemon router` that the harness
+    /// starts), or `auto`: the mesh up to 16 robots, the router beyond (README, "Scale").
+    #[arg(long, default_value = "auto", value_parser = ["auto", "mesh", "router"], conflicts_with_all = ["inprocess", "attach"])]
+    pub topology: String,
     /// --async: simulated seconds per wall second (K).
     #[arg(long, default_value_t = 1.0, requires = "asynchronous")]
     pub time_scale: f64,
@@ -467,6 +476,7 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         let opts = crate::fleet::SocketOptions {
             realtime: args.realtime,
             time_scale: args.asynchronous.then_some(args.time_scale),
+            router: args.topology == "router" || (args.topology == "auto" && cfg.world.robots > ROUTER_ABOVE_ROBOTS),
             ack_timeout: std::time::Duration::from_secs_f64(args.ack_timeout),
             zenoh_config: args.zenoh_config.clone(),
             scheme: args.scheme.clone(),

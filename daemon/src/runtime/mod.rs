@@ -82,8 +82,8 @@ impl std::fmt::Debug for Daemon {
     }
 }
 
-/// Open zenoh with the daemon's settings, as a `peer` (a robot) or a `router`.
-pub async fn open_zenoh(cfg: &crate::config::ZenohSettings, mode: &str) -> anyhow::Result<zenoh::Session> {
+/// Open zenoh with the daemon's settings; `mode` overrides theirs (`router`).
+pub async fn open_zenoh(cfg: &crate::config::ZenohSettings, mode: Option<&str>) -> anyhow::Result<zenoh::Session> {
     let mut zc = match &cfg.config_file {
         Some(p) => zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
         None => zenoh::Config::default(),
@@ -91,7 +91,9 @@ pub async fn open_zenoh(cfg: &crate::config::ZenohSettings, mode: &str) -> anyho
     for (key, value) in cfg.effective() {
         zc.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))?;
     }
-    zc.insert_json5("mode", &serde_json::to_string(mode)?).map_err(|e| anyhow::anyhow!("zenoh mode {mode}: {e}"))?;
+    if let Some(mode) = mode {
+        zc.insert_json5("mode", &serde_json::to_string(mode)?).map_err(|e| anyhow::anyhow!("zenoh mode {mode}: {e}"))?;
+    }
     // zenoh 1.10.2's tls/ link reads and writes one rustls connection from two tasks without a
     // lock (eclipse-zenoh/zenoh#2557): a data race that killed daemons here within a minute.
     for key in ["listen/endpoints", "connect/endpoints"] {
@@ -153,7 +155,7 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
     };
     let (listener, metrics_addr) =
         crate::metrics::bind(cfg.metrics_listen).await.with_context(|| format!("metrics on {}", cfg.metrics_listen))?;
-    let session = open_zenoh(&cfg.zenoh, "peer").await?;
+    let session = open_zenoh(&cfg.zenoh, None).await?;
     // This incarnation's epoch: from the session's id, random per start, so that peers' digests
     // of an earlier incarnation (whose stamps started again from 0) are not taken for ours.
     let node = node.with_epoch(epoch_of(&session.zid().to_string()));

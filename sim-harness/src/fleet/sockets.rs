@@ -49,6 +49,9 @@ pub struct SocketOptions {
     pub zenoh_config: Option<PathBuf>,
     /// The link protocol of every endpoint: `tcp`, `tls` or `quic`, always on 127.0.0.1.
     pub scheme: String,
+    /// Start a zenoh router (`swarm-reid-daemon router`) and connect the world and every daemon
+    /// to it alone, instead of the full mesh of direct links (N routes, not N(N-1)/2 links).
+    pub router: bool,
     /// Drive daemons that are already running (a compose or Kubernetes swarm): connect to these
     /// zenoh endpoints (a router) instead of spawning, and wait for robots `0..N` to show up.
     /// Their configs must match the run's (method, dim, gate seed and radio, gallery).
@@ -63,6 +66,7 @@ impl SocketOptions {
             run_dir,
             realtime: false,
             time_scale: None,
+            router: false,
             ack_timeout: Duration::from_secs(10),
             snapshot_every_secs: 5.0,
             zenoh_config: None,
@@ -191,6 +195,8 @@ pub struct SocketFleet {
     endpoints: Vec<String>,
     /// The run's [`super::reach_m`].
     reach: Option<f64>,
+    /// The router this harness started (`SocketOptions::router`).
+    router: Option<Child>,
 }
 
 impl std::fmt::Debug for SocketFleet {
@@ -208,12 +214,14 @@ pub struct Mesh {
     pub connect: Vec<String>,
     /// Learn the other peers from the seed (zenoh gossip) instead.
     pub gossip: bool,
+    /// A zenoh client of the seed (a router), which routes everything: no link of its own.
+    pub client: bool,
 }
 
 impl Mesh {
     /// Any port, the other peers found through the seed's gossip.
     pub fn gossip(scheme: &str) -> Mesh {
-        Mesh { listen: format!("{scheme}/127.0.0.1:0"), connect: Vec::new(), gossip: true }
+        Mesh { listen: format!("{scheme}/127.0.0.1:0"), connect: Vec::new(), gossip: true, client: false }
     }
 }
 
@@ -254,6 +262,9 @@ pub fn daemon_config(
     z.insert("connect".into(), toml::Value::from(connect));
     z.insert("multicast".into(), toml::Value::Boolean(false));
     z.insert("gossip".into(), toml::Value::Boolean(mesh.gossip));
+    if mesh.client {
+        z.insert("mode".into(), toml::Value::String("client".into()));
+    }
     t.insert("zenoh".into(), toml::Value::Table(z));
     if let Some(k) = opts.time_scale {
         // Free-running on the world's clock rate, a beacon every world step as in lockstep.
@@ -267,6 +278,45 @@ pub fn daemon_config(
     t.insert("baseline".into(), v(&cfg.baseline)?);
     t.insert("exchange".into(), v(&cfg.exchange)?);
     Ok(toml::to_string(&t)?)
+}
+
+/// Start the run's zenoh router on a free loopback port (retried like [`spawn_daemon`]); its
+/// process and endpoint.
+fn spawn_router(opts: &SocketOptions) -> anyhow::Result<(Child, String)> {
+    let log_path = opts.run_dir.join("router.log");
+    let mut attempt = 0;
+    loop {
+        attempt += 1;
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        let endpoint = format!("{}/127.0.0.1:{port}", opts.scheme);
+        let mut cmd = Command::new(&opts.daemon);
+        cmd.args(["router", "--listen", &endpoint, "--exit-with-parent", &std::process::id().to_string()]);
+        if let Some(file) = &opts.zenoh_config {
+            cmd.arg("--set").arg(format!("zenoh.config_file = {:?}", file.display().to_string()));
+        }
+        let log = std::fs::File::create(&log_path)?;
+        let mut child = cmd
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(log)
+            .spawn()
+            .with_context(|| format!("cannot start {} router", opts.daemon.display()))?;
+        super::cleanup::register(child.id());
+        let out = child.stdout.take().context("router stdout")?;
+        let mut line = String::new();
+        std::io::BufReader::new(out).read_line(&mut line)?;
+        if line.contains("\"router\"") {
+            return Ok((child, endpoint));
+        }
+        let _ = child.kill();
+        let _ = child.wait();
+        super::cleanup::unregister(child.id());
+        let said = std::fs::read_to_string(&log_path).unwrap_or_default();
+        if attempt < 5 && said.contains("Address already in use") {
+            continue;
+        }
+        anyhow::bail!("the router did not start; see {}", log_path.display());
+    }
 }
 
 /// Start robot `r`'s daemon, listening on a free loopback port and dialling `below` (the robots
@@ -291,7 +341,7 @@ fn spawn_daemon(
         attempt += 1;
         let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
         let endpoint = format!("{}/127.0.0.1:{port}", opts.scheme);
-        let mesh = Mesh { listen: endpoint.clone(), connect: below.to_vec(), gossip: false };
+        let mesh = Mesh { listen: endpoint.clone(), connect: below.to_vec(), gossip: false, client: opts.router };
         std::fs::write(&file, daemon_config(cfg, r, seed_locator, &mesh, snapshots, opts)?)?;
         let log = std::fs::File::create(&log_path)?;
         let mut child = Command::new(&opts.daemon)
@@ -359,6 +409,13 @@ impl SocketFleet {
             opts.scheme
         );
         let locator = format!("{}/127.0.0.1:{port}", opts.scheme);
+        let spawn = opts.attach.is_none();
+        let router = if opts.router && spawn { Some(spawn_router(&opts)?) } else { None };
+        let world_connect: Vec<String> = match (&opts.attach, &router) {
+            (Some(a), _) => a.clone(),
+            (None, Some((_, at))) => vec![at.clone()],
+            (None, None) => Vec::new(),
+        };
         let people_log = Arc::new(Mutex::new(PeopleLog::default()));
         let (session, acks, alive, people) = rt.block_on(async {
             let mut zc = match &opts.zenoh_config {
@@ -366,9 +423,10 @@ impl SocketFleet {
                 None => zenoh::Config::default(),
             };
             let listen = format!(r#"["{locator}"]"#);
-            let connect = serde_json::to_string(opts.attach.as_deref().unwrap_or(&[]))?;
+            let connect = serde_json::to_string(&world_connect)?;
+            let mode = if router.is_some() { r#""client""# } else { r#""peer""# };
             for (k, v) in [
-                ("mode", r#""peer""#),
+                ("mode", mode),
                 ("listen/endpoints", listen.as_str()),
                 ("connect/endpoints", connect.as_str()),
                 ("scouting/multicast/enabled", "false"),
@@ -403,7 +461,6 @@ impl SocketFleet {
         // collision was seen to leave the pair unconnected for good.)
         let mut robots = Vec::new();
         let mut endpoints: Vec<String> = Vec::new();
-        let spawn = opts.attach.is_none();
         for r in (0..poses.len() as u32).filter(|_| !spawn) {
             robots.push(Robot {
                 id: r,
@@ -416,7 +473,11 @@ impl SocketFleet {
             });
         }
         for r in (0..poses.len() as u32).filter(|_| spawn) {
-            let (child, ready, endpoint) = spawn_daemon(cfg, r, &locator, &endpoints, &snapshots, &opts)?;
+            let (child, ready, endpoint) = match &router {
+                // Behind a router, a daemon dials the router alone.
+                Some((_, at)) => spawn_daemon(cfg, r, at, &[], &snapshots, &opts)?,
+                None => spawn_daemon(cfg, r, &locator, &endpoints, &snapshots, &opts)?,
+            };
             endpoints.push(endpoint);
             robots.push(Robot {
                 id: r,
@@ -450,6 +511,7 @@ impl SocketFleet {
             started: std::time::Instant::now(),
             dim: cfg.world.dim,
             reach: super::reach_m(cfg),
+            router: router.map(|(child, _)| child),
             locator,
             endpoints: if spawn { endpoints } else { Vec::new() },
         };
@@ -764,6 +826,19 @@ impl SocketFleet {
             }
             super::cleanup::unregister(child.id());
         }
+        if let Some(mut router) = self.router.take() {
+            if let Some(pid) = rustix::process::Pid::from_raw(router.id() as i32) {
+                let _ = rustix::process::kill_process(pid, rustix::process::Signal::TERM);
+            }
+            let mut waited = Duration::ZERO;
+            while !matches!(router.try_wait(), Ok(Some(_))) && waited < Duration::from_secs(5) {
+                std::thread::sleep(Duration::from_millis(20));
+                waited += Duration::from_millis(20);
+            }
+            let _ = router.kill();
+            let _ = router.wait();
+            super::cleanup::unregister(router.id());
+        }
         let sorted = |v: &[f64]| {
             let mut v = v.to_vec();
             v.sort_by(f64::total_cmp);
@@ -799,7 +874,7 @@ impl SocketFleet {
 impl Drop for SocketFleet {
     fn drop(&mut self) {
         // Never leave daemons behind, whatever happened to the run.
-        for child in self.robots.iter_mut().filter_map(|r| r.child.as_mut()) {
+        for child in self.robots.iter_mut().filter_map(|r| r.child.as_mut()).chain(self.router.as_mut()) {
             if matches!(child.try_wait(), Ok(None)) {
                 let _ = child.kill();
                 let _ = child.wait();
