@@ -4,8 +4,8 @@
 # 1. Lockstep and --async --time-scale 10, seeds 1-3: strict CMC@1 and strict mAP, paired by
 #    seed (the world and the queries are the same for both; only the swarm's timing differs).
 # 2. Seed 1 at K = 5, 10, 20, 40, 80, 160: how the difference grows with K, and where the
-#    daemons fall behind the clock (acknowledgement lag p99 above one world step, 0.2 s
-#    simulated, or the world itself late).
+#    daemons fall behind the clock (a step acknowledged more than one world step, 0.2 s
+#    simulated, after it was sent, at p99; or the world itself that late).
 # Not part of the test command: about 15 minutes, and it wants an otherwise idle machine (a
 # loaded one falls behind sooner). BIN=target/debug uses the test build instead of release.
 set -euo pipefail
@@ -43,7 +43,7 @@ print(f"| mean | | | {sum(d1)/3:+.3f} / {sum(d2)/3:+.3f} |")
 print()
 base = load("lockstep-s1")
 step_ms = 200.0  # one world step, simulated
-print("| K | wall s | strict CMC@1 / mAP | difference to lockstep | meetings | ack lag p50 / p99 / max, ms wall (x K = simulated) | world late p99 ms | behind? |")
+print("| K | wall s | strict CMC@1 / mAP | difference to lockstep | meetings | ack lag p50 / p99 / max, ms wall (x K = simulated) | world late p99, ms wall | behind? |")
 print("|---|---|---|---|---|---|---|---|")
 print(f"| lockstep | {base['wall_secs']:.1f} | {base['strict_cmc1']:.3f} / {base['strict_map']:.3f} | | {base['meetings']} | | | |")
 for k in (5, 10, 20, 40, 80, 160):

@@ -38,12 +38,34 @@ fn daemons_equal_the_in_process_swarm_under_loss_and_a_slow_link() {
     assert_eq!(sockets, local);
 }
 
+/// The harness's own router (`--topology router`, the default beyond 16 robots): the daemons
+/// are zenoh clients of a `swarm-reid-daemon router` the harness starts, and compute what the
+/// in-process swarm computes; the router is stopped with them.
+#[test]
+fn behind_the_harness_router_daemons_equal_the_in_process_swarm() {
+    let cfg = short(4, 180.0);
+    let opts = swarm_reid_sim::fleet::SocketOptions { router: true, ..options("router-run") };
+    let run_dir = opts.run_dir.clone();
+    let (sockets, local) = both_modes_with(&cfg, opts);
+    assert!(local.meetings > 0 && local.offers > 0, "{local:?}");
+    assert_eq!(sockets, local);
+    let log = std::fs::read_to_string(run_dir.join("router.log")).unwrap();
+    assert!(log.contains("router ready") && log.contains("router shutting down"), "{log}");
+}
+
 /// One run over daemons and one in process; their reports (timing aside), after checking that
 /// the galleries and meeting logs are equal.
 fn both_modes(cfg: &RunConfig, tag: &str) -> (swarm_reid_sim::report::RunReport, swarm_reid_sim::report::RunReport) {
+    both_modes_with(cfg, options(tag))
+}
+
+fn both_modes_with(
+    cfg: &RunConfig,
+    opts: swarm_reid_sim::fleet::SocketOptions,
+) -> (swarm_reid_sim::report::RunReport, swarm_reid_sim::report::RunReport) {
     let mut world = World::new(cfg.world.clone(), cfg.seed);
     let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
-    let mut fleet = SocketFleet::start(cfg, &poses, options(tag)).unwrap();
+    let mut fleet = SocketFleet::start(cfg, &poses, opts).unwrap();
     let mut over_sockets = swarm::drive(cfg, &mut world, &mut fleet, &mut |_| {});
     let socket_galleries = fleet.snapshots();
     let stats = fleet.shutdown();

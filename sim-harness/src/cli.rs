@@ -136,8 +136,8 @@ pub struct MergeArgs {
 }
 
 /// `--topology auto` starts a router beyond this many robots: at 8 robots the mesh and the
-/// router run alike, at 64 the router is 2x faster (README, "Scale").
-pub const ROUTER_ABOVE_ROBOTS: usize = 16;
+/// router run alike, at 16 the router is 1.2x faster, at 32 2x (README, "Scale").
+pub const ROUTER_ABOVE_ROBOTS: usize = 8;
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -160,7 +160,7 @@ pub struct RunArgs {
     pub asynchronous: bool,
     /// How the daemons and the world connect: `mesh` (every pair linked directly, the harness
     /// dialling), `router` (zenoh clients of a `swarm-reid-daemon router` that the harness
-    /// starts), or `auto`: the mesh up to 16 robots, the router beyond (README, "Scale").
+    /// starts), or `auto`: the mesh up to 8 robots, the router beyond (README, "Scale").
     #[arg(long, default_value = "auto", value_parser = ["auto", "mesh", "router"], conflicts_with_all = ["inprocess", "attach"])]
     pub topology: String,
     /// --async: simulated seconds per wall second (K).
@@ -594,7 +594,7 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         if let Some(k) = s.time_scale {
             writeln!(
                 stdout,
-                "asynchronous      K = {k}: steps acknowledged {:.1} / {:.1} / {:.1} ms after due (p50 / p99 / max), the world late by {:.1} ms (p99)",
+                "asynchronous      K = {k}: steps acknowledged {:.1} / {:.1} / {:.1} ms after sent (p50 / p99 / max), the world late by {:.1} ms (p99)",
                 s.ack_lag_p50_ms, s.ack_lag_p99_ms, s.ack_lag_max_ms, s.world_late_p99_ms
             )?;
             if !s.unfinished.is_empty() {

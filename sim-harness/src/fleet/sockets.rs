@@ -113,16 +113,16 @@ pub struct SocketStats {
     /// The asynchronous swarm's clock rate (`None`: lockstep).
     #[serde(default)]
     pub time_scale: Option<f64>,
-    /// Asynchronous swarm: how far behind its due time (simulated time / K on the wall clock)
-    /// a step was acknowledged, wall milliseconds, over every robot's acknowledgements: what a
-    /// daemon's lag behind the world is.
+    /// Asynchronous swarm: how long after the world sent a step its acknowledgement came, wall
+    /// milliseconds, over every robot's acknowledgements: a daemon's lag behind the world.
     #[serde(default)]
     pub ack_lag_p50_ms: f64,
     #[serde(default)]
     pub ack_lag_p99_ms: f64,
     #[serde(default)]
     pub ack_lag_max_ms: f64,
-    /// Asynchronous swarm: how late the world itself published its steps (p99, wall ms).
+    /// Asynchronous swarm: how late the world itself published its steps against their due
+    /// time (simulated time / K on the wall clock), p99, wall ms.
     #[serde(default)]
     pub world_late_p99_ms: f64,
     /// Asynchronous swarm: acknowledgements of the last step still missing when the world stopped
@@ -183,8 +183,8 @@ pub struct SocketFleet {
     step: u64,
     open: BTreeMap<(u32, u32), f64>,
     step_ms: Vec<f64>,
-    /// Asynchronous swarm: when each step was due on the wall clock, until every live robot has
-    /// acknowledged it; the acknowledgements' lag and the world's own.
+    /// Asynchronous swarm: when each step went out, until every live robot has acknowledged it;
+    /// the acknowledgements' lag and the world's own lateness.
     due: BTreeMap<u64, (std::time::Instant, BTreeSet<u32>)>,
     lag_ms: Vec<f64>,
     world_late_ms: Vec<f64>,
@@ -707,7 +707,9 @@ impl SocketFleet {
         self.world_late_ms.push(std::time::Instant::now().saturating_duration_since(due).as_secs_f64() * 1e3);
         match self.rt.handle().clone().block_on(self.publish_step(k, now, poses, obs)) {
             Ok(live) => {
-                self.due.insert(k, (due, live.into_iter().collect()));
+                // The daemons' lag counts from when the step went out, not from when it was
+                // due: a late world is measured on its own.
+                self.due.insert(k, (std::time::Instant::now(), live.into_iter().collect()));
             }
             Err(e) => eprintln!("step {k}: {e:#}"),
         }
@@ -715,8 +717,8 @@ impl SocketFleet {
     }
 
     /// Asynchronous swarm: take acknowledgements and liveliness changes as they arrive, until
-    /// `deadline` (at least what has already arrived); each acknowledgement's lag behind its
-    /// step's due time is recorded on arrival.
+    /// `deadline` (at least what has already arrived); each acknowledgement's lag behind the
+    /// sending of its step is recorded on arrival.
     #[allow(clippy::disallowed_methods)] // the lag is measured on the wall clock
     fn receive_until(&mut self, deadline: std::time::Instant) -> Vec<MeetingRecord> {
         let mut ended = Vec::new();
@@ -766,8 +768,27 @@ impl SocketFleet {
         }
     }
 
-    /// A robot's snapshot: from the daemon if alive, else its last file on disk.
-    fn fetch(&mut self, r: usize) -> GallerySnapshot {
+    /// Every robot's snapshot: from the daemon if alive, else its last file on disk. The queries
+    /// go out together and the replies are collected after, so that the N round trips overlap
+    /// (the asynchronous swarm's world is held up by one, not by N).
+    fn fetch_all(&mut self) -> Vec<GallerySnapshot> {
+        let pending: Vec<Option<zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>>> = self.rt.block_on(async {
+            let mut pending = Vec::with_capacity(self.robots.len());
+            for robot in &self.robots {
+                let query = self.session.get(keys::snapshot(robot.id)).timeout(Duration::from_secs(30));
+                pending.push(if robot.alive { query.await.ok() } else { None });
+            }
+            pending
+        });
+        pending.into_iter().enumerate().map(|(r, replies)| self.fetched(r, replies)).collect()
+    }
+
+    /// Robot `r`'s snapshot from the replies to its query (`None`: it is dead).
+    fn fetched(
+        &mut self,
+        r: usize,
+        replies: Option<zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>>,
+    ) -> GallerySnapshot {
         let robot = &self.robots[r];
         let empty = GallerySnapshot { robot: RobotId(robot.id), dim: self.dim, classes: Vec::new(), pending: 0 };
         let from_disk = || {
@@ -777,11 +798,10 @@ impl SocketFleet {
                 _ => None,
             })
         };
-        if !robot.alive {
+        let Some(replies) = replies.filter(|_| robot.alive) else {
             return from_disk().or_else(|| robot.last_snapshot.clone()).unwrap_or(empty);
-        }
+        };
         let got = self.rt.block_on(async {
-            let replies = self.session.get(keys::snapshot(robot.id)).timeout(Duration::from_secs(30)).await.ok()?;
             let reply = replies.recv_async().await.ok()?;
             let sample = reply.result().ok()?;
             match wire::decode(&sample.payload().to_bytes()) {
@@ -923,7 +943,7 @@ impl Fleet for SocketFleet {
     }
 
     fn snapshots(&mut self) -> Vec<GallerySnapshot> {
-        (0..self.robots.len()).map(|r| self.fetch(r)).collect()
+        self.fetch_all()
     }
 
     #[allow(clippy::disallowed_methods)] // a bounded wall-clock wait for the last acknowledgements
