@@ -31,8 +31,9 @@ fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
 
 /// Run a 2-robot swarm with `opts`; while it is up, a stranger with `stranger` (a JSON5 zenoh
 /// config, endpoints added here) tries to join and inject. Returns (stranger's peers, robot 0's
-/// count of refused messages); asserts the run equals the in-process one.
-fn secured_run(opts: SocketOptions, stranger: &str) -> (usize, f64) {
+/// count of refused messages, robot 0's count of links refused at the QUIC handshake); asserts
+/// the run equals the in-process one.
+fn secured_run(opts: SocketOptions, stranger: &str) -> (usize, f64, f64) {
     let cfg = short(2, 120.0);
     let mut world = World::new(cfg.world.clone(), cfg.seed);
     let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
@@ -73,7 +74,11 @@ fn secured_run(opts: SocketOptions, stranger: &str) -> (usize, f64) {
     over_sockets.wall_secs = 0.0;
     in_process.wall_secs = 0.0;
     assert_eq!(over_sockets, in_process, "the secured swarm works as before");
-    (peers, metric(&page, "swarmreid_exchange_messages_total", "result=\"malformed\""))
+    (
+        peers,
+        metric(&page, "swarmreid_exchange_messages_total", "result=\"malformed\""),
+        metric(&page, "swarmreid_links_refused_total", ""),
+    )
 }
 
 /// A zenoh config for user `robot` with `password`, its dictionary written into `dir`.
@@ -97,7 +102,7 @@ fn a_stranger_with_the_wrong_password_cannot_join_or_inject() {
     let dir = scratch("usrpwd");
     let (opts, _) = swarm_with_password(&dir, "usrpwd-run");
     let wrong = usrpwd(&dir, "guess");
-    let (peers, refused) = secured_run(opts, &wrong);
+    let (peers, refused, _) = secured_run(opts, &wrong);
     assert_eq!(peers, 0, "the stranger joined");
     assert_eq!(refused, 0.0, "a stranger's message reached a daemon");
 }
@@ -108,7 +113,7 @@ fn a_stranger_with_the_right_password_is_heard_which_is_what_the_test_above_rule
     // refused there as malformed), so the test above fails if authentication stops working.
     let dir = scratch("usrpwd-ok");
     let (opts, conf) = swarm_with_password(&dir, "usrpwd-ok-run");
-    let (peers, refused) = secured_run(opts, &conf);
+    let (peers, refused, _) = secured_run(opts, &conf);
     assert!(peers >= 1);
     assert!(refused >= 1.0, "{refused}");
 }
@@ -121,7 +126,7 @@ fn under_the_access_control_policy_the_swarm_works_and_other_keys_are_dropped() 
     let file = write(&dir, "zenoh.json5", &policy);
     let opts = SocketOptions { zenoh_config: Some(file.clone()), ..options("acl-run") };
     // The swarm under the policy equals the in-process one (asserted inside).
-    let (_, _) = secured_run(opts, "{}");
+    let _ = secured_run(opts, "{}");
     // A session under the policy receives swarm/** but not another application's keys.
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
     rt.block_on(async {
@@ -191,7 +196,7 @@ fn mtls(trust: &Path, own: &Issued) -> String {
 
 /// The swarm over QUIC under mutual TLS, with its CA; `stranger` gets the swarm CA's files and
 /// writes the stranger's config.
-fn quic_run(run: &str, stranger: impl FnOnce(&Path, &Issued) -> String) -> (usize, f64) {
+fn quic_run(run: &str, stranger: impl FnOnce(&Path, &Issued) -> String) -> (usize, f64, f64) {
     let dir = scratch(run);
     let swarm_ca = issue(&dir, "swarm");
     let file = write(&dir, "zenoh.json5", &mtls(&swarm_ca.ca, &swarm_ca));
@@ -203,27 +208,30 @@ fn quic_run(run: &str, stranger: impl FnOnce(&Path, &Issued) -> String) -> (usiz
 #[test]
 fn under_mutual_tls_over_quic_a_stranger_without_a_client_certificate_cannot_join() {
     // It trusts the swarm's CA (so it would accept the robots), but has nothing to show.
-    let (peers, refused) = quic_run("mtls-none", |_, swarm| {
+    let (peers, refused, links) = quic_run("mtls-none", |_, swarm| {
         format!(r#"{{ transport: {{ link: {{ tls: {{ root_ca_certificate: "{}" }} }} }} }}"#, swarm.ca.display())
     });
     assert_eq!(peers, 0, "the stranger joined");
     assert_eq!(refused, 0.0, "a stranger's message reached a daemon");
+    assert!(links >= 1.0, "robot 0 did not count the refused link: {links}");
 }
 
 #[test]
 fn under_mutual_tls_over_quic_a_certificate_from_another_ca_cannot_join() {
-    let (peers, refused) = quic_run("mtls-other", |dir, swarm| mtls(&swarm.ca, &issue(dir, "other")));
+    let (peers, refused, links) = quic_run("mtls-other", |dir, swarm| mtls(&swarm.ca, &issue(dir, "other")));
     assert_eq!(peers, 0, "the stranger joined");
     assert_eq!(refused, 0.0, "a stranger's message reached a daemon");
+    assert!(links >= 1.0, "robot 0 did not count the refused link: {links}");
 }
 
 #[test]
 fn under_mutual_tls_over_quic_the_swarm_works_and_a_certificate_of_its_ca_is_heard() {
     // The control of the two tests above, and the swarm over QUIC equals the in-process one
     // (asserted inside secured_run).
-    let (peers, refused) = quic_run("mtls-ok", |_, swarm| mtls(&swarm.ca, swarm));
+    let (peers, refused, links) = quic_run("mtls-ok", |_, swarm| mtls(&swarm.ca, swarm));
     assert!(peers >= 1);
     assert!(refused >= 1.0, "{refused}");
+    assert_eq!(links, 0.0, "no link of the swarm's own CA is refused");
 }
 
 #[test]

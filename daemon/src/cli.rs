@@ -146,14 +146,18 @@ pub fn announce(ready: &crate::Ready) {
     tracing::info!(robot = ready.robot, metrics = %ready.metrics_url, "ready");
 }
 
-/// Log to stderr, plain or as JSON lines, at the config's filter.
+/// Log to stderr, plain or as JSON lines, at the config's filter; and count the links zenoh
+/// refuses, whatever that filter ([`crate::links`]).
 pub fn init_logging(cfg: &DaemonConfig) {
+    use tracing_subscriber::prelude::*;
     let filter = tracing_subscriber::EnvFilter::new(&cfg.log);
     let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
+    let refused = crate::links::RefusedLinks.with_filter(crate::links::filter());
+    let fmt = tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_ansi(ansi);
+    let registry = tracing_subscriber::registry().with(refused);
     match cfg.log_format {
-        LogFormat::Plain => builder.init(),
-        LogFormat::Json => builder.json().init(),
+        LogFormat::Plain => registry.with(fmt.with_filter(filter)).init(),
+        LogFormat::Json => registry.with(fmt.json().with_filter(filter)).init(),
     }
 }
 

@@ -11,6 +11,7 @@ pub mod cli;
 pub mod config;
 pub mod detect;
 pub mod ingest;
+pub mod links;
 pub mod metrics;
 pub mod output;
 pub mod perception;

@@ -224,6 +224,11 @@ impl Metrics {
             "Queries of where an identity was last seen, by result",
             m.identity_queries.clone(),
         );
+        r.register(
+            "links_refused",
+            "Links zenoh refused at the QUIC handshake (no client certificate, or another CA's)",
+            crate::links::QUIC_REFUSED.clone(),
+        );
         // A gauge at 1 rather than an OpenMetrics `info` metric: Prometheus' own text parser
         // (promtool, older servers) does not know the `info` type.
         let build: Family<BuildLabels, Gauge> = Family::default();

@@ -92,7 +92,8 @@ pub async fn open_zenoh(cfg: &crate::config::ZenohSettings, mode: Option<&str>) 
         zc.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))?;
     }
     if let Some(mode) = mode {
-        zc.insert_json5("mode", &serde_json::to_string(mode)?).map_err(|e| anyhow::anyhow!("zenoh mode {mode}: {e}"))?;
+        zc.insert_json5("mode", &serde_json::to_string(mode)?)
+            .map_err(|e| anyhow::anyhow!("zenoh mode {mode}: {e}"))?;
     }
     // zenoh 1.10.2's tls/ link reads and writes one rustls connection from two tasks without a
     // lock (eclipse-zenoh/zenoh#2557): a data race that killed daemons here within a minute.
@@ -177,7 +178,15 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
         subscribed.push((keys::beacons_to(me), "beacon"));
     }
     for (key, kind) in subscribed {
-        let sub = session.declare_subscriber(key.clone()).await.map_err(|e| zerr(&key, e))?;
+        // Remote publications only: our own beacons would come back through zenoh's local
+        // delivery, which runs inside our own `put` and waits when this subscriber's queue is
+        // full, while the queue waits for the loop that is in that `put` (a daemon deadlocked
+        // so at 40 world steps per wall second).
+        let sub = session
+            .declare_subscriber(key.clone())
+            .allowed_origin(zenoh::sample::Locality::Remote)
+            .await
+            .map_err(|e| zerr(&key, e))?;
         let on = forward::protocol(me, kind, metrics.clone(), once.clone());
         forward::spawn(&tasks, &stop_producers, &tx, sub, on);
     }
@@ -200,19 +209,20 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
         camera::start(&cfg, p, &session, &tx, &metrics, &tasks, &stop_producers).await?;
     }
     drop(tx);
-    let publisher = |key: String| {
+    let publisher = |key: String, congestion: CongestionControl| {
         let session = session.clone();
         async move {
             session
                 .declare_publisher(key.clone())
-                // Lockstep messages must not be dropped under load: block instead.
-                .congestion_control(CongestionControl::Block)
+                .congestion_control(congestion)
                 .await
                 .map_err(|e| anyhow::anyhow!("zenoh: publisher {key}: {e}"))
         }
     };
-    let beacon_pub = publisher(keys::beacon(me)).await?;
-    let ack_pub = publisher(keys::ack(me)).await?;
+    let beacon_pub = publisher(keys::beacon(me), congestion_of(cfg.source.kind)).await?;
+    // The world takes acknowledgements as they come and never waits on a daemon: blocking on
+    // it cannot deadlock, and none is lost.
+    let ack_pub = publisher(keys::ack(me), CongestionControl::Block).await?;
     let people =
         People::start(&session, me, cfg.output.ros2.as_ref(), metrics.clone(), &tasks, &stop_producers).await?;
     // Last: peers that see the token can reach every key above.
@@ -313,6 +323,13 @@ async fn publish(publisher: &zenoh::pubsub::Publisher<'static>, msg: &Message, m
     }
 }
 
+/// How the daemon's puts behave when a link is congested. Lockstep messages must not be dropped
+/// (a step waits for each): they block. A free-running daemon drops instead, as a radio drops
+/// under load: blocked puts between two overloaded daemons could wait on each other for good.
+fn congestion_of(kind: SourceKind) -> CongestionControl {
+    if kind == SourceKind::World { CongestionControl::Block } else { CongestionControl::Drop }
+}
+
 async fn sleep_until(deadline: Option<Instant>) {
     match deadline {
         Some(d) => tokio::time::sleep_until(d).await,
@@ -363,8 +380,11 @@ impl Daemon {
     async fn put_exchange(&self, to: u32, msg: &Message, kind: &'static str) {
         let bytes = wire::encode(msg);
         let n = bytes.len();
-        let res =
-            self.session.put(keys::exchange(to, self.me), bytes).congestion_control(CongestionControl::Block).await;
+        let res = self
+            .session
+            .put(keys::exchange(to, self.me), bytes)
+            .congestion_control(congestion_of(self.cfg.source.kind))
+            .await;
         match res {
             Ok(()) => self.metrics.message("out", kind, "ok", n),
             Err(e) => {

@@ -170,7 +170,12 @@ struct Robot {
 pub struct SocketFleet {
     rt: tokio::runtime::Runtime,
     session: zenoh::Session,
-    acks: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    /// The robots' acknowledgements, as they arrive. Unbounded, filled by a callback: zenoh's
+    /// receive task never waits for this process. (A bounded queue that filled while the world
+    /// was blocked publishing to a daemon, itself blocked publishing its acknowledgement to the
+    /// world, deadlocked the asynchronous swarm at K = 80.)
+    acks: tokio::sync::mpsc::UnboundedReceiver<zenoh::sample::Sample>,
+    _acks: zenoh::pubsub::Subscriber<()>,
     alive: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
     _people: zenoh::pubsub::Subscriber<()>,
     people: Arc<Mutex<PeopleLog>>,
@@ -436,7 +441,15 @@ impl SocketFleet {
                 zc.insert_json5(k, v).map_err(|e| anyhow::anyhow!("zenoh config {k}: {e}"))?;
             }
             let session = zenoh::open(zc).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-            let acks = session.declare_subscriber(keys::ACK_ALL).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+            let (ack_tx, acks) = tokio::sync::mpsc::unbounded_channel();
+            let ack_sub = session
+                .declare_subscriber(keys::ACK_ALL)
+                .callback(move |s| {
+                    let _ = ack_tx.send(s);
+                })
+                .await
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            let acks = (acks, ack_sub);
             let alive = session
                 .liveliness()
                 .declare_subscriber(keys::ALIVE_ALL)
@@ -492,7 +505,8 @@ impl SocketFleet {
         let mut fleet = SocketFleet {
             rt,
             session,
-            acks,
+            acks: acks.0,
+            _acks: acks.1,
             alive,
             _people: people,
             people: people_log,
@@ -586,8 +600,8 @@ impl SocketFleet {
         let deadline = tokio::time::Instant::now() + timeout;
         while !waiting.is_empty() {
             tokio::select! {
-                s = self.acks.recv_async() => {
-                    let s = s.map_err(|e| anyhow::anyhow!("{e}"))?;
+                s = self.acks.recv() => {
+                    let s = s.context("the acknowledgement subscriber closed")?;
                     match wire::decode(&s.payload().to_bytes()) {
                         Ok(Message::Ack(a)) if a.step == k && waiting.remove(&a.robot) => {
                             acks.insert(a.robot, a);
@@ -733,7 +747,7 @@ impl SocketFleet {
             let got = rt.block_on(async {
                 tokio::select! {
                     biased;
-                    s = self.acks.recv_async() => s.map_or(Got::Time, Got::Ack),
+                    s = self.acks.recv() => s.map_or(Got::Time, Got::Ack),
                     s = self.alive.recv_async() => s.map_or(Got::Time, Got::Alive),
                     _ = tokio::time::sleep_until(until) => Got::Time,
                 }
