@@ -40,6 +40,12 @@ pub fn snapshot_path(dir: &Path, robot: u32) -> PathBuf {
     dir.join(format!("robot-{robot}.snapshot"))
 }
 
+/// zenoh's autoconnect strategy for every process of a swarm (daemons, routers, the world):
+/// a peer dials a peer it learns of (gossip, multicast) only if its id is the greater, so that
+/// two peers never dial each other at once. Under user/password auth that collision can leave
+/// the pair unconnected for good in zenoh 1.10 (eclipse-zenoh/zenoh#2577).
+pub const ZENOH_AUTOCONNECT: &str = r#"{ peer: { to_router: "always", to_peer: "greater-zid" } }"#;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -65,9 +71,3 @@ mod tests {
         assert_eq!(snapshot_path(Path::new("/s"), 7), Path::new("/s/robot-7.snapshot"));
     }
 }
-
-/// zenoh's autoconnect strategy for every process of a swarm (daemons, routers, the world):
-/// a peer dials a peer it learns of (gossip, multicast) only if its id is the greater, so that
-/// two peers never dial each other at once. Under user/password auth that collision can leave
-/// the pair unconnected for good in zenoh 1.10 (eclipse-zenoh/zenoh#2577).
-pub const ZENOH_AUTOCONNECT: &str = r#"{ peer: { to_router: "always", to_peer: "greater-zid" } }"#;
