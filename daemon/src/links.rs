@@ -4,9 +4,10 @@
 //! the daemon's logging, counts that event whatever the log filter says, and the metrics export
 //! the count as `swarmreid_links_refused_total{link}`.
 //!
-//! The event is zenoh 1.10's own (`zenoh_link_commons::quic::unicast`, error level, "Cannot
-//! accept QUIC connection"): a zenoh upgrade that rewords it stops the count, and
-//! `tests/security.rs` (a stranger refused, the count up) fails then.
+//! The events are zenoh 1.10's own (`zenoh_link_commons::quic::unicast`): "QUIC acceptor failed"
+//! (warning: the handshake failed, e.g. "peer sent no certificates") and "Cannot accept QUIC
+//! connection" (error: the link after it). A zenoh upgrade that rewords them stops the count,
+//! and `tests/security.rs` (a stranger refused, the count up) fails then.
 
 use prometheus_client::metrics::counter::Counter;
 use std::sync::LazyLock;
@@ -18,17 +19,17 @@ use tracing_subscriber::layer::{Context, Layer};
 pub static QUIC_REFUSED: LazyLock<Counter> = LazyLock::new(Counter::default);
 
 const TARGET: &str = "zenoh_link_commons::quic";
-const MESSAGE: &str = "Cannot accept QUIC connection";
+const MESSAGES: [&str; 2] = ["QUIC acceptor failed", "Cannot accept QUIC connection"];
 
-/// The counting layer; install it with [`filter`], so that it sees zenoh's QUIC acceptor's
-/// errors only and every other event costs it nothing.
+/// The counting layer; install it with [`filter`], so that it sees zenoh's QUIC link's
+/// warnings and errors only and every other event costs it nothing.
 #[derive(Debug, Default)]
 pub struct RefusedLinks;
 
-/// What the layer is shown: errors of zenoh's QUIC acceptor (a static filter, whatever the
-/// log's own filter).
+/// What the layer is shown: warnings and errors of zenoh's QUIC link (a static filter, whatever
+/// the log's own filter).
 pub fn filter() -> tracing_subscriber::filter::Targets {
-    tracing_subscriber::filter::Targets::new().with_target(TARGET, tracing::Level::ERROR)
+    tracing_subscriber::filter::Targets::new().with_target(TARGET, tracing::Level::WARN)
 }
 
 impl<S: Subscriber> Layer<S> for RefusedLinks {
@@ -45,7 +46,7 @@ impl<S: Subscriber> Layer<S> for RefusedLinks {
 }
 
 fn is_acceptor_error(meta: &tracing::Metadata<'_>) -> bool {
-    *meta.level() == tracing::Level::ERROR && meta.target().starts_with(TARGET)
+    *meta.level() <= tracing::Level::WARN && meta.target().starts_with(TARGET)
 }
 
 /// Whether an event's message is the refusal.
@@ -54,7 +55,8 @@ struct Message(bool);
 impl Visit for Message {
     fn record_debug(&mut self, field: &Field, value: &dyn std::fmt::Debug) {
         if field.name() == "message" {
-            self.0 = format!("{value:?}").starts_with(MESSAGE);
+            let text = format!("{value:?}");
+            self.0 = MESSAGES.iter().any(|m| text.starts_with(m));
         }
     }
 }

@@ -226,7 +226,7 @@ impl Metrics {
         );
         r.register(
             "links_refused",
-            "Links zenoh refused at the QUIC handshake (no client certificate, or another CA's)",
+            "Links zenoh refused or lost at the QUIC handshake (no client certificate, another CA's, ...)",
             crate::links::QUIC_REFUSED.clone(),
         );
         // A gauge at 1 rather than an OpenMetrics `info` metric: Prometheus' own text parser
