@@ -19,13 +19,16 @@ run() { # name, extra args...
     local name=$1; shift
     "$bin/swarm-sim" run --robots "$robots" --json "$@" 2>/dev/null > "$out/$name.json"
 }
-for seed in 1 2 3; do
-    run "lockstep-s$seed" --seed "$seed"
-    run "async-k10-s$seed" --seed "$seed" --async --time-scale 10
-done
-for k in 5 20 40 80 160; do
-    run "async-k$k-s1" --seed 1 --async --time-scale "$k"
-done
+# REPORT_ONLY=1: the tables from the runs already in $out.
+if [ -z "${REPORT_ONLY:-}" ]; then
+    for seed in 1 2 3; do
+        run "lockstep-s$seed" --seed "$seed"
+        run "async-k10-s$seed" --seed "$seed" --async --time-scale 10
+    done
+    for k in 5 20 40 80 160; do
+        run "async-k$k-s1" --seed 1 --async --time-scale "$k"
+    done
+fi
 python3 - "$out" <<'PY'
 import json, sys, os
 out = sys.argv[1]
@@ -43,12 +46,13 @@ print(f"| mean | | | {sum(d1)/3:+.3f} / {sum(d2)/3:+.3f} |")
 print()
 base = load("lockstep-s1")
 step_ms = 200.0  # one world step, simulated
-print("| K | wall s | strict CMC@1 / mAP | difference to lockstep | meetings | ack lag p50 / p99 / max, ms wall (x K = simulated) | world late p99, ms wall | behind? |")
+print("| K | wall s | strict CMC@1 / mAP | difference to lockstep | meetings | ack lag p50 / p99 / max, ms wall (x K = simulated) | world late p99, ms wall | daemons behind? |")
 print("|---|---|---|---|---|---|---|---|")
 print(f"| lockstep | {base['wall_secs']:.1f} | {base['strict_cmc1']:.3f} / {base['strict_map']:.3f} | | {base['meetings']} | | | |")
 for k in (5, 10, 20, 40, 80, 160):
     r = load(f"async-k{k}-s1"); s = r["sockets"]
-    behind = s["ack_lag_p99_ms"] * k > step_ms or s["world_late_p99_ms"] * k > step_ms or s["unfinished"]
+    # Behind: 1 % of the steps acknowledged more than one world step (simulated) after sent.
+    behind = s["ack_lag_p99_ms"] * k > step_ms or s["unfinished"]
     print(f"| {k} | {r['wall_secs']:.1f} | {r['strict_cmc1']:.3f} / {r['strict_map']:.3f} "
           f"| {r['strict_cmc1'] - base['strict_cmc1']:+.3f} / {r['strict_map'] - base['strict_map']:+.3f} | {r['meetings']} "
           f"| {s['ack_lag_p50_ms']:.1f} / {s['ack_lag_p99_ms']:.1f} / {s['ack_lag_max_ms']:.1f} | {s['world_late_p99_ms']:.1f} "
