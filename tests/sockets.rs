@@ -261,3 +261,52 @@ fn an_asynchronous_swarm_runs_free_and_scores_near_the_lockstep_one() {
     );
     assert!(gap < 0.15, "async {} against lockstep {}", free.strict_cmc1, lockstep.strict_cmc1);
 }
+
+/// Asynchronous daemons that outlive a run (attached, as in a compose swarm) take the next run
+/// of a world on its own clock: the probe after steps starts them again, so the second run's
+/// meetings lie within its own time.
+#[test]
+fn asynchronous_daemons_take_a_second_run_on_its_own_clock() {
+    use std::io::BufRead;
+    use swarm_reid_sim::fleet::sockets::{Mesh, SocketOptions, daemon_config};
+    let cfg = short(3, 90.0);
+    let dir = swarm_reid_e2e::scratch("async-attach");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let seed = format!("tcp/127.0.0.1:{port}");
+    let free = SocketOptions { time_scale: Some(20.0), ..options("async-attach-opts") };
+    let me = std::process::id().to_string();
+    let mut children = Vec::new();
+    for r in 0..3u32 {
+        let file = dir.join(format!("robot-{r}.toml"));
+        let text = daemon_config(&cfg, r, &seed, &Mesh::gossip("tcp"), &dir.join("snapshots"), &free).unwrap();
+        std::fs::write(&file, text).unwrap();
+        let mut cmd = std::process::Command::new(swarm_reid_e2e::daemon());
+        cmd.arg("--config").arg(&file).args(["--exit-with-parent", &me]);
+        cmd.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::null());
+        if r == 0 {
+            cmd.args(["--listen", &seed]);
+        }
+        let mut child = cmd.spawn().unwrap();
+        let mut line = String::new();
+        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        assert!(line.contains("ready"), "{line}");
+        children.push(child);
+    }
+    for run in 0..2u64 {
+        let opts = SocketOptions { attach: Some(vec![seed.clone()]), ..free.clone() };
+        let mut world = World::new(cfg.world.clone(), cfg.seed + run);
+        let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
+        let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
+        let report = swarm::drive(&cfg, &mut world, &mut fleet, &mut |_| {});
+        let stats = fleet.shutdown();
+        assert!(stats.dead.is_empty() && stats.unfinished.is_empty(), "run {run}: {stats:?}");
+        assert!(report.meetings > 0, "run {run}: {report:?}");
+        for m in &report.meeting_log {
+            assert!(m.started <= m.ended && m.ended <= cfg.duration_secs + 1.0, "run {run}: {m:?}");
+        }
+    }
+    for mut c in children {
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+}

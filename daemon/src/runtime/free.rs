@@ -70,7 +70,17 @@ impl Daemon {
         let now = free.now();
         match ev {
             Event::Step(s) if s.step == 0 => {
+                // A probe after steps: a new run of the world, on a clock of its own.
+                let new_run = free.last_step > 0;
+                if new_run {
+                    tracing::info!(after = free.last_step, "a new run of the world begins");
+                    (free.clock, free.last_step) = (None, 0);
+                }
                 let missed = s.live.iter().copied().filter(|p| *p != me && !free.alive.contains(p)).collect();
+                if new_run {
+                    self.node.reset_peers();
+                    self.meetings.clear();
+                }
                 self.send_ack(0, Vec::new(), missed).await;
             }
             Event::Step(s) => self.free_world_step(s).await,
