@@ -195,6 +195,12 @@ impl Default for GalleryConfig {
 }
 
 impl GalleryConfig {
+    /// The most members a class holds: its bound (the memory budget with the optimisation,
+    /// `max_members_unoptimized` without), and the one member over it before an eviction.
+    pub fn class_bound(&self) -> usize {
+        1 + if self.optimize { self.memory_per_class } else { self.max_members_unoptimized }
+    }
+
     pub fn validate(&self) -> Result<(), ConfigErrors> {
         let mut c = Checker::new("gallery.");
         self.check(&mut c);

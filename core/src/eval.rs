@@ -44,6 +44,25 @@ impl LabelledGallery {
 
 /// Label a snapshot: `truth` maps a sample's provenance to its true identity.
 pub fn label_snapshot(snapshot: &GallerySnapshot, truth: impl Fn(&SampleMeta) -> i64) -> LabelledGallery {
+    let mut g = labels_of(snapshot, truth);
+    for class in &snapshot.classes {
+        g.features.extend_from_slice(&class.embeddings);
+    }
+    g
+}
+
+/// [`label_snapshot`], moving the embeddings out of the snapshot (its classes keep their
+/// members): a swarm's galleries are scored without a second copy of every sample in memory.
+pub fn label_snapshot_taking(snapshot: &mut GallerySnapshot, truth: impl Fn(&SampleMeta) -> i64) -> LabelledGallery {
+    let mut g = labels_of(snapshot, truth);
+    for class in &mut snapshot.classes {
+        g.features.extend_from_slice(&std::mem::take(&mut class.embeddings));
+    }
+    g
+}
+
+/// Everything of a labelled gallery but its features, for which room is reserved.
+fn labels_of(snapshot: &GallerySnapshot, truth: impl Fn(&SampleMeta) -> i64) -> LabelledGallery {
     let mut g = LabelledGallery {
         dim: snapshot.dim,
         features: Vec::with_capacity(snapshot.samples() * snapshot.dim),
@@ -56,7 +75,6 @@ pub fn label_snapshot(snapshot: &GallerySnapshot, truth: impl Fn(&SampleMeta) ->
     for (c, class) in snapshot.classes.iter().enumerate() {
         let truths: Vec<i64> = class.members.iter().map(&truth).collect();
         let label = majority(&truths);
-        g.features.extend_from_slice(&class.embeddings);
         g.labels.extend(std::iter::repeat_n(label, truths.len()));
         g.class_of.extend(std::iter::repeat_n(c, truths.len()));
         g.truths.extend(truths);

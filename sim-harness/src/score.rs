@@ -94,8 +94,10 @@ impl QueryDraw {
 /// Ground truth: the person of each stored observation.
 pub type Truth = HashMap<(RobotId, ObservationId), i64>;
 
-pub fn label(s: &GallerySnapshot, truth: &Truth) -> LabelledGallery {
-    eval::label_snapshot(s, |m| truth.get(&(m.origin, m.id)).copied().unwrap_or(-1))
+/// Label a snapshot, moving its embeddings out (its classes keep their members, for
+/// [`swarm_id_agreement`]).
+pub fn label(s: &mut GallerySnapshot, truth: &Truth) -> LabelledGallery {
+    eval::label_snapshot_taking(s, |m| truth.get(&(m.origin, m.id)).copied().unwrap_or(-1))
 }
 
 /// A swarm's scores against one query set.
@@ -129,75 +131,57 @@ impl SwarmScores {
 }
 
 /// Score every robot's gallery against `queries`.
-pub fn score(galleries: &[LabelledGallery], queries: &[&Query]) -> SwarmScores {
-    let q: Vec<f32> = queries.iter().flat_map(|q| q.embedding.iter().copied()).collect();
-    let labels: Vec<i64> = queries.iter().map(|q| q.person).collect();
-    let nq = labels.len();
-    let mut out = SwarmScores {
-        cmc: vec![0.0; MAX_RANK],
-        map: 0.0,
-        robots_scored: 0,
-        strict_cmc: vec![0.0; MAX_RANK],
-        strict_map: 0.0,
-        skipped_fraction: 0.0,
-        hits: Vec::with_capacity(galleries.len()),
-        quality: Vec::with_capacity(galleries.len()),
-    };
-    let per_robot = evaluate_all(galleries, &q, &labels);
-    for (g, s) in galleries.iter().zip(per_robot) {
-        if s.evaluated > 0 {
-            out.robots_scored += 1;
-            for (m, v) in out.cmc.iter_mut().zip(&s.cmc) {
-                *m += v;
-            }
-            out.map += s.map;
-        }
-        // CMC@k over every query: the evaluated share of the queries hit by rank k.
-        let covered = if nq == 0 { 0.0 } else { s.evaluated as f64 / nq as f64 };
-        for (m, v) in out.strict_cmc.iter_mut().zip(&s.cmc) {
-            *m += v * covered;
-        }
-        out.strict_map += s.strict_map;
-        out.skipped_fraction += s.skipped_fraction;
-        let mut bits = vec![0u64; nq.div_ceil(64)];
-        for (i, o) in s.per_query.iter().enumerate() {
-            if o.hit() {
-                bits[i / 64] |= 1 << (i % 64);
-            }
-        }
-        out.hits.push(bits);
-        out.quality.push(eval::quality(g));
+pub fn score(galleries: Vec<LabelledGallery>, queries: &[&Query]) -> SwarmScores {
+    let mut gathered = Gathered::default();
+    for g in galleries {
+        gathered.add(g);
     }
-    let scored = out.robots_scored.max(1) as f64;
-    out.cmc.iter_mut().for_each(|v| *v /= scored);
-    out.map /= scored;
-    let n = galleries.len().max(1) as f64;
-    out.strict_cmc.iter_mut().for_each(|v| *v /= n);
-    out.strict_map /= n;
-    out.skipped_fraction /= n;
-    out
+    gathered.score(queries)
 }
 
-/// Every gallery against the queries, as [`eval::evaluate`] scores each, with the similarities
-/// of a sample that several robots hold computed once. The robots of a swarm that exchanges hold
-/// mostly the same samples, so the product of the queries with the distinct samples is a
-/// fraction of the per-robot products, which were most of a run's time. The numbers are the
-/// same bits: each similarity comes from the same kind of product (`matrixmultiply`, whose entry
-/// does not depend on the other rows and columns), and a gallery thin enough that
-/// [`eval::evaluate`] would take the thin kernel is scored by it directly.
-fn evaluate_all(galleries: &[LabelledGallery], queries: &[f32], labels: &[i64]) -> Vec<eval::Scores> {
-    let nq = labels.len();
-    let dim = galleries.first().map_or(0, |g| g.dim);
-    // The distinct rows (by their bits) and, per gallery, where each of its rows is.
-    let mut rows: Vec<f32> = Vec::new();
-    let mut index: HashMap<u64, Vec<u32>> = HashMap::new();
-    let shared = |g: &LabelledGallery| dim > 0 && g.len() > swarm_reid_core::kernels::THIN && g.dim == dim;
-    let mut maps: Vec<Vec<u32>> = Vec::with_capacity(galleries.len());
-    for g in galleries {
-        if !shared(g) {
-            maps.push(Vec::new());
-            continue;
+/// A swarm's galleries gathered for scoring, one at a time: each gallery's rows join one block
+/// of the distinct samples (by their bits) as it comes, and its own copy of them is let go. The
+/// robots of a swarm that exchanges hold mostly the same samples (8 robots x 50 people, 10 m:
+/// 80 MB of rows, 9 MB distinct), so scoring holds about one robot's gallery beside the block,
+/// not a copy of every robot's, and the product of the queries with the distinct samples is a
+/// fraction of the per-robot products, which were most of a run's time.
+///
+/// The numbers are the bits of [`eval::evaluate`] on each gallery alone: each similarity comes
+/// from the same kind of product (`matrixmultiply`, whose entry does not depend on the other
+/// rows and columns), and a gallery thin enough that [`eval::evaluate`] would take the thin
+/// kernel keeps its rows and is scored by it directly.
+#[derive(Debug, Default)]
+pub struct Gathered {
+    dim: usize,
+    /// The distinct rows, and where each fingerprint's rows are in them.
+    rows: Vec<f32>,
+    index: HashMap<u64, Vec<u32>>,
+    /// The galleries (without their rows when they are ranked from the block).
+    galleries: Vec<LabelledGallery>,
+    /// Per gallery, its rows' places in the block (empty for a gallery scored alone).
+    maps: Vec<Vec<u32>>,
+}
+
+impl Gathered {
+    /// Ranked from the block (else scored alone).
+    fn shared(&self, g: &LabelledGallery) -> bool {
+        self.dim > 0 && g.len() > swarm_reid_core::kernels::THIN && g.dim == self.dim
+    }
+
+    /// The next robot's gallery.
+    pub fn add(&mut self, mut g: LabelledGallery) {
+        if self.galleries.is_empty() {
+            self.dim = g.dim;
         }
+        if !self.shared(&g) {
+            self.maps.push(Vec::new());
+            self.galleries.push(g);
+            return;
+        }
+        let dim = self.dim;
+        // Room for every row of this gallery at once, not the doubling of a growing vector.
+        self.rows.reserve_exact(g.features.len());
+        let (rows, index) = (&mut self.rows, &mut self.index);
         let map = g
             .features
             .chunks_exact(dim)
@@ -215,38 +199,103 @@ fn evaluate_all(galleries: &[LabelledGallery], queries: &[f32], labels: &[i64]) 
                 })
             })
             .collect();
-        maps.push(map);
+        g.features = Vec::new();
+        self.maps.push(map);
+        self.galleries.push(g);
     }
-    let distinct = rows.len().checked_div(dim).unwrap_or(0);
-    let mut rankers: Vec<Option<eval::Ranker<'_>>> =
-        galleries.iter().map(|g| shared(g).then(|| eval::Ranker::new(g, labels, None, MAX_RANK))).collect();
-    let (mut all, mut own) = (Vec::new(), Vec::new());
-    for start in (0..nq).step_by(eval::BLOCK) {
-        let end = (start + eval::BLOCK).min(nq);
-        if distinct == 0 {
-            break;
-        }
-        all.clear();
-        all.resize((end - start) * distinct, 0.0);
-        swarm_reid_core::kernels::gemm_nt(&queries[start * dim..end * dim], &rows, dim, &mut all);
-        for (ranker, map) in rankers.iter_mut().zip(&maps) {
-            let Some(ranker) = ranker else { continue };
-            own.clear();
-            for q in 0..end - start {
-                own.extend(map.iter().map(|&u| all[q * distinct + u as usize]));
+
+    /// The galleries gathered, in order (the rows of those ranked from the block are gone).
+    pub fn galleries(&self) -> &[LabelledGallery] {
+        &self.galleries
+    }
+
+    /// Score every gallery against `queries`.
+    pub fn score(mut self, queries: &[&Query]) -> SwarmScores {
+        self.rows.shrink_to_fit();
+        let q: Vec<f32> = queries.iter().flat_map(|q| q.embedding.iter().copied()).collect();
+        let labels: Vec<i64> = queries.iter().map(|q| q.person).collect();
+        let nq = labels.len();
+        let mut out = SwarmScores {
+            cmc: vec![0.0; MAX_RANK],
+            map: 0.0,
+            robots_scored: 0,
+            strict_cmc: vec![0.0; MAX_RANK],
+            strict_map: 0.0,
+            skipped_fraction: 0.0,
+            hits: Vec::with_capacity(self.galleries.len()),
+            quality: self.galleries.iter().map(eval::quality).collect(),
+        };
+        for s in self.evaluate(&q, &labels) {
+            if s.evaluated > 0 {
+                out.robots_scored += 1;
+                for (m, v) in out.cmc.iter_mut().zip(&s.cmc) {
+                    *m += v;
+                }
+                out.map += s.map;
             }
-            ranker.block(start, &own);
+            // CMC@k over every query: the evaluated share of the queries hit by rank k.
+            let covered = if nq == 0 { 0.0 } else { s.evaluated as f64 / nq as f64 };
+            for (m, v) in out.strict_cmc.iter_mut().zip(&s.cmc) {
+                *m += v * covered;
+            }
+            out.strict_map += s.strict_map;
+            out.skipped_fraction += s.skipped_fraction;
+            let mut bits = vec![0u64; nq.div_ceil(64)];
+            for (i, o) in s.per_query.iter().enumerate() {
+                if o.hit() {
+                    bits[i / 64] |= 1 << (i % 64);
+                }
+            }
+            out.hits.push(bits);
         }
+        let scored = out.robots_scored.max(1) as f64;
+        out.cmc.iter_mut().for_each(|v| *v /= scored);
+        out.map /= scored;
+        let n = self.galleries.len().max(1) as f64;
+        out.strict_cmc.iter_mut().for_each(|v| *v /= n);
+        out.strict_map /= n;
+        out.skipped_fraction /= n;
+        out
     }
-    galleries
-        .iter()
-        .zip(rankers)
-        .map(|(g, ranker)| match ranker {
-            Some(r) => r.finish(),
-            None if g.is_empty() => eval::Scores::all_skipped(nq, MAX_RANK),
-            None => eval::evaluate(g, queries, labels, None, MAX_RANK),
-        })
-        .collect()
+
+    /// Every gallery against the queries (`nq x dim`, row-major), as [`eval::evaluate`] scores
+    /// each.
+    fn evaluate(&self, queries: &[f32], labels: &[i64]) -> Vec<eval::Scores> {
+        let (nq, dim) = (labels.len(), self.dim);
+        let distinct = self.rows.len().checked_div(dim).unwrap_or(0);
+        let mut rankers: Vec<Option<eval::Ranker<'_>>> = self
+            .galleries
+            .iter()
+            .map(|g| self.shared(g).then(|| eval::Ranker::new(g, labels, None, MAX_RANK)))
+            .collect();
+        let (mut all, mut own) = (Vec::new(), Vec::new());
+        for start in (0..nq).step_by(eval::BLOCK) {
+            let end = (start + eval::BLOCK).min(nq);
+            if distinct == 0 {
+                break;
+            }
+            all.clear();
+            all.resize((end - start) * distinct, 0.0);
+            swarm_reid_core::kernels::gemm_nt(&queries[start * dim..end * dim], &self.rows, dim, &mut all);
+            for (ranker, map) in rankers.iter_mut().zip(&self.maps) {
+                let Some(ranker) = ranker else { continue };
+                own.clear();
+                for q in 0..end - start {
+                    own.extend(map.iter().map(|&u| all[q * distinct + u as usize]));
+                }
+                ranker.block(start, &own);
+            }
+        }
+        self.galleries
+            .iter()
+            .zip(rankers)
+            .map(|(g, ranker)| match ranker {
+                Some(r) => r.finish(),
+                None if g.is_empty() => eval::Scores::all_skipped(nq, MAX_RANK),
+                None => eval::evaluate(g, queries, labels, None, MAX_RANK),
+            })
+            .collect()
+    }
 }
 
 /// A fingerprint of a query set (person and time of each, in order, FNV-1a): two runs whose
@@ -445,7 +494,16 @@ mod tests {
         ];
         let queries: Vec<f32> = (0..300).flat_map(|_| unit(&mut rng)).collect();
         let labels: Vec<i64> = (0..300).map(|i| (i % 29) as i64).collect();
-        let together = evaluate_all(&galleries, &queries, &labels);
+        let mut gathered = Gathered::default();
+        for g in galleries.clone() {
+            gathered.add(g);
+        }
+        // One copy of each distinct row; a gallery ranked from the block lets its own go, a
+        // thin one keeps it.
+        assert_eq!(gathered.rows.len(), 400 * dim);
+        assert!(gathered.galleries()[0].features.is_empty() && gathered.galleries()[2].features.is_empty());
+        assert_eq!(gathered.galleries()[3].features.len(), 50 * dim);
+        let together = gathered.evaluate(&queries, &labels);
         for (g, t) in galleries.iter().zip(&together) {
             let alone = if g.is_empty() {
                 eval::Scores::all_skipped(labels.len(), MAX_RANK)

@@ -58,6 +58,18 @@ pub fn run_sockets(
     Ok(RunReport { wall_secs: t0.elapsed().as_secs_f64(), sockets: Some(stats), ..report })
 }
 
+/// Every robot's gallery, labelled and gathered for scoring one robot at a time; the snapshots
+/// keep their members (for [`score::swarm_id_agreement`]), not their rows.
+fn gather(fleet: &mut dyn Fleet, truth: &Truth) -> (Vec<swarm_reid_core::GallerySnapshot>, score::Gathered) {
+    let mut snaps = Vec::new();
+    let mut gathered = score::Gathered::default();
+    fleet.each_snapshot(&mut |mut s| {
+        gathered.add(score::label(&mut s, truth));
+        snaps.push(s);
+    });
+    (snaps, gathered)
+}
+
 /// The world loop over any [`Fleet`].
 pub fn drive(
     cfg: &RunConfig,
@@ -106,12 +118,12 @@ pub fn drive_planned(
         }
         meetings.extend(fleet.step(now, robot_steps));
         if step % eval_every == 0 && step < steps {
-            let snaps = fleet.snapshots();
-            let galleries: Vec<_> = snaps.iter().map(|s| score::label(s, &truth)).collect();
+            let (snaps, gathered) = gather(fleet, &truth);
+            let agreement = score::swarm_id_agreement(&snaps, gathered.galleries());
             let seen: Vec<&Query> = queries.iter().filter(|q| q.at <= now).collect();
             let stride = seen.len().div_ceil(cfg.curve_queries).max(1);
             let sub: Vec<&Query> = seen.into_iter().step_by(stride).collect();
-            let s = score::score(&galleries, &sub);
+            let s = gathered.score(&sub);
             classes = Some(snaps.iter().map(|g| g.classes.len()).sum::<usize>() as f64 / snaps.len().max(1) as f64);
             curve.push(CurvePoint {
                 t_secs: now.as_secs_f64(),
@@ -119,7 +131,7 @@ pub fn drive_planned(
                 map: s.map,
                 strict_cmc1: s.strict_cmc1(),
                 strict_map: s.strict_map,
-                swarm_id_agreement: score::swarm_id_agreement(&snaps, &galleries),
+                swarm_id_agreement: agreement,
             });
         }
         if step % 50 == 0 {
@@ -136,16 +148,16 @@ pub fn drive_planned(
     meetings.extend(fleet.close(end));
     meetings.sort_by(|x, y| x.started.total_cmp(&y.started).then((x.a, x.b).cmp(&(y.a, y.b))));
     let final_q: Vec<&Query> = queries.iter().collect();
-    let snaps = fleet.snapshots();
-    let galleries: Vec<_> = snaps.iter().map(|s| score::label(s, &truth)).collect();
-    let s = score::score(&galleries, &final_q);
+    let (snaps, gathered) = gather(fleet, &truth);
+    let agreement = score::swarm_id_agreement(&snaps, gathered.galleries());
+    let s = gathered.score(&final_q);
     curve.push(CurvePoint {
         t_secs: end.as_secs_f64(),
         cmc1: s.cmc_at(1),
         map: s.map,
         strict_cmc1: s.strict_cmc1(),
         strict_map: s.strict_map,
-        swarm_id_agreement: score::swarm_id_agreement(&snaps, &galleries),
+        swarm_id_agreement: agreement,
     });
     let quality = &s.quality;
     let n = quality.len().max(1) as f64;
@@ -201,7 +213,7 @@ pub fn drive_planned(
             .then(|| traffic.offers_complete as f64 / traffic.offers_built as f64),
         bytes_dropped: traffic.bytes_dropped,
         bytes_by_tier: traffic.bytes_by_tier,
-        swarm_id_agreement: score::swarm_id_agreement(&snaps, &galleries),
+        swarm_id_agreement: agreement,
         id_decisions: ids.decisions.iter().sum(),
         swarm_id_correct: ids.fraction(),
         swarm_id_correct_by_robot: ids.by_robot(),

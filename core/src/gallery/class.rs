@@ -45,10 +45,25 @@ pub(crate) struct Class {
     /// `(version, k, members)`: [`Class::diverse_members`] as of that version (offers repeat
     /// it every exchange period).
     diverse: (u64, usize, Vec<usize>),
+    /// The most members the class is expected to hold (its bound and the one member over it
+    /// before an eviction), and the members its storage has room for: see [`rows_for`].
+    bound: usize,
+    room: usize,
+}
+
+/// The room for `need` members in a class with room for `room`, expected to hold at most
+/// `bound`: doubling up to the bound, then the bound, then what is asked beyond it (a merged
+/// offer's members, reserved at once, before the bound is enforced again). Plain doubling left
+/// a full class of 51 members in room for 64, a quarter of the storage of every gallery idle
+/// (the member rows, the eviction cache and the Gram matrix are all per member).
+fn rows_for(room: usize, need: usize, bound: usize) -> usize {
+    if need <= bound { (2 * room).clamp(4, bound).max(need) } else { need.max(room + room / 4) }
 }
 
 impl Class {
-    pub fn new(key: ClassKey, swarm_id: ClassKey, dim: usize, track_gram: bool) -> Class {
+    /// A class of members of `dim` values, expected to hold at most `bound` of them (storage
+    /// grows to it, and beyond only when asked); `track_gram` keeps the Gram matrix.
+    pub fn new(key: ClassKey, swarm_id: ClassKey, dim: usize, track_gram: bool, bound: usize) -> Class {
         Class {
             key,
             swarm_id,
@@ -67,7 +82,29 @@ impl Class {
             cache: OtherCache::default(),
             radius: (u64::MAX, 0.0),
             diverse: (u64::MAX, 0, Vec::new()),
+            bound: bound.max(1),
+            room: 0,
         }
+    }
+
+    /// Make room for `extra` more members (see [`rows_for`]).
+    pub fn reserve(&mut self, extra: usize) {
+        let need = self.len() + extra;
+        if need <= self.room {
+            return;
+        }
+        let rows = rows_for(self.room, need, self.bound);
+        let more = rows - self.len();
+        self.data.reserve_exact(more * self.dim);
+        self.weights.reserve_exact(more);
+        self.metas.reserve_exact(more);
+        self.stamps.reserve_exact(more);
+        self.shared.reserve_exact(more);
+        self.cache.reserve_rows(rows);
+        if let Some(gram) = self.gram.as_mut() {
+            gram.reserve_rows(rows);
+        }
+        self.room = rows;
     }
 
     pub fn len(&self) -> usize {
@@ -136,6 +173,7 @@ impl Class {
     /// recomputed; the caller stamps the version.
     pub fn push(&mut self, x: &[f32], meta: SampleMeta, weight: f32, dots: Option<&[f32]>, stamp: u64) {
         debug_assert_eq!(x.len(), self.dim);
+        self.reserve(1);
         if self.gram.is_some() {
             let owned;
             let dots = match dots {
@@ -315,7 +353,7 @@ fn sum_squares(v: &[f64]) -> f64 {
     (((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))) + tail
 }
 
-/// The members' Gram matrix, `n x stride` row-major (the stride grows by doubling), and per row
+/// The members' Gram matrix, `n x stride` row-major (the stride is the class's room), and per row
 /// the largest similarity to another member at a distance above zero.
 #[derive(Clone, Debug, Default)]
 struct Gram {
@@ -330,17 +368,27 @@ impl Gram {
         self.g[a * self.stride + b]
     }
 
+    /// Room for `rows` members: the stride becomes `rows` if it is less.
+    fn reserve_rows(&mut self, rows: usize) {
+        if rows <= self.stride {
+            return;
+        }
+        let n = self.n;
+        let mut g = vec![0.0f32; rows * rows];
+        for r in 0..n {
+            g[r * rows..r * rows + n].copy_from_slice(&self.g[r * self.stride..r * self.stride + n]);
+        }
+        self.g = g;
+        self.stride = rows;
+        self.nearest.reserve_exact(rows - n);
+    }
+
+    /// Add a member (room for it was made by [`Class::reserve`]).
     fn push(&mut self, dots: &[f32], self_dot: f32) {
         debug_assert_eq!(dots.len(), self.n);
         let n = self.n;
         if n + 1 > self.stride {
-            let stride = (2 * self.stride).max(8).max(n + 1);
-            let mut g = vec![0.0f32; stride * stride];
-            for r in 0..n {
-                g[r * stride..r * stride + n].copy_from_slice(&self.g[r * self.stride..r * self.stride + n]);
-            }
-            self.g = g;
-            self.stride = stride;
+            self.reserve_rows((2 * self.stride).max(8).max(n + 1));
         }
         let s = self.stride;
         let mut near = f32::NEG_INFINITY;
@@ -406,6 +454,14 @@ pub(crate) struct OtherCache {
 }
 
 impl OtherCache {
+    /// Room for `rows` rows at the current stride (a wider stride keeps the room).
+    fn reserve_rows(&mut self, rows: usize) {
+        let want = rows * self.stride;
+        self.sims.reserve_exact(want.saturating_sub(self.sims.len()));
+        self.exps.reserve_exact(want.saturating_sub(self.exps.len()));
+        self.row_valid.reserve_exact(rows.saturating_sub(self.row_valid.len()));
+    }
+
     fn push_row(&mut self) {
         self.sims.resize(self.sims.len() + self.stride, 0.0);
         self.exps.resize(self.exps.len() + self.stride, 0.0);
@@ -432,10 +488,13 @@ impl OtherCache {
         }
         let n = self.row_valid.len();
         // Classes come one at a time and rarely: a little headroom, no doubling (the cache is
-        // the largest per-class item, `n x stride x 12` bytes).
+        // the largest per-class item, `n x stride x 12` bytes). The rows keep their room.
         let stride = classes + 8;
-        let mut sims = vec![0.0f32; n * stride];
-        let mut exps = vec![0.0f64; n * stride];
+        let rows = self.row_valid.capacity().max(n);
+        let mut sims = Vec::with_capacity(rows * stride);
+        let mut exps = Vec::with_capacity(rows * stride);
+        sims.resize(n * stride, 0.0f32);
+        exps.resize(n * stride, 0.0f64);
         for r in 0..n {
             sims[r * stride..r * stride + self.stride]
                 .copy_from_slice(&self.sims[r * self.stride..(r + 1) * self.stride]);

@@ -80,7 +80,7 @@ impl SwarmReidGallery {
                 let serial = self.next_candidate;
                 self.next_candidate += 1;
                 let unset = ClassKey { origin: self.robot, counter: u32::MAX };
-                let mut class = Class::new(unset, unset, self.dim, self.cfg.optimize);
+                let mut class = Class::new(unset, unset, self.dim, self.cfg.optimize, self.cfg.class_bound());
                 class.push(&x, meta, w, None, self.bump_seq());
                 let mut cand = Candidate { class, serial, counter: None, radius_rad: 0.0 };
                 cand.refresh_radius();

@@ -241,7 +241,7 @@ impl SwarmReidGallery {
     }
 
     fn new_class(&mut self, key: ClassKey, swarm_id: ClassKey) -> usize {
-        self.adopt_class(Class::new(key, swarm_id, self.dim, self.cfg.optimize))
+        self.adopt_class(Class::new(key, swarm_id, self.dim, self.cfg.optimize, self.cfg.class_bound()))
     }
 
     /// Append a class to the gallery (a new one, or a promoted candidate).

@@ -94,6 +94,7 @@ impl SwarmReidGallery {
         let gated = source.is_some() && self.cfg.optimize;
         let mut refused = 0;
         let before = self.trace.is_some().then(|| self.member_ids(i));
+        self.classes[i].reserve(metas.len());
         for (row, meta) in data.chunks_exact(self.dim).zip(metas) {
             if gated && self.classes[i].len() > 0 {
                 // D_i(x) > D(C), as for a local sample (Eq. 8).

@@ -85,6 +85,12 @@ impl Fleet for InProcessFleet {
         self.nodes.iter().map(|n| n.engine().snapshot()).collect()
     }
 
+    fn each_snapshot(&mut self, f: &mut dyn FnMut(GallerySnapshot)) {
+        for n in &self.nodes {
+            f(n.engine().snapshot());
+        }
+    }
+
     fn close(&mut self, now: SimTime) -> Vec<MeetingRecord> {
         close_meetings(&mut self.open, now)
     }

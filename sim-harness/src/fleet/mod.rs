@@ -91,6 +91,14 @@ pub trait Fleet {
     fn step(&mut self, now: SimTime, steps: Vec<RobotStep>) -> Vec<MeetingRecord>;
     /// Every robot's gallery now, in robot order.
     fn snapshots(&mut self) -> Vec<GallerySnapshot>;
+    /// [`Fleet::snapshots`] handed over one at a time, in robot order: a fleet that holds its
+    /// galleries (in this process) copies one robot's at a time, so scoring never holds a
+    /// copy of every robot's.
+    fn each_snapshot(&mut self, f: &mut dyn FnMut(GallerySnapshot)) {
+        for s in self.snapshots() {
+            f(s);
+        }
+    }
     /// Meetings still open at the end, closed at `now`.
     fn close(&mut self, now: SimTime) -> Vec<MeetingRecord>;
     fn traffic(&self) -> Traffic;
