@@ -448,7 +448,7 @@ mod tests {
         let other_people = gallery(&[([1.0, 0.0], 7)]);
         let qs = [query([1.0, 0.0], 1), query([0.0, 1.0], 2)];
         let refs: Vec<&Query> = qs.iter().collect();
-        let s = score(&[covers.clone(), empty, other_people], &refs);
+        let s = score(vec![covers.clone(), empty, other_people], &refs);
         assert_eq!(s.robots_scored, 1);
         assert_eq!((s.cmc_at(1), s.map), (1.0, 1.0), "the mean over the one robot that scored");
         assert!((s.strict_cmc1() - 1.0 / 3.0).abs() < 1e-12 && (s.strict_map - 1.0 / 3.0).abs() < 1e-12);
@@ -456,9 +456,9 @@ mod tests {
         assert_eq!(s.hits, vec![vec![0b11], vec![0], vec![0]]);
         // Strict CMC@k is CMC@k times the share evaluated, per robot.
         assert!((s.strict_cmc[19] - 1.0 / 3.0).abs() < 1e-12);
-        let nobody = score(&[gallery(&[])], &refs);
+        let nobody = score(vec![gallery(&[])], &refs);
         assert_eq!((nobody.robots_scored, nobody.cmc_at(1), nobody.strict_cmc1()), (0, 0.0, 0.0));
-        assert_eq!(score(&[covers], &refs).cmc_at(1), 1.0);
+        assert_eq!(score(vec![covers], &refs).cmc_at(1), 1.0);
     }
 
     /// Galleries that share rows, in other orders: scored through the distinct rows, every
