@@ -29,11 +29,17 @@ for l in sys.stdin:
 src=$root/target/bench-base-src
 if [ ! -d "$src" ]; then git worktree add --detach "$src" "$base_rev" >/dev/null; fi
 git -C "$src" checkout --quiet --detach "$base_rev"
+cargo clean --release -p swarm-reid-sim -p swarm-reid-core -p swarm-reid-proto >/dev/null 2>&1 # (as below)
 (cd "$src" && CARGO_TARGET_DIR=$root/target cargo build --release -p swarm-reid-sim >/dev/null 2>&1)
 cp "$root/target/release/swarm-sim" "$out/base/swarm-sim"
 (cd "$src" && CARGO_TARGET_DIR=$root/target bench_exe | tail -1 | xargs -I{} cp {} "$out/base/core-bench")
+# The worktree's crates have the same unit names as ours and their fingerprints name the same
+# relative paths, so cargo would take the base's build for ours (a "head" that was the base):
+# rebuild our crates.
+cargo clean --release -p swarm-reid-sim -p swarm-reid-core -p swarm-reid-proto >/dev/null 2>&1
 cargo build --release -p swarm-reid-sim >/dev/null 2>&1
 cp target/release/swarm-sim "$out/head/swarm-sim"
+if cmp -s "$out/base/swarm-sim" "$out/head/swarm-sim"; then echo "the head's swarm-sim is the base's: not rebuilt" >&2; exit 1; fi
 bench_exe | tail -1 | xargs -I{} cp {} "$out/head/core-bench"
 
 stream=sim-harness/tests/data/oracle/stream

@@ -23,6 +23,7 @@ if [ -z "${SKIP_BUILD:-}" ]; then # SKIP_BUILD=1: reuse the binaries of the last
     src=$root/target/bench-base-src
     if [ ! -d "$src" ]; then git worktree add --detach "$src" "$base_rev" >/dev/null; fi
     git -C "$src" checkout --quiet --detach "$base_rev"
+    cargo clean --release -p swarm-reid-sim -p swarm-reid-core -p swarm-reid-proto >/dev/null 2>&1 # (as below)
     (cd "$src" && CARGO_TARGET_DIR=$root/target cargo build --release -p swarm-reid-sim >/dev/null 2>&1)
     cp "$root/target/release/swarm-sim" "$out/base/swarm-sim"
     # The worktree's crates have the same unit names as ours and their fingerprints name the
@@ -30,6 +31,7 @@ if [ -z "${SKIP_BUILD:-}" ]; then # SKIP_BUILD=1: reuse the binaries of the last
     cargo clean --release -p swarm-reid-sim -p swarm-reid-core -p swarm-reid-proto >/dev/null 2>&1
     cargo build --release -p swarm-reid-sim >/dev/null 2>&1
     cp target/release/swarm-sim "$out/head/swarm-sim"
+    if cmp -s "$out/base/swarm-sim" "$out/head/swarm-sim"; then echo "the head's swarm-sim is the base's: not rebuilt" >&2; exit 1; fi
 fi
 printf '[world]\narena_w_m = 40.0\narena_h_m = 40.0\n' >"$out/arena40.toml"
 
