@@ -57,7 +57,8 @@ pub(crate) struct Class {
 /// a full class of 51 members in room for 64, a quarter of the storage of every gallery idle
 /// (the member rows, the eviction cache and the Gram matrix are all per member).
 fn rows_for(room: usize, need: usize, bound: usize) -> usize {
-    if need <= bound { (2 * room).clamp(4, bound).max(need) } else { need.max(room + room / 4) }
+    // (Not `clamp(4, bound)`: a bound below 4 is valid, and clamp panics on it.)
+    if need <= bound { (2 * room).max(4).min(bound).max(need) } else { need.max(room + room / 4) }
 }
 
 impl Class {
@@ -527,4 +528,30 @@ impl OtherCache {
 #[inline]
 pub(crate) fn shifted_exp(s: f32, inv_nu: f64) -> f64 {
     ((f64::from(s) - 1.0) * inv_nu).exp()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::rows_for;
+
+    #[test]
+    fn room_doubles_up_to_the_bound_then_takes_what_is_asked() {
+        let mut room = 0;
+        let mut steps = Vec::new();
+        for need in 1..=51 {
+            if need > room {
+                room = rows_for(room, need, 51);
+                steps.push(room);
+            }
+        }
+        assert_eq!(steps, [4, 8, 16, 32, 51]);
+        // Past the bound (a merge's members before the bound is enforced): what is asked, and
+        // a quarter more when a single push asks.
+        assert_eq!(rows_for(51, 61, 51), 63);
+        assert_eq!(rows_for(51, 70, 51), 70);
+        // Bounds below the first step of 4 (a memory budget of 1 or 2) are valid.
+        assert_eq!(rows_for(0, 1, 3), 3);
+        assert_eq!(rows_for(0, 1, 1), 1);
+        assert_eq!(rows_for(1, 2, 1), 2);
+    }
 }
