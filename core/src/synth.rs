@@ -22,6 +22,10 @@ impl SplitMix64 {
         z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
         z ^ (z >> 31)
     }
+    /// Advance as `n` calls of [`Self::next_u64`] would, in O(1) (the state is a counter).
+    pub fn skip(&mut self, n: u64) {
+        self.0 = self.0.wrapping_add(n.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    }
     /// Uniform in [0, 1).
     pub fn next_f64(&mut self) -> f64 {
         (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
@@ -30,7 +34,7 @@ impl SplitMix64 {
     pub fn below(&mut self, n: usize) -> usize {
         ((self.next_u64() as u128 * n as u128) >> 64) as usize
     }
-    /// Standard normal (Box-Muller).
+    /// Standard normal (Box-Muller): two draws, always.
     pub fn normal(&mut self) -> f64 {
         let u1 = self.next_f64().max(f64::MIN_POSITIVE);
         let u2 = self.next_f64();
@@ -176,6 +180,28 @@ pub fn generate(cfg: &SynthConfig) -> SynthStream {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn skip_is_that_many_draws() {
+        for n in [0u64, 1, 2, 7, 1024, 1 << 40] {
+            let (mut a, mut b) = (SplitMix64::new(99), SplitMix64::new(99));
+            a.skip(n);
+            if n < 5000 {
+                for _ in 0..n {
+                    b.next_u64();
+                }
+            } else {
+                b.skip(n / 2);
+                b.skip(n - n / 2);
+            }
+            assert_eq!(a.next_u64(), b.next_u64(), "n = {n}");
+        }
+        // A normal takes two draws.
+        let (mut a, mut b) = (SplitMix64::new(5), SplitMix64::new(5));
+        a.normal();
+        b.skip(2);
+        assert_eq!(a.next_u64(), b.next_u64());
+    }
 
     #[test]
     fn same_seed_same_stream() {

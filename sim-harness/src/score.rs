@@ -42,7 +42,7 @@ impl QueryPlan {
     /// Count the run's true detections on a world of its own (a pure function of the world
     /// config, the seed and the duration).
     pub fn of(cfg: &RunConfig) -> QueryPlan {
-        let mut world = World::new(cfg.world.clone(), cfg.seed);
+        let mut world = World::counting(cfg.world.clone(), cfg.seed);
         let mut n = 0u64;
         for _ in 0..steps(cfg) {
             n += world.step().iter().flat_map(|f| &f.detections).filter(|d| d.person >= 0).count() as u64;

@@ -116,6 +116,8 @@ pub struct World {
     next_track: Vec<u64>,
     /// Per robot: person -> (track, last seen time).
     tracks: Vec<BTreeMap<usize, (u64, f64)>>,
+    /// Whether true detections carry their embeddings ([`World::counting`] leaves them empty).
+    embeddings: bool,
 }
 
 impl World {
@@ -180,6 +182,7 @@ impl World {
             next_obs: vec![0; cfg.robots],
             next_track: vec![0; cfg.robots],
             tracks: vec![BTreeMap::new(); cfg.robots],
+            embeddings: true,
             cfg,
         };
         for p in 0..world.people.len() {
@@ -196,6 +199,14 @@ impl World {
                 .push(Robot { pose: Pose { x_m: x, y_m: y, heading_rad: heading }, state: BehaviourState::default() });
         }
         world
+    }
+
+    /// The same world whose true detections carry no embedding (empty vectors): every
+    /// detection, pose, track and id is the same, since the camera's draws for the noise are
+    /// skipped, not left out. For counting the detections of a run (`score::QueryPlan`), which
+    /// otherwise cost as much as the run's own world, most of it the embeddings' noise.
+    pub fn counting(cfg: WorldConfig, seed: u64) -> World {
+        World { embeddings: false, ..World::new(cfg, seed) }
     }
 
     pub fn config(&self) -> &WorldConfig {
@@ -377,21 +388,28 @@ impl World {
             } else {
                 1
             };
-            let sigma = (cfg.noise_base + cfg.noise_per_m * dist + cfg.noise_occlusion * hidden) as f32;
-            let scale = sigma / (cfg.dim as f32).sqrt();
-            let w_view = cfg.shared_view_weight as f32;
-            let contam = overlapping.map(|(q, o)| (q, (cfg.contamination * o) as f32));
-            let mut x: Vec<f32> = (0..cfg.dim)
-                .map(|j| {
-                    person.identity[j]
-                        + w_view * self.shared_views[view][j]
-                        + person.views[view][j]
-                        + contam.map_or(0.0, |(q, w)| w * self.people[q].identity[j])
-                })
-                .collect();
-            for v in &mut x {
-                *v += scale * self.camera.normal() as f32;
-            }
+            let x = if self.embeddings {
+                let sigma = (cfg.noise_base + cfg.noise_per_m * dist + cfg.noise_occlusion * hidden) as f32;
+                let scale = sigma / (cfg.dim as f32).sqrt();
+                let w_view = cfg.shared_view_weight as f32;
+                let contam = overlapping.map(|(q, o)| (q, (cfg.contamination * o) as f32));
+                let mut x: Vec<f32> = (0..cfg.dim)
+                    .map(|j| {
+                        person.identity[j]
+                            + w_view * self.shared_views[view][j]
+                            + person.views[view][j]
+                            + contam.map_or(0.0, |(q, w)| w * self.people[q].identity[j])
+                    })
+                    .collect();
+                for v in &mut x {
+                    *v += scale * self.camera.normal() as f32;
+                }
+                x
+            } else {
+                // One normal per value, two draws each.
+                self.camera.skip(2 * cfg.dim as u64);
+                Vec::new()
+            };
             let track = self.track(r, p, t, overlapping);
             let observation = self.observation(r, x, joints, now, Some(track));
             detections.push(Detection { observation, person: p as i64 });
@@ -481,4 +499,38 @@ fn free_point(cfg: &WorldConfig, obstacles: &[Rect], rng: &mut SplitMix64) -> (f
         }
     }
     (cfg.arena_w_m / 2.0, cfg.arena_h_m / 2.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A counting world is the world: the same frames, detection for detection (provenance,
+    /// joints, track, truth, pose), with the true detections' embeddings left empty.
+    #[test]
+    fn a_counting_world_sees_what_the_world_sees() {
+        for (seed, obstacles) in [(1, false), (7, true)] {
+            let cfg = WorldConfig { robots: 4, people: 25, obstacles, ..WorldConfig::default() };
+            let (mut full, mut count) = (World::new(cfg.clone(), seed), World::counting(cfg, seed));
+            let (mut seen, mut false_positives) = (0, 0);
+            for _ in 0..1200 {
+                let (a, b) = (full.step(), count.step());
+                assert_eq!(a.len(), b.len());
+                for (fa, fb) in a.iter().zip(&b) {
+                    assert_eq!((fa.robot, fa.pose, fa.detections.len()), (fb.robot, fb.pose, fb.detections.len()));
+                    for (da, db) in fa.detections.iter().zip(&fb.detections) {
+                        assert_eq!((da.person, da.observation.meta), (db.person, db.observation.meta));
+                        if da.person >= 0 {
+                            seen += 1;
+                            assert!(db.observation.embedding.is_empty() && da.observation.embedding.len() == 512);
+                        } else {
+                            false_positives += 1;
+                            assert_eq!(da.observation.embedding, db.observation.embedding);
+                        }
+                    }
+                }
+            }
+            assert!(seen > 1000 && false_positives > 0, "{seen} detections, {false_positives} false");
+        }
+    }
 }
