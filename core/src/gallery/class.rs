@@ -46,9 +46,8 @@ pub(crate) struct Class {
     /// it every exchange period).
     diverse: (u64, usize, Vec<usize>),
     /// The most members the class is expected to hold (its bound and the one member over it
-    /// before an eviction), and the members its storage has room for: see [`rows_for`].
+    /// before an eviction): see [`rows_for`].
     bound: usize,
-    room: usize,
 }
 
 /// The room for `need` members in a class with room for `room`, expected to hold at most
@@ -84,17 +83,23 @@ impl Class {
             radius: (u64::MAX, 0.0),
             diverse: (u64::MAX, 0, Vec::new()),
             bound: bound.max(1),
-            room: 0,
         }
+    }
+
+    /// The members the storage has room for. Read from a per-member vector, not kept aside:
+    /// a clone's vectors have no more room than their length, and this stays true of it.
+    fn room(&self) -> usize {
+        self.weights.capacity()
     }
 
     /// Make room for `extra` more members (see [`rows_for`]).
     pub fn reserve(&mut self, extra: usize) {
         let need = self.len() + extra;
-        if need <= self.room {
+        let room = self.room();
+        if need <= room {
             return;
         }
-        let rows = rows_for(self.room, need, self.bound);
+        let rows = rows_for(room, need, self.bound);
         let more = rows - self.len();
         self.data.reserve_exact(more * self.dim);
         self.weights.reserve_exact(more);
@@ -105,7 +110,6 @@ impl Class {
         if let Some(gram) = self.gram.as_mut() {
             gram.reserve_rows(rows);
         }
-        self.room = rows;
     }
 
     pub fn len(&self) -> usize {
@@ -532,7 +536,39 @@ pub(crate) fn shifted_exp(s: f32, inv_nu: f64) -> f64 {
 
 #[cfg(test)]
 mod tests {
-    use super::rows_for;
+    use super::{Class, rows_for};
+    use crate::ids::{ClassKey, ObservationId, RobotId, SimTime};
+    use crate::sample::SampleMeta;
+
+    /// A class fills its room up to the bound and no further, a clone included (its vectors
+    /// come with no room beyond their length).
+    #[test]
+    fn a_class_and_its_clone_grow_to_the_bound() {
+        let key = ClassKey { origin: RobotId(0), counter: 0 };
+        let mut c = Class::new(key, key, 4, true, 51);
+        let meta = |i: u64| SampleMeta {
+            id: ObservationId(i),
+            origin: RobotId(0),
+            joints_visible: 17,
+            observed_at: SimTime(i),
+            track: None,
+        };
+        let x = |i: u64| [1.0, (i as f32).sin(), (i as f32).cos(), 0.5];
+        for i in 0..40 {
+            c.push(&x(i), meta(i), 1.0, None, i);
+        }
+        let mut d = c.clone();
+        for i in 40..51 {
+            c.push(&x(i), meta(i), 1.0, None, i);
+            d.push(&x(i), meta(i), 1.0, None, i);
+        }
+        for k in [&c, &d] {
+            assert_eq!((k.len(), k.room()), (51, 51));
+            assert!(k.data.capacity() <= 51 * 4 && k.cache.row_valid.capacity() <= 51);
+            assert_eq!(k.gram_block().1, 51);
+        }
+        assert_eq!(c.gram_block().0[..51 * 51], d.gram_block().0[..51 * 51]);
+    }
 
     #[test]
     fn room_doubles_up_to_the_bound_then_takes_what_is_asked() {
