@@ -142,7 +142,7 @@ pub fn score(galleries: Vec<LabelledGallery>, queries: &[&Query]) -> SwarmScores
 /// A swarm's galleries gathered for scoring, one at a time: each gallery's rows join one block
 /// of the distinct samples (by their bits) as it comes, and its own copy of them is let go. The
 /// robots of a swarm that exchanges hold mostly the same samples (8 robots x 50 people, 10 m:
-/// 80 MB of rows, 9 MB distinct), so scoring holds about one robot's gallery beside the block,
+/// 80 MB of rows, 40 MB distinct), so scoring holds about one robot's gallery beside the block,
 /// not a copy of every robot's, and the product of the queries with the distinct samples is a
 /// fraction of the per-robot products, which were most of a run's time.
 ///
