@@ -9,6 +9,7 @@
 use crate::ids::{ClassKey, RobotId, SimTime};
 use crate::sample::{Sample, SampleError, SampleMeta};
 use half::f16;
+use half::slice::HalfFloatSliceExt;
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::hash::Hash;
 
@@ -22,7 +23,9 @@ pub enum Embedding {
 impl Embedding {
     pub fn encode(v: &[f32], quantize_f16: bool) -> Embedding {
         if quantize_f16 {
-            Embedding::F16(v.iter().map(|&x| f16::from_f32(x)).collect())
+            let mut h = vec![f16::ZERO; v.len()];
+            h.convert_from_f32_slice(v);
+            Embedding::F16(h)
         } else {
             Embedding::F32(v.to_vec())
         }
@@ -38,7 +41,13 @@ impl Embedding {
     pub fn extend_f32(&self, out: &mut Vec<f32>) {
         match self {
             Embedding::F32(v) => out.extend_from_slice(v),
-            Embedding::F16(v) => out.extend(v.iter().map(|x| x.to_f32())),
+            // The slice conversion detects F16C once and converts 8 lanes per instruction; one
+            // `to_f32` per value detected it per value (a quarter of a first-contact merge).
+            Embedding::F16(v) => {
+                let start = out.len();
+                out.resize(start + v.len(), 0.0);
+                v.convert_to_f32_slice(&mut out[start..]);
+            }
         }
     }
 
@@ -419,6 +428,36 @@ mod tests {
             track: None,
         };
         SharedSample { meta, embedding }
+    }
+
+    /// The slice conversions are the value-by-value ones, bit for bit, both ways: rounding
+    /// (ties to even), subnormals, overflow to infinity, and odd lengths (the 8-lane chunks'
+    /// remainder).
+    #[test]
+    fn f16_slice_conversion_is_value_by_value() {
+        let mut s = 0x9e37_79b9_7f4a_7c15u64;
+        let mut v: Vec<f32> = (0..1027)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                f32::from_bits((s >> 32) as u32)
+            })
+            .filter(|x| !x.is_nan())
+            .collect();
+        v.extend([0.0, -0.0, 1.0, 65504.0, 65520.0, 1e-8, -6.0e-5, 0.000_061_035_156, f32::INFINITY, 0.1, 0.3]);
+        let encoded = Embedding::encode(&v, true);
+        let Embedding::F16(h) = &encoded else { panic!("not f16") };
+        for (x, y) in v.iter().zip(h) {
+            assert_eq!(f16::from_f32(*x).to_bits(), y.to_bits(), "{x}");
+        }
+        let mut out = vec![5.0f32];
+        encoded.extend_f32(&mut out);
+        assert_eq!(out[0], 5.0);
+        for (y, z) in h.iter().zip(&out[1..]) {
+            assert_eq!(y.to_f32().to_bits(), z.to_bits());
+        }
+        assert_eq!(out.len(), 1 + v.len());
     }
 
     /// Decoding onto a buffer gives `to_sample`'s row; a bad sample leaves the buffer as it was.
