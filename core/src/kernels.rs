@@ -95,8 +95,10 @@ impl WithSimd for Dots<'_> {
     }
 }
 
-/// `out = a b^T` for a thin product, 4 x 4 pairs at a time (each `b` row is read once per 4
-/// `a` rows instead of once per row).
+/// `out = a b^T` for a thin product, in register tiles of R x C pairs (each `b` row is read
+/// once per R `a` rows instead of once per row): 4 x 4, and for the last 1-3 rows of `a`
+/// 3 x 5, 2 x 8 or 1 x 8, so no tile computes a product it drops (a last block of 2 rows
+/// padded to 4 did half its work for nothing: a 10-member class placed is 10 rows, not 12).
 struct Thin<'a> {
     a: &'a [f32],
     b: &'a [f32],
@@ -111,46 +113,63 @@ impl WithSimd for Thin<'_> {
     fn with_simd<S: Simd>(self, simd: S) {
         let d = self.dim;
         let nb = self.b.len() / d;
-        let zero = simd.splat_f32s(0.0);
         let b_rows: Vec<(&[S::f32s], &[f32])> = self.b.chunks_exact(d).map(S::as_simd_f32s).collect();
-        for (a4, out4) in self.a.chunks(4 * d).zip(self.out.chunks_mut(4 * nb)) {
-            // A last block of fewer than 4 rows repeats its last row (those products are
-            // computed and dropped), so `b` is still read once per block; each pair's sum is
-            // its own, so the real rows' bits do not change.
-            let rows = a4.len() / d;
-            let a: [(&[S::f32s], &[f32]); 4] =
-                std::array::from_fn(|i| S::as_simd_f32s(&a4[i.min(rows - 1) * d..(i.min(rows - 1) + 1) * d]));
-            let mut j = 0;
-            while j + 4 <= nb {
-                let b = [b_rows[j], b_rows[j + 1], b_rows[j + 2], b_rows[j + 3]];
-                let mut acc = [[zero; 4]; 4];
-                for k in 0..a[0].0.len() {
-                    let bk = [b[0].0[k], b[1].0[k], b[2].0[k], b[3].0[k]];
-                    for (r, row) in acc.iter_mut().enumerate() {
-                        let ak = a[r].0[k];
-                        for c in 0..4 {
-                            row[c] = simd.mul_add_f32s(ak, bk[c], row[c]);
-                        }
-                    }
-                }
-                for (r, row) in acc.iter().enumerate().take(rows) {
-                    for c in 0..4 {
-                        out4[r * nb + j + c] = finish(simd, row[c], a[r].1, b[c].1);
-                    }
-                }
-                j += 4;
+        let (mut a, mut out) = (self.a, self.out);
+        while !a.is_empty() {
+            let rows = (a.len() / d).min(4);
+            let (a_block, a_rest) = a.split_at(rows * d);
+            let (out_block, out_rest) = out.split_at_mut(rows * nb);
+            match rows {
+                4 => tiles::<S, 4, 4>(simd, a_block, &b_rows, out_block),
+                3 => tiles::<S, 3, 5>(simd, a_block, &b_rows, out_block),
+                2 => tiles::<S, 2, 8>(simd, a_block, &b_rows, out_block),
+                _ => tiles::<S, 1, 8>(simd, a_block, &b_rows, out_block),
             }
-            for (jj, bj) in b_rows.iter().enumerate().skip(j) {
-                let mut acc = [zero; 4];
-                for (k, q) in bj.0.iter().enumerate() {
-                    for r in 0..4 {
-                        acc[r] = simd.mul_add_f32s(a[r].0[k], *q, acc[r]);
-                    }
-                }
-                for r in 0..rows {
-                    out4[r * nb + jj] = finish(simd, acc[r], a[r].1, bj.1);
+            (a, out) = (a_rest, out_rest);
+        }
+    }
+}
+
+/// The products of the R rows of `a` with every row of `b` (split into vector chunks and
+/// tail), into `out` (R x nb): tiles of R x C accumulators, then the last columns one at a
+/// time. Each pair has its own accumulator over the chunks in order, so the tile's shape does
+/// not change a bit of the result.
+#[inline(always)]
+fn tiles<S: Simd, const R: usize, const C: usize>(simd: S, a: &[f32], b: &[(&[S::f32s], &[f32])], out: &mut [f32]) {
+    let nb = b.len();
+    let d = a.len() / R;
+    let zero = simd.splat_f32s(0.0);
+    let a: [(&[S::f32s], &[f32]); R] = std::array::from_fn(|r| S::as_simd_f32s(&a[r * d..(r + 1) * d]));
+    let chunks = a[0].0.len();
+    let mut j = 0;
+    while j + C <= nb {
+        let bj: [(&[S::f32s], &[f32]); C] = std::array::from_fn(|c| b[j + c]);
+        let mut acc = [[zero; C]; R];
+        for k in 0..chunks {
+            let bk: [S::f32s; C] = std::array::from_fn(|c| bj[c].0[k]);
+            for (r, row) in acc.iter_mut().enumerate() {
+                let ak = a[r].0[k];
+                for c in 0..C {
+                    row[c] = simd.mul_add_f32s(ak, bk[c], row[c]);
                 }
             }
+        }
+        for (r, row) in acc.iter().enumerate() {
+            for c in 0..C {
+                out[r * nb + j + c] = finish(simd, row[c], a[r].1, bj[c].1);
+            }
+        }
+        j += C;
+    }
+    for (jj, bj) in b.iter().enumerate().skip(j) {
+        let mut acc = [zero; R];
+        for (k, q) in bj.0.iter().enumerate() {
+            for r in 0..R {
+                acc[r] = simd.mul_add_f32s(a[r].0[k], *q, acc[r]);
+            }
+        }
+        for r in 0..R {
+            out[r * nb + jj] = finish(simd, acc[r], a[r].1, bj.1);
         }
     }
 }
@@ -364,7 +383,17 @@ mod tests {
     /// same bits, whatever the blocking.
     #[test]
     fn every_kernel_gives_the_same_bits() {
-        for (na, nb, dim) in [(9, 7, 37), (4, 4, 16), (13, 6, 512), (1, 5, 3)] {
+        // Every tile shape (4 x 4, 3 x 5, 2 x 8, 1 x 8) with and without its column remainder,
+        // and dims with and without a tail.
+        let mut shapes = vec![(9, 7, 37), (4, 4, 16), (13, 6, 512), (1, 5, 3)];
+        for na in 1..=7 {
+            for nb in [1, 3, 5, 8, 9, 13, 17] {
+                for dim in [5, 16, 37, 512] {
+                    shapes.push((na, nb, dim));
+                }
+            }
+        }
+        for (na, nb, dim) in shapes {
             let a = pseudo(na * dim, 7);
             let b = pseudo(nb * dim, 8);
             let mut g = vec![0.0; na * nb];

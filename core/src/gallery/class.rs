@@ -257,6 +257,42 @@ impl Class {
         }
     }
 
+    /// A lower bound on `min_m dot(x_m, centroid)` (the class's angular radius as a cosine),
+    /// for pruning, read from the Gram matrix: the centroid is `s / |s|` with `s` the weighted
+    /// sum, so `dot(x_m, s) = sum_j w_j G[j][m]`, n^2 values the class holds instead of n rows
+    /// of `dim` (a tenth of the reads). Lowered by a bound on the rounding of both ways of
+    /// computing it (each f32 dot of unit vectors errs by at most `gamma_dim = dim u / (1 - dim
+    /// u)`; the Gram's errors are weighted by `sum |w| / |s|`), so it is never above the literal
+    /// minimum and pruning with it stays exact. Without a Gram matrix (or a sum that cancelled
+    /// out, where the centroid is the first member) it is the literal minimum.
+    pub fn radius_lower_bound(&self) -> f32 {
+        let n = self.len();
+        let norm = sum_squares(&self.wsum).sqrt();
+        let literal = || {
+            let mut dots = Vec::new();
+            self.member_dots(&self.centroid, &mut dots);
+            dots.iter().copied().fold(1.0f32, f32::min)
+        };
+        let Some(gram) = self.gram.as_ref() else { return literal() };
+        if n == 0 || !(norm > 1e-12 && norm.is_finite()) {
+            return literal();
+        }
+        let s = gram.stride;
+        let mut along = vec![0.0f64; n];
+        for (j, &w) in self.weights.iter().enumerate() {
+            let w = f64::from(w);
+            for (a, &g) in along.iter_mut().zip(&gram.g[j * s..j * s + n]) {
+                *a += w * f64::from(g);
+            }
+        }
+        let lowest = along.iter().copied().fold(f64::INFINITY, f64::min) / norm;
+        let u = f64::from(f32::EPSILON) / 2.0;
+        let gamma = self.dim as f64 * u / (1.0 - self.dim as f64 * u);
+        let weight: f64 = self.weights.iter().map(|&w| f64::from(w).abs()).sum();
+        let slack = 2.0 * gamma * (1.0 + weight / norm) + 1e-6;
+        (lowest - slack) as f32
+    }
+
     /// `dot(x_a, x_b)` from the Gram matrix (or computed without one).
     pub fn sim(&self, a: usize, b: usize) -> f32 {
         match self.gram.as_ref() {
@@ -568,6 +604,42 @@ mod tests {
             assert_eq!(k.gram_block().1, 51);
         }
         assert_eq!(c.gram_block().0[..51 * 51], d.gram_block().0[..51 * 51]);
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 2000, ..Default::default() })]
+
+        /// The Gram matrix's radius is never above the literal one (`min_m dot(x_m, centroid)`
+        /// from the rows), and close to it, through pushes and removes of weighted members,
+        /// tight classes and diffuse ones alike.
+        #[test]
+        fn the_gram_radius_bounds_the_literal_one(
+            seed in proptest::prelude::any::<u64>(), dim in 2usize..700, spread in 0.0f32..3.0,
+            ops in proptest::collection::vec((proptest::prelude::any::<bool>(), 0.1f32..2.0), 1..40),
+        ) {
+            let key = ClassKey { origin: RobotId(0), counter: 0 };
+            let mut c = Class::new(key, key, dim, true, 20);
+            let mut rng = crate::synth::SplitMix64::new(seed);
+            let centre = rng.unit(dim);
+            let meta = |i: u64| SampleMeta {
+                id: ObservationId(i), origin: RobotId(0), joints_visible: 17, observed_at: SimTime(i), track: None,
+            };
+            for (i, &(add, w)) in ops.iter().enumerate() {
+                if add || c.len() < 2 {
+                    let mut x: Vec<f32> = centre.iter().map(|&v| v + spread * rng.normal() as f32 / (dim as f32).sqrt()).collect();
+                    crate::kernels::normalize(&mut x);
+                    c.push(&x, meta(i as u64), w, None, i as u64);
+                } else {
+                    c.remove(rng.below(c.len()));
+                }
+                let mut dots = Vec::new();
+                c.member_dots(c.centroid(), &mut dots);
+                let literal = dots.iter().copied().fold(1.0f32, f32::min);
+                let bound = c.radius_lower_bound();
+                proptest::prop_assert!(bound <= literal, "{bound} > {literal}");
+                proptest::prop_assert!(literal - bound < 2e-3, "{bound} far below {literal}");
+            }
+        }
     }
 
     #[test]

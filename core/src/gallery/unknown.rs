@@ -364,12 +364,9 @@ impl SwarmReidGallery {
         kernels::gemm_nt(data, &self.centroids, self.dim, &mut sims);
         let mut votes = vec![0u32; n_classes];
         let near = 3.min(n_classes);
-        let mut order: Vec<usize> = Vec::with_capacity(n_classes);
+        let mut order = [0usize; 3];
         for row in sims.chunks_exact(n_classes) {
-            order.clear();
-            order.extend(0..n_classes);
-            order.select_nth_unstable_by(near - 1, |&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
-            for &k in &order[..near] {
+            for &k in nearest_centroids(row, &mut order[..near]) {
                 votes[k] += 1;
             }
         }
@@ -389,19 +386,24 @@ impl SwarmReidGallery {
         let exact = self.trace.is_some();
         let reach = f64::from(1.0 - self.cfg.alpha_merge).clamp(-1.0, 1.0).acos() + 1e-3;
         let mut best: Option<(f32, usize)> = None;
-        let mut pair = Vec::new();
+        let (mut pair, mut kept) = (Vec::new(), Vec::new());
         for &k in &cands {
             let radius = f64::from(self.radius(k)).clamp(-1.0, 1.0).acos();
             let class = &self.classes[k];
-            let mut nearest = f32::NEG_INFINITY;
+            // The samples not pruned, against every member in one thin product (the same bits
+            // as one dot per pair; twice the speed of one sample's dots at a time).
+            kept.clear();
             for (x, row) in data.chunks_exact(self.dim).zip(sims.chunks_exact(n_classes)) {
                 let to_centroid = f64::from(row[k]).clamp(-1.0, 1.0).acos();
                 if !exact && to_centroid - radius > reach {
                     continue;
                 }
-                class.member_dots(x, &mut pair);
-                nearest = pair.iter().copied().fold(nearest, f32::max);
+                kept.extend_from_slice(x);
             }
+            pair.clear();
+            pair.resize(kept.len() / self.dim * class.len(), 0.0);
+            kernels::gemm_nt_exact(&kept, class.data(), self.dim, &mut pair);
+            let nearest = pair.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let dist = 1.0 - nearest;
             info.min_dist.push(if nearest.is_finite() { dist } else { f32::NAN });
             if nearest.is_finite() && best.is_none_or(|(b, _)| dist < b) {
@@ -416,17 +418,41 @@ impl SwarmReidGallery {
         (place, info)
     }
 
-    /// Class k's angular radius `min_m dot(x_m, centroid_k)`, cached per centroid version.
+    /// Class k's angular radius `min_m dot(x_m, centroid_k)` (a rigorous lower bound of it),
+    /// cached per centroid version.
     fn radius(&mut self, k: usize) -> f32 {
         let class = &mut self.classes[k];
         if class.radius.0 != class.version {
-            let mut dots = Vec::new();
-            class.member_dots(class.centroid(), &mut dots);
-            let r = dots.iter().copied().fold(1.0f32, f32::min);
-            class.radius = (class.version, r);
+            class.radius = (class.version, class.radius_lower_bound());
         }
         class.radius.1
     }
+}
+
+/// The `top.len()` indices of the largest values of `row` (the lower index first among equal
+/// values, by `f32::total_cmp`), in one pass: each index enters a sorted list of that many if it
+/// beats the last. A set that is unique under that total order, so it is the set a full sort or
+/// `select_nth_unstable_by` with the same comparator gives; those took a tenth of a merge.
+fn nearest_centroids<'t>(row: &[f32], top: &'t mut [usize]) -> &'t [usize] {
+    let want = top.len().min(row.len());
+    if want == 0 {
+        return &[];
+    }
+    let mut held = 0;
+    for (k, v) in row.iter().enumerate() {
+        // Equal values keep the lower (earlier) index, so a newcomer must be strictly larger.
+        if held == want && v.total_cmp(&row[top[want - 1]]).is_le() {
+            continue;
+        }
+        let mut at = held.min(want - 1);
+        while at > 0 && v.total_cmp(&row[top[at - 1]]).is_gt() {
+            top[at] = top[at - 1];
+            at -= 1;
+        }
+        top[at] = k;
+        held = (held + 1).min(want);
+    }
+    &top[..held]
 }
 
 #[cfg(test)]
@@ -531,6 +557,28 @@ mod tests {
                 let b: Vec<u64> = single.iter().map(|e| e.2).collect();
                 proptest::prop_assert_eq!(a, b);
             }
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 4000, ..Default::default() })]
+
+        /// The one-pass selection is the literal one (`select_nth_unstable_by` with the same
+        /// comparator), ties and signed zeros included.
+        #[test]
+        fn nearest_centroids_is_the_literal_selection(
+            row in proptest::collection::vec(proptest::sample::select(vec![-1.0f32, -0.0, 0.0, 0.25, 0.5, 0.5001, 1.0]), 1..40),
+            want in 1usize..5,
+        ) {
+            let mut top = vec![0usize; want];
+            let mut ours = nearest_centroids(&row, &mut top).to_vec();
+            let mut order: Vec<usize> = (0..row.len()).collect();
+            let near = want.min(row.len());
+            order.select_nth_unstable_by(near - 1, |&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
+            let mut literal = order[..near].to_vec();
+            ours.sort_unstable();
+            literal.sort_unstable();
+            proptest::prop_assert_eq!(ours, literal);
         }
     }
 
