@@ -438,18 +438,36 @@ fn nearest_centroids<'t>(row: &[f32], top: &'t mut [usize]) -> &'t [usize] {
     if want == 0 {
         return &[];
     }
+    // `total_cmp`'s order as integers (what it computes inside), with the held list's values
+    // kept beside it: the common case, a value below the last held, is one integer compare.
+    let key = |v: f32| {
+        let b = v.to_bits() as i32;
+        b ^ (((b >> 31) as u32) >> 1) as i32
+    };
+    let mut keys = [i32::MIN; 8];
+    let keys = &mut keys[..want.min(8)];
+    if keys.len() < want {
+        // (Never in the gallery, which asks for 3; kept correct for any length.)
+        let mut order: Vec<usize> = (0..row.len()).collect();
+        order.select_nth_unstable_by(want - 1, |&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
+        top[..want].copy_from_slice(&order[..want]);
+        return &top[..want];
+    }
     let mut held = 0;
-    for (k, v) in row.iter().enumerate() {
+    for (k, &v) in row.iter().enumerate() {
+        let kv = key(v);
         // Equal values keep the lower (earlier) index, so a newcomer must be strictly larger.
-        if held == want && v.total_cmp(&row[top[want - 1]]).is_le() {
+        if held == want && kv <= keys[want - 1] {
             continue;
         }
         let mut at = held.min(want - 1);
-        while at > 0 && v.total_cmp(&row[top[at - 1]]).is_gt() {
+        while at > 0 && kv > keys[at - 1] {
             top[at] = top[at - 1];
+            keys[at] = keys[at - 1];
             at -= 1;
         }
         top[at] = k;
+        keys[at] = kv;
         held = (held + 1).min(want);
     }
     &top[..held]
@@ -567,8 +585,10 @@ mod tests {
         /// comparator), ties and signed zeros included.
         #[test]
         fn nearest_centroids_is_the_literal_selection(
-            row in proptest::collection::vec(proptest::sample::select(vec![-1.0f32, -0.0, 0.0, 0.25, 0.5, 0.5001, 1.0]), 1..40),
-            want in 1usize..5,
+            row in proptest::collection::vec(proptest::sample::select(vec![
+                f32::NEG_INFINITY, -1.0f32, -0.5001, -0.0, 0.0, 1e-40, 0.25, 0.5, 0.5001, 1.0, f32::NAN, -f32::NAN,
+            ]), 1..40),
+            want in 1usize..11,
         ) {
             let mut top = vec![0usize; want];
             let mut ours = nearest_centroids(&row, &mut top).to_vec();
