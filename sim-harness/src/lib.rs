@@ -8,6 +8,7 @@ pub mod calibrate;
 pub mod cli;
 pub mod experiment;
 pub mod fleet;
+pub mod malloc;
 pub mod oracle;
 pub mod partition;
 pub mod replay;

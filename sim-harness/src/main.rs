@@ -3,6 +3,9 @@
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
+    if !swarm_reid_sim::malloc::fix_thresholds() {
+        eprintln!("swarm-sim: warning: the allocator refused its thresholds (memory figures may be higher)");
+    }
     let cli = swarm_reid_sim::cli::Cli::parse();
     match swarm_reid_sim::cli::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
