@@ -114,7 +114,8 @@ impl WithSimd for Thin<'_> {
         let d = self.dim;
         let nb = self.b.len() / d;
         let b_rows: Vec<(&[S::f32s], &[f32])> = self.b.chunks_exact(d).map(S::as_simd_f32s).collect();
-        let (mut a, mut out) = (self.a, self.out);
+        // Whole rows only (a ragged end would be a row of fewer than `d` values).
+        let (mut a, mut out) = (&self.a[..self.a.len() / d * d], self.out);
         while !a.is_empty() {
             let rows = (a.len() / d).min(4);
             let (a_block, a_rest) = a.split_at(rows * d);
