@@ -13,6 +13,7 @@ use crate::ids::ClassKey;
 use crate::kernels;
 use crate::offer::Published;
 use crate::sample::SampleMeta;
+use pulp::{Simd, WithSimd};
 
 #[derive(Clone, Debug)]
 pub(crate) struct Class {
@@ -277,14 +278,7 @@ impl Class {
         if n == 0 || !(norm > 1e-12 && norm.is_finite()) {
             return literal();
         }
-        let s = gram.stride;
-        let mut along = vec![0.0f64; n];
-        for (j, &w) in self.weights.iter().enumerate() {
-            let w = f64::from(w);
-            for (a, &g) in along.iter_mut().zip(&gram.g[j * s..j * s + n]) {
-                *a += w * f64::from(g);
-            }
-        }
+        let along = gram_weighted_sums(&gram.g, gram.stride, &self.weights, n);
         let lowest = along.iter().copied().fold(f64::INFINITY, f64::min) / norm;
         let u = f64::from(f32::EPSILON) / 2.0;
         let gamma = self.dim as f64 * u / (1.0 - self.dim as f64 * u);
@@ -392,6 +386,36 @@ fn sum_squares(v: &[f64]) -> f64 {
     }
     let tail: f64 = tail.iter().map(|x| x * x).sum();
     (((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))) + tail
+}
+
+/// `a_m = sum_j w_j g_jm` for the `n` members of a Gram block (`n x stride`, symmetric, so
+/// also `x_m . sum_j w_j x_j`), summed in j order for every m at once (element-wise over m):
+/// the eviction rule's closed form and the class radius both read it.
+pub(crate) fn gram_weighted_sums(gram: &[f32], stride: usize, weights: &[f32], n: usize) -> Vec<f64> {
+    let mut a = vec![0.0f64; n];
+    kernels::vectorized(WeightedRows { gram, stride, weights: &weights[..n], a: &mut a });
+    a
+}
+
+struct WeightedRows<'a> {
+    gram: &'a [f32],
+    stride: usize,
+    weights: &'a [f32],
+    a: &'a mut [f64],
+}
+
+impl WithSimd for WeightedRows<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let n = self.a.len();
+        for (j, &w) in self.weights.iter().enumerate() {
+            let rj = f64::from(w);
+            for (am, &g) in self.a.iter_mut().zip(&self.gram[j * self.stride..j * self.stride + n]) {
+                *am += f64::from(g) * rj;
+            }
+        }
+    }
 }
 
 /// The members' Gram matrix, `n x stride` row-major (the stride is the class's room), and per row

@@ -21,7 +21,7 @@
 //!   tested against the reference's literal computation).
 
 use super::SwarmReidGallery;
-use super::class::{Class, OtherCache, shifted_exp};
+use super::class::{Class, OtherCache, gram_weighted_sums, shifted_exp};
 use crate::config::EvictionRule;
 use crate::kernels;
 use pulp::{Simd, WithSimd};
@@ -65,8 +65,7 @@ impl EvictionInput<'_> {
         let n = self.n;
         let r = |m: usize| f64::from(self.weights[m]);
         // a_m = sum_j r_j g_jm, summed in j order for every m at once (element-wise over m).
-        let mut a = vec![0.0f64; n];
-        kernels::vectorized(WeightedRows { input: self, a: &mut a });
+        let a = gram_weighted_sums(self.gram, self.stride, self.weights, n);
         let w2: f64 = (0..n).map(|m| r(m) * a[m]).sum();
         let norms = (0..n).map(|x| (w2 - 2.0 * r(x) * a[x] + r(x) * r(x) * self.g(x, x)).max(1e-24).sqrt()).collect();
         (a, w2, norms)
@@ -244,25 +243,6 @@ impl EvictionInput<'_> {
             }
         }
         best.2
-    }
-}
-
-/// `a_m = sum_j r_j g_jm` for every m, summed in j order (element-wise over m).
-struct WeightedRows<'a> {
-    input: &'a EvictionInput<'a>,
-    a: &'a mut [f64],
-}
-
-impl WithSimd for WeightedRows<'_> {
-    type Output = ();
-    #[inline(always)]
-    fn with_simd<S: Simd>(self, _: S) {
-        for j in 0..self.input.n {
-            let rj = f64::from(self.input.weights[j]);
-            for (am, &g) in self.a.iter_mut().zip(self.input.row(j)) {
-                *am += f64::from(g) * rj;
-            }
-        }
     }
 }
 

@@ -363,10 +363,9 @@ impl SwarmReidGallery {
         let mut sims = vec![0.0f32; n * n_classes];
         kernels::gemm_nt(data, &self.centroids, self.dim, &mut sims);
         let mut votes = vec![0u32; n_classes];
-        let near = 3.min(n_classes);
         let mut order = [0usize; 3];
         for row in sims.chunks_exact(n_classes) {
-            for &k in nearest_centroids(row, &mut order[..near]) {
+            for &k in nearest_centroids(row, &mut order) {
                 votes[k] += 1;
             }
         }
@@ -429,12 +428,12 @@ impl SwarmReidGallery {
     }
 }
 
-/// The `top.len()` indices of the largest values of `row` (the lower index first among equal
-/// values, by `f32::total_cmp`), in one pass: each index enters a sorted list of that many if it
+/// The (up to) `K` indices of the largest values of `row` (the lower index first among equal
+/// values, by `f32::total_cmp`), in one pass: each index enters a sorted list of `K` if it
 /// beats the last. A set that is unique under that total order, so it is the set a full sort or
 /// `select_nth_unstable_by` with the same comparator gives; those took a tenth of a merge.
-fn nearest_centroids<'t>(row: &[f32], top: &'t mut [usize]) -> &'t [usize] {
-    let want = top.len().min(row.len());
+fn nearest_centroids<'t, const K: usize>(row: &[f32], top: &'t mut [usize; K]) -> &'t [usize] {
+    let want = K.min(row.len());
     if want == 0 {
         return &[];
     }
@@ -444,15 +443,7 @@ fn nearest_centroids<'t>(row: &[f32], top: &'t mut [usize]) -> &'t [usize] {
         let b = v.to_bits() as i32;
         b ^ (((b >> 31) as u32) >> 1) as i32
     };
-    let mut keys = [i32::MIN; 8];
-    let keys = &mut keys[..want.min(8)];
-    if keys.len() < want {
-        // (Never in the gallery, which asks for 3; kept correct for any length.)
-        let mut order: Vec<usize> = (0..row.len()).collect();
-        order.select_nth_unstable_by(want - 1, |&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
-        top[..want].copy_from_slice(&order[..want]);
-        return &top[..want];
-    }
+    let mut keys = [i32::MIN; K];
     let mut held = 0;
     for (k, &v) in row.iter().enumerate() {
         let kv = key(v);
@@ -590,8 +581,14 @@ mod tests {
             ]), 1..40),
             want in 1usize..11,
         ) {
-            let mut top = vec![0usize; want];
-            let mut ours = nearest_centroids(&row, &mut top).to_vec();
+            let mut ours = match want {
+                1 => nearest_centroids(&row, &mut [0; 1]).to_vec(),
+                2 => nearest_centroids(&row, &mut [0; 2]).to_vec(),
+                3 => nearest_centroids(&row, &mut [0; 3]).to_vec(),
+                5 => nearest_centroids(&row, &mut [0; 5]).to_vec(),
+                _ => nearest_centroids(&row, &mut [0; 10]).to_vec(),
+            };
+            let want = if [1, 2, 3, 5].contains(&want) { want } else { 10 };
             let mut order: Vec<usize> = (0..row.len()).collect();
             let near = want.min(row.len());
             order.select_nth_unstable_by(near - 1, |&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
