@@ -307,7 +307,7 @@ impl Engine for BaselineGallery {
         let mut chunks = Vec::new();
         if req.galleries {
             self.publish();
-            let q = self.xcfg.quantize_f16;
+            let q = self.xcfg.precision;
             let to = req.to;
             let mut picked: Vec<(Tier, u64, usize)> = Vec::new();
             for (i, c) in self.clusters.iter().enumerate().filter(|(_, c)| c.published.born > 0) {

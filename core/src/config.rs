@@ -90,6 +90,32 @@ impl Profile {
     }
 }
 
+/// How offered vectors are encoded (`[exchange] precision`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// Full precision, as the paper's robots send them (4 bytes a value).
+    F32,
+    /// IEEE half precision (2 bytes a value).
+    F16,
+    /// *chosen* default: one byte a value, symmetric around zero with one f32 scale per vector
+    /// (the vector's largest magnitude maps to 127). A unit vector of 512 values moves by about
+    /// 1e-4 in cosine similarity; the measured scores moved by at most 0.001 (README, "The
+    /// exchange"), where 4 bits a value cost 0.01-0.015 strict CMC@1.
+    #[default]
+    I8,
+}
+
+impl Precision {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F16 => "f16",
+            Precision::I8 => "i8",
+        }
+    }
+}
+
 /// Which member the optimisation drops from a class over budget.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -323,9 +349,9 @@ pub struct ExchangeConfig {
     pub max_classes_per_offer: usize,
     /// At most this many unknowns in one offer (the oldest unsent first).
     pub max_unknowns_per_offer: usize,
-    /// *chosen*: quantise offered vectors to IEEE half precision (half the bytes; similarities
-    /// move by ~1e-3, and the measured scores did not move: README, "The exchange").
-    pub quantize_f16: bool,
+    /// How offered vectors (members, centroids, unknowns) are encoded; the receiver decodes,
+    /// validates and normalises them as it does its own observations.
+    pub precision: Precision,
     /// *chosen*: a class's new diverse members are offered once at least this share of its
     /// `k_share` most diverse are new to its peers (a material change, not the churn of one
     /// member in and out); 0: every new diverse member at the next offer.
@@ -343,7 +369,7 @@ impl Default for ExchangeConfig {
             k_share: 10,
             max_classes_per_offer: 256,
             max_unknowns_per_offer: 256,
-            quantize_f16: true,
+            precision: Precision::I8,
             republish_fraction: 0.5,
             max_aliases: 8192,
             max_seen: 262_144,

@@ -27,7 +27,7 @@ pub mod sample;
 pub mod synth;
 
 pub use baseline::BaselineGallery;
-pub use config::{BaselineConfig, ConfigErrors, EvictionRule, ExchangeConfig, GalleryConfig, Profile};
+pub use config::{BaselineConfig, ConfigErrors, EvictionRule, ExchangeConfig, GalleryConfig, Precision, Profile};
 pub use engine::{
     Alias, ClassMass, ClassView, Decision, Engine, GallerySnapshot, GalleryState, PeerMass, RestoreError,
     SnapshotClass, Stats,

@@ -6,6 +6,7 @@
 //! class it went into; a remote observation is taken once) and bounded (at most so many classes,
 //! members and unknowns are read from one offer, and the alias and seen tables have a capacity).
 
+use crate::config::Precision;
 use crate::ids::{ClassKey, RobotId, SimTime};
 use crate::sample::{Sample, SampleError, SampleMeta};
 use half::f16;
@@ -13,22 +14,42 @@ use half::slice::HalfFloatSliceExt;
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::hash::Hash;
 
-/// An offered vector, full precision or quantised to IEEE half precision.
+/// An offered vector: full precision, IEEE half precision, or one signed byte a value times a
+/// scale (value `i` is `values[i] as f32 * scale`).
 #[derive(Clone, Debug, PartialEq)]
 pub enum Embedding {
     F32(Vec<f32>),
     F16(Vec<f16>),
+    I8 { scale: f32, values: Vec<i8> },
 }
 
 impl Embedding {
-    pub fn encode(v: &[f32], quantize_f16: bool) -> Embedding {
-        if quantize_f16 {
-            let mut h = vec![f16::ZERO; v.len()];
-            h.convert_from_f32_slice(v);
-            Embedding::F16(h)
-        } else {
-            Embedding::F32(v.to_vec())
+    pub fn encode(v: &[f32], precision: Precision) -> Embedding {
+        match precision {
+            Precision::F32 => Embedding::F32(v.to_vec()),
+            Precision::F16 => {
+                let mut h = vec![f16::ZERO; v.len()];
+                h.convert_from_f32_slice(v);
+                Embedding::F16(h)
+            }
+            Precision::I8 => Embedding::quantize_i8(v),
         }
+    }
+
+    /// Symmetric 8-bit quantisation: the largest magnitude maps to 127, every value to the
+    /// nearest step. A vector with no finite nonzero magnitude gets scale 0 (it decodes to zeros,
+    /// which the receiver refuses, as it would refuse the vector itself).
+    fn quantize_i8(v: &[f32]) -> Embedding {
+        let max = v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+        if !(max.is_finite() && max > 0.0) {
+            return Embedding::I8 { scale: 0.0, values: vec![0; v.len()] };
+        }
+        let scale = max / 127.0;
+        let inv = 127.0 / max;
+        // `x * inv` is within [-127, 127] up to rounding, so the clamp only guards that rounding;
+        // NaN values (a vector with NaN and finite values) become 0.
+        let values = v.iter().map(|&x| (x * inv).round().clamp(-127.0, 127.0) as i8).collect();
+        Embedding::I8 { scale, values }
     }
 
     pub fn to_f32(&self) -> Vec<f32> {
@@ -48,6 +69,7 @@ impl Embedding {
                 out.resize(start + v.len(), 0.0);
                 v.convert_to_f32_slice(&mut out[start..]);
             }
+            Embedding::I8 { scale, values } => out.extend(values.iter().map(|&q| f32::from(q) * scale)),
         }
     }
 
@@ -55,6 +77,7 @@ impl Embedding {
         match self {
             Embedding::F32(v) => v.len(),
             Embedding::F16(v) => v.len(),
+            Embedding::I8 { values, .. } => values.len(),
         }
     }
 
@@ -67,6 +90,7 @@ impl Embedding {
         match self {
             Embedding::F32(v) => 4 * v.len(),
             Embedding::F16(v) => 2 * v.len(),
+            Embedding::I8 { values, .. } => values.len() + 4,
         }
     }
 }
@@ -446,7 +470,7 @@ mod tests {
             .filter(|x| !x.is_nan())
             .collect();
         v.extend([0.0, -0.0, 1.0, 65504.0, 65520.0, 1e-8, -6.0e-5, 0.000_061_035_156, f32::INFINITY, 0.1, 0.3]);
-        let encoded = Embedding::encode(&v, true);
+        let encoded = Embedding::encode(&v, Precision::F16);
         let Embedding::F16(h) = &encoded else { panic!("not f16") };
         for (x, y) in v.iter().zip(h) {
             assert_eq!(f16::from_f32(*x).to_bits(), y.to_bits(), "{x}");
@@ -460,19 +484,61 @@ mod tests {
         assert_eq!(out.len(), 1 + v.len());
     }
 
+    /// 8-bit quantisation: the largest magnitude is +-127 steps, every value decodes to within
+    /// half a step of itself, the sign is kept, and the payload is one byte a value plus the scale.
+    #[test]
+    fn i8_quantisation_is_within_half_a_step() {
+        let mut s = 0x2545_f491_4f6c_dd1du64;
+        for len in [1usize, 2, 7, 512, 1027] {
+            let v: Vec<f32> = (0..len)
+                .map(|_| {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.3
+                })
+                .collect();
+            let e = Embedding::encode(&v, Precision::I8);
+            let Embedding::I8 { scale, values } = &e else { panic!("not i8") };
+            let max = v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+            assert_eq!(*scale, max / 127.0);
+            assert!(values.iter().any(|q| q.unsigned_abs() == 127), "{len}");
+            assert_eq!(e.payload_bytes(), len + 4);
+            let d = e.to_f32();
+            assert_eq!(d.len(), len);
+            for (x, y) in v.iter().zip(&d) {
+                assert!((x - y).abs() <= scale * 0.5 * (1.0 + 1e-5), "{x} -> {y} (step {scale})");
+                assert!(x * y >= 0.0, "{x} -> {y}");
+            }
+        }
+        // A vector with no finite nonzero magnitude encodes as zeros at scale 0.
+        for v in [vec![0.0f32; 4], vec![f32::INFINITY, 1.0], vec![-0.0, 0.0]] {
+            let e = Embedding::encode(&v, Precision::I8);
+            assert_eq!(e, Embedding::I8 { scale: 0.0, values: vec![0; v.len()] });
+        }
+    }
+
     /// Decoding onto a buffer gives `to_sample`'s row; a bad sample leaves the buffer as it was.
     #[test]
     fn decode_onto_is_to_sample_and_refuses_in_place() {
         let mut rows = vec![7.0f32];
-        for e in [Embedding::F32(vec![3.0, 4.0, 0.0]), Embedding::encode(&[0.6, 0.8, 0.0], true)] {
+        let encoded = [Precision::F16, Precision::I8].map(|p| Embedding::encode(&[0.6, 0.8, 0.0], p));
+        for e in [Embedding::F32(vec![3.0, 4.0, 0.0])].into_iter().chain(encoded) {
             let s = shared(e);
             let start = rows.len();
             s.decode_onto(&mut rows, 3, 17).unwrap();
             assert_eq!(&rows[start..], s.to_sample(3, 17).unwrap().embedding());
         }
         let before = rows.clone();
-        for bad in [vec![f32::NAN, 1.0, 0.0], vec![0.0; 3], vec![1.0; 4]] {
-            let s = shared(Embedding::F32(bad));
+        let bad_i8 = [
+            Embedding::encode(&[0.0; 3], Precision::I8),
+            Embedding::encode(&[f32::INFINITY, 1.0, 0.0], Precision::I8),
+            Embedding::I8 { scale: f32::NAN, values: vec![1, 2, 3] },
+            Embedding::I8 { scale: 1.0, values: vec![1, 2, 3, 4] },
+        ];
+        let bad_f32 = [vec![f32::NAN, 1.0, 0.0], vec![0.0; 3], vec![1.0; 4]].map(Embedding::F32);
+        for bad in bad_f32.into_iter().chain(bad_i8) {
+            let s = shared(bad);
             assert_eq!(s.decode_onto(&mut rows, 3, 17).unwrap_err(), s.to_sample(3, 17).unwrap_err());
             assert_eq!(rows, before);
         }

@@ -53,6 +53,7 @@ fn embedding_to_wire(e: &core::Embedding) -> wire::Embedding {
     match e {
         core::Embedding::F32(v) => wire::Embedding::F32(v.clone()),
         core::Embedding::F16(v) => wire::Embedding::F16(v.iter().map(|x| x.to_bits()).collect()),
+        core::Embedding::I8 { scale, values } => wire::Embedding::I8 { scale: *scale, values: values.clone() },
     }
 }
 
@@ -60,6 +61,7 @@ fn embedding_from_wire(e: wire::Embedding) -> core::Embedding {
     match e {
         wire::Embedding::F32(v) => core::Embedding::F32(v),
         wire::Embedding::F16(v) => core::Embedding::F16(v.into_iter().map(half::f16::from_bits).collect()),
+        wire::Embedding::I8 { scale, values } => core::Embedding::I8 { scale, values },
     }
 }
 
@@ -288,16 +290,19 @@ mod tests {
             track: None,
         };
         let sample = core::SharedSample { meta, embedding: core::Embedding::F32(vec![1.0, 0.0]) };
+        let quantised =
+            core::SharedSample { meta, embedding: core::Embedding::I8 { scale: 0.25, values: vec![-3, 4] } };
+        let unknown = |stamp, sample| core::Chunk {
+            tier: core::Tier::Unknowns,
+            after: stamp - 1,
+            stamp,
+            item: core::Item::Unknown(sample),
+        };
         let offer = core::Offer {
             from: core::RobotId(2),
             created_at: core::SimTime(9),
             epoch: 5,
-            chunks: vec![core::Chunk {
-                tier: core::Tier::Unknowns,
-                after: 1,
-                stamp: 2,
-                item: core::Item::Unknown(sample),
-            }],
+            chunks: vec![unknown(2, sample), unknown(3, quantised)],
         };
         assert_eq!(offer_from_wire(offer_to_wire(&offer)), Some(offer.clone()));
         let mut bad = offer_to_wire(&offer);

@@ -54,11 +54,13 @@ pub struct Observation {
     pub embedding: Vec<f32>,
 }
 
-/// An offered vector: full precision, or IEEE half precision as raw bits.
+/// An offered vector: full precision, IEEE half precision as raw bits, or one signed byte a
+/// value times a scale (appended after the others: a compatible change).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Embedding {
     F32(Vec<f32>),
     F16(Vec<u16>),
+    I8 { scale: f32, values: Vec<i8> },
 }
 
 /// A class id: the robot that created it and its counter there.
@@ -515,6 +517,19 @@ mod tests {
         for m in msgs {
             assert_eq!(decode(&encode(&m)), Ok(m));
         }
+    }
+
+    /// The 8-bit vector is the third variant: its tag, the scale's four bytes, the length, then
+    /// one byte a value (two's complement); an old peer refuses it as a malformed message.
+    #[test]
+    fn i8_embeddings_have_golden_bytes_and_round_trip() {
+        let e = Embedding::I8 { scale: 0.5, values: vec![1, -1, 127, -127] };
+        let bytes = postcard::to_allocvec(&e).unwrap();
+        assert_eq!(bytes, [2, 0, 0, 0, 0x3f, 4, 0x01, 0xff, 0x7f, 0x81]);
+        assert_eq!(postcard::from_bytes::<Embedding>(&bytes).unwrap(), e);
+        let mut short = bytes.clone();
+        short.pop();
+        assert!(postcard::from_bytes::<Embedding>(&short).is_err());
     }
 
     /// Field and variant order are the protocol: these bytes change only with WIRE_VERSION.

@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use std::io::Write;
 use std::path::PathBuf;
-use swarm_reid_core::Strategy;
+use swarm_reid_core::{Precision, Strategy};
 
 #[derive(Debug, Parser)]
 #[command(name = "swarm-sim", version, about = "Swarm-ReID simulator and experiment harness")]
@@ -214,9 +214,9 @@ pub struct RunArgs {
     /// Link capacity for offers in bytes/s per direction, or "unlimited".
     #[arg(long)]
     pub capacity: Option<String>,
-    /// Quantise offers to f16.
-    #[arg(long)]
-    pub f16: bool,
+    /// How offered vectors are encoded: f32, f16 or i8 (the default: [exchange] precision).
+    #[arg(long, value_parser = parse_precision)]
+    pub precision: Option<Precision>,
     #[arg(long)]
     pub json: bool,
 }
@@ -429,8 +429,8 @@ pub fn run_config(args: &RunArgs) -> anyhow::Result<RunConfig> {
     if let Some(l) = args.loss {
         cfg.radio.packet_loss = l;
     }
-    if args.f16 {
-        cfg.exchange.quantize_f16 = true;
+    if let Some(p) = args.precision {
+        cfg.exchange.precision = p;
     }
     if let Err(e) = cfg.validate() {
         bad.extend(e.0);
@@ -713,6 +713,14 @@ fn oracle_cmd(args: OracleArgs) -> anyhow::Result<()> {
 
 /// A flag that takes a number or one word for "no limit" (`None`); anything else is named in
 /// `bad`.
+/// `--precision`: the names `[exchange] precision` takes in a config.
+fn parse_precision(v: &str) -> Result<Precision, String> {
+    [Precision::F32, Precision::F16, Precision::I8]
+        .into_iter()
+        .find(|p| p.as_str() == v)
+        .ok_or_else(|| format!("{v:?} is not a precision (f32, f16 or i8)"))
+}
+
 fn number_or_word(flag: &str, v: &str, unit: &str, word: &str, bad: &mut Vec<String>) -> Option<f64> {
     if v == word {
         return None;

@@ -2,7 +2,7 @@
 
 use crate::fleet::{MeetingRecord, SocketStats};
 use serde::{Deserialize, Serialize};
-use swarm_reid_core::Strategy;
+use swarm_reid_core::{Precision, Strategy};
 
 /// One point of the accuracy-over-time curves.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -38,8 +38,8 @@ pub struct RunReport {
     pub behaviour: String,
     pub radius: Option<f64>,
     pub optimize: bool,
-    /// Offers quantised to f16.
-    pub f16: bool,
+    /// How offered vectors were encoded.
+    pub precision: Precision,
     /// Packet loss of the radio.
     pub loss: f64,
     /// Link capacity of the radio (bytes/s; `None`: unlimited).

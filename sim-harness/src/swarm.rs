@@ -174,7 +174,7 @@ pub fn drive_planned(
         behaviour: cfg.world.behaviour.as_str().to_string(),
         radius: cfg.radio.radius_m,
         optimize: cfg.gallery.optimize,
-        f16: cfg.exchange.quantize_f16,
+        precision: cfg.exchange.precision,
         loss: cfg.radio.packet_loss,
         capacity: cfg.radio.link_bytes_per_sec,
         partition: cfg.radio.partition,

@@ -146,7 +146,7 @@ fn experiment_outputs_are_complete_and_rows_repeat() {
     a.gallery.optimize = false;
     // The paper's radio and offers (the grids' runs): no capacity limit, f32.
     a.radio.link_bytes_per_sec = None;
-    a.exchange.quantize_f16 = false;
+    a.exchange.precision = swarm_reid_core::Precision::F32;
     let b = RunConfig { method: swarm_reid_sim::replay::Method::Baseline, ..a.clone() };
     // And one of the bandwidth grid: a slow link.
     let mut slow = a.clone();

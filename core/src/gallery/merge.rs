@@ -74,10 +74,8 @@ impl SwarmReidGallery {
             let mut after = base;
             let own = self.unknowns.iter().filter(|u| u.2 > base && u.1.origin == self.robot);
             for (x, meta, seq) in own.take(self.xcfg.max_unknowns_per_offer) {
-                let item = Item::Unknown(SharedSample {
-                    meta: *meta,
-                    embedding: Embedding::encode(x, self.xcfg.quantize_f16),
-                });
+                let item =
+                    Item::Unknown(SharedSample { meta: *meta, embedding: Embedding::encode(x, self.xcfg.precision) });
                 chunks.push(Chunk { tier: Tier::Unknowns, after, stamp: seq, item });
                 after = seq;
             }
@@ -293,7 +291,7 @@ impl SwarmReidGallery {
 
     /// Class `class` with the members `picked` (indices), with its centroid if `whole`.
     fn summary(&self, class: &Class, picked: &[usize], whole: bool) -> ClassSummary {
-        let q = self.xcfg.quantize_f16;
+        let q = self.xcfg.precision;
         let members = picked
             .iter()
             .map(|&m| SharedSample { meta: class.metas()[m], embedding: Embedding::encode(class.member(m), q) })

@@ -3,6 +3,7 @@
 #![allow(clippy::explicit_counter_loop)] // ids counted by hand read clearer here
 
 use super::*;
+use crate::config::Precision;
 use crate::kernels;
 use crate::offer::{Chunk, ClassSummary, Embedding, Item, SharedSample, Tier};
 use crate::sample::RejectReason;
@@ -350,30 +351,40 @@ fn invalid_remote_samples_are_refused_and_counted() {
     assert_eq!(b.snapshot().samples(), 4);
 }
 
+/// Quantised offers decode close to the sender's rows: within half a step after the receiver's
+/// normalisation (f16: 2^-11 relative; i8: the vector's largest magnitude / 254, here <= 0.004).
 #[test]
-fn f16_offers_round_trip_closely() {
-    let mut a = SwarmReidGallery::new(
-        RobotId(1),
-        4,
-        small_cfg(),
-        ExchangeConfig { quantize_f16: true, ..ExchangeConfig::default() },
-    );
-    two_people(&mut a);
-    let offer = offer_all(&mut a);
-    assert!(matches!(offer.classes().next().unwrap().centroid, Embedding::F16(_)));
-    // Without the optimisation every member is taken (no diversity gate).
-    let plain = GalleryConfig { optimize: false, ..small_cfg() };
-    let mut b = SwarmReidGallery::new(RobotId(2), 4, plain, ExchangeConfig::default());
-    b.merge(SimTime(1), &offer);
-    let sa = a.snapshot();
-    let sb = b.snapshot();
-    assert_eq!(sb.samples(), sa.samples());
-    for (ca, cb) in sa.classes.iter().zip(&sb.classes) {
-        for (mb, yb) in cb.members.iter().zip(cb.embeddings.chunks_exact(4)) {
-            let ma = ca.members.iter().position(|m| m.id == mb.id).unwrap();
-            let xa = &ca.embeddings[ma * 4..ma * 4 + 4];
-            assert!(xa.iter().zip(yb).all(|(x, y)| (x - y).abs() < 1e-3), "{xa:?} vs {yb:?}");
+fn quantised_offers_round_trip_closely() {
+    for (precision, tol) in [(Precision::F16, 1e-3f32), (Precision::I8, 5e-3)] {
+        let mut a = SwarmReidGallery::new(
+            RobotId(1),
+            4,
+            small_cfg(),
+            ExchangeConfig { precision, ..ExchangeConfig::default() },
+        );
+        two_people(&mut a);
+        let offer = offer_all(&mut a);
+        let centroid = &offer.classes().next().unwrap().centroid;
+        match precision {
+            Precision::F16 => assert!(matches!(centroid, Embedding::F16(_))),
+            _ => assert!(matches!(centroid, Embedding::I8 { .. })),
         }
+        // Without the optimisation every member is taken (no diversity gate).
+        let plain = GalleryConfig { optimize: false, ..small_cfg() };
+        let mut b = SwarmReidGallery::new(RobotId(2), 4, plain, ExchangeConfig::default());
+        b.merge(SimTime(1), &offer);
+        let sa = a.snapshot();
+        let sb = b.snapshot();
+        assert_eq!(sb.samples(), sa.samples(), "{precision:?}");
+        let mut worst = 0.0f32;
+        for (ca, cb) in sa.classes.iter().zip(&sb.classes) {
+            for (mb, yb) in cb.members.iter().zip(cb.embeddings.chunks_exact(4)) {
+                let ma = ca.members.iter().position(|m| m.id == mb.id).unwrap();
+                let xa = &ca.embeddings[ma * 4..ma * 4 + 4];
+                worst = xa.iter().zip(yb).fold(worst, |w, (x, y)| w.max((x - y).abs()));
+            }
+        }
+        assert!(worst < tol && worst > 0.0, "{precision:?}: {worst}");
     }
 }
 

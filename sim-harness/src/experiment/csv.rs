@@ -29,7 +29,7 @@ struct Row<'a> {
     /// Metres; "inf" for a radio without a range limit.
     radius: Option<String>,
     optimize: bool,
-    f16: bool,
+    precision: &'static str,
     seed: u64,
     loss: f64,
     cmc1: f64,
@@ -73,7 +73,7 @@ impl<'a> Row<'a> {
             comm: r.comm,
             radius: (r.comm != Strategy::None).then(|| r.radius.map_or("inf".into(), |v| v.to_string())),
             optimize: r.optimize,
-            f16: r.f16,
+            precision: r.precision.as_str(),
             seed: r.seed,
             loss: r.loss,
             cmc1: r6(r.cmc1),

@@ -8,7 +8,7 @@ use crate::report::RunReport;
 use crate::svg;
 use std::collections::BTreeMap;
 use std::path::Path;
-use swarm_reid_core::Strategy;
+use swarm_reid_core::{Precision, Strategy};
 
 /// Strict CMC@1 against link capacity (the bandwidth grid), one line per radius; unlimited is
 /// drawn at 10^8 B/s.
@@ -24,7 +24,7 @@ fn capacity_figure(dir: &Path, reports: &[RunReport]) -> std::io::Result<()> {
                 && r.comm == Strategy::Both
                 && r.behaviour == "random-walk"
                 && !r.optimize
-                && !r.f16
+                && r.precision == Precision::F32
                 && r.loss == 0.0
                 && r.radius == Some(radius)
         }) {

@@ -24,7 +24,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use swarm_reid_core::Strategy;
+use swarm_reid_core::{Precision, Strategy};
 
 /// Which grid to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
@@ -52,7 +52,7 @@ fn base(people: usize, robots: usize, obstacles: bool, duration: f64, seed: u64)
     // The paper's radio has no capacity limit (only the bandwidth grid sets one), and its
     // offers are full precision (Table IV's f16 row is the variant).
     c.radio.link_bytes_per_sec = None;
-    c.exchange.quantize_f16 = false;
+    c.exchange.precision = Precision::F32;
     c.world.people = people;
     c.world.robots = robots;
     c.world.obstacles = obstacles;
@@ -134,7 +134,7 @@ pub fn grid(kind: Grid, seeds: u64) -> Vec<RunConfig> {
                 runs.push(variant(&b, Method::SwarmReid, Behaviour::RandomWalk, Strategy::Unknowns, r, false));
                 runs.push(variant(&b, Method::SwarmReid, Behaviour::RandomWalk, Strategy::Both, r, true));
                 let mut f16 = variant(&b, Method::SwarmReid, Behaviour::RandomWalk, Strategy::Both, r, false);
-                f16.exchange.quantize_f16 = true;
+                f16.exchange.precision = Precision::F16;
                 runs.push(f16);
             }
         }

@@ -13,7 +13,7 @@
 use crate::report::RunReport;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use swarm_reid_core::Strategy;
+use swarm_reid_core::{Precision, Strategy};
 
 /// One side of a comparison: a method and an exchange setting.
 #[derive(Clone, Copy, Debug)]
@@ -23,14 +23,14 @@ struct Side {
     /// Ignored without communication.
     radius: f64,
     optimize: bool,
-    f16: bool,
+    precision: Precision,
     loss: f64,
     /// Bytes/s; `None`: unlimited.
     capacity: Option<f64>,
 }
 
 const fn side(method: &'static str, comm: Strategy, radius: f64) -> Side {
-    Side { method, comm, radius, optimize: false, f16: false, loss: 0.0, capacity: None }
+    Side { method, comm, radius, optimize: false, precision: Precision::F32, loss: 0.0, capacity: None }
 }
 
 impl Side {
@@ -39,7 +39,7 @@ impl Side {
             && r.comm == self.comm
             && (self.comm == Strategy::None || r.radius == Some(self.radius))
             && r.optimize == self.optimize
-            && r.f16 == self.f16
+            && r.precision == self.precision
             && r.loss == self.loss
             && r.capacity == self.capacity
     }
@@ -140,7 +140,7 @@ pub(crate) fn section(reports: &[&RunReport]) -> String {
         radii.iter().map(|&r| (a(r), b(r))).collect()
     };
     let opt = |r: f64| Side { optimize: true, ..side(SR, Both, r) };
-    let f16 = |r: f64| Side { f16: true, ..side(SR, Both, r) };
+    let f16 = |r: f64| Side { precision: Precision::F16, ..side(SR, Both, r) };
     // (what, finding, the run pairs of one world that compare)
     type Row = (String, &'static str, Vec<(Side, Side)>);
     let mut rows: Vec<Row> = Vec::new();
@@ -259,7 +259,7 @@ fn factors(reports: &[&RunReport]) -> String {
     let plain = |r: &&&RunReport| {
         r.behaviour == "random-walk"
             && !r.optimize
-            && !r.f16
+            && r.precision == Precision::F32
             && r.loss == 0.0
             && r.capacity.is_none()
             && matches!(r.comm, Strategy::None | Strategy::Both)

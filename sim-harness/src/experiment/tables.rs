@@ -5,7 +5,7 @@ use super::RADII;
 use crate::report::RunReport;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use swarm_reid_core::Strategy;
+use swarm_reid_core::{Precision, Strategy};
 
 /// Means over runs. The torchreid-style figures are means over the runs in which some robot had
 /// a query left to score (`scored`), as within a run they are means over such robots; the strict
@@ -117,15 +117,15 @@ pub fn tables(reports: &[RunReport]) -> String {
     let kept: Vec<&RunReport> = reports.iter().collect();
     let reports: Vec<&RunReport> = reports.iter().filter(|r| r.capacity.is_none()).collect();
     let reports = &reports[..];
-    for r in reports.iter().filter(|r| r.loss > 0.0 || r.f16) {
-        if r.f16 {
+    for r in reports.iter().filter(|r| r.loss > 0.0 || r.precision == Precision::F16) {
+        if r.precision == Precision::F16 {
             t4.entry("Comm Both, f16 offers").or_default().add(r);
         }
         if r.loss > 0.0 {
             loss.entry((r.method.as_str(), (r.loss * 100.0).round() as u64)).or_default().add(r);
         }
     }
-    for r in reports.iter().filter(|r| r.loss == 0.0 && !r.f16) {
+    for r in reports.iter().filter(|r| r.loss == 0.0 && r.precision == Precision::F32) {
         if r.comm == Strategy::Both && r.radius == Some(10.0) && r.behaviour == "random-walk" && !r.optimize {
             loss.entry((r.method.as_str(), 0)).or_default().add(r);
         }
