@@ -89,7 +89,7 @@ impl Class {
 
     /// The members the storage has room for. Read from a per-member vector, not kept aside:
     /// a clone's vectors have no more room than their length, and this stays true of it.
-    fn room(&self) -> usize {
+    pub(super) fn room(&self) -> usize {
         self.weights.capacity()
     }
 
@@ -509,8 +509,16 @@ impl Gram {
 /// (the unnormalised class probability, shifted so it cannot overflow), `n x stride`
 /// row-major. Column `k` is valid for the version of class k's centroid in `col_version`; a
 /// row pushed without a seed is invalid until the next refresh.
+///
+/// Only the eviction rule reads it, so a class keeps none until its first eviction
+/// ([`OtherCache::activate`]): most classes never exceed their budget (every class a swarm
+/// passes around, the classes of a run without the optimisation), and the cache is the largest
+/// per-member item (`stride x 12` bytes, about 2 kB with 160 classes). The first refresh
+/// recomputes every column anyway (all are stale until then), so the decisions are the same.
 #[derive(Clone, Debug, Default)]
 pub(crate) struct OtherCache {
+    /// Rows are kept (from the first eviction on).
+    pub active: bool,
     pub stride: usize,
     pub sims: Vec<f32>,
     pub exps: Vec<f64>,
@@ -521,6 +529,9 @@ pub(crate) struct OtherCache {
 impl OtherCache {
     /// Room for `rows` rows at the current stride (a wider stride keeps the room).
     fn reserve_rows(&mut self, rows: usize) {
+        if !self.active {
+            return;
+        }
         let want = rows * self.stride;
         self.sims.reserve_exact(want.saturating_sub(self.sims.len()));
         self.exps.reserve_exact(want.saturating_sub(self.exps.len()));
@@ -528,12 +539,18 @@ impl OtherCache {
     }
 
     fn push_row(&mut self) {
+        if !self.active {
+            return;
+        }
         self.sims.resize(self.sims.len() + self.stride, 0.0);
         self.exps.resize(self.exps.len() + self.stride, 0.0);
         self.row_valid.push(false);
     }
 
     fn swap_remove_row(&mut self, m: usize) {
+        if !self.active {
+            return;
+        }
         let n = self.row_valid.len();
         let last = n - 1;
         let s = self.stride;
@@ -544,6 +561,18 @@ impl OtherCache {
         self.sims.truncate(last * s);
         self.exps.truncate(last * s);
         self.row_valid.swap_remove(m);
+    }
+
+    /// Start keeping rows, for a class of `rows` members with room for `room`: every row is
+    /// valid and every column stale (it has none yet), so the next refresh computes each entry
+    /// in one product, as a refresh of a cache kept from the start would (its columns were all
+    /// stale until its first refresh, and the rows' seeds overwritten).
+    pub fn activate(&mut self, rows: usize, room: usize) {
+        if self.active {
+            return;
+        }
+        *self = OtherCache { active: true, row_valid: Vec::with_capacity(room.max(rows)), ..OtherCache::default() };
+        self.row_valid.resize(rows, true);
     }
 
     /// Make room for `classes` columns (new columns are stale).
@@ -576,6 +605,9 @@ impl OtherCache {
     /// classification computed them): valid for every column whose version is current, and the
     /// stale ones are recomputed for all rows at the next refresh anyway.
     pub fn seed_last(&mut self, sims: &[f32], own: usize, inv_nu: f64) {
+        if !self.active {
+            return;
+        }
         self.reserve_columns(sims.len());
         let s = self.stride;
         let r = self.row_valid.len() - 1;

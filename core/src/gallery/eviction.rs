@@ -312,8 +312,9 @@ impl SwarmReidGallery {
         let inv_nu = 1.0 / f64::from(self.cfg.nu);
         let versions: Vec<u64> = self.classes.iter().map(|c| c.version).collect();
         let class = &mut self.classes[i];
+        let (n, room) = (class.len(), class.room());
+        class.cache.activate(n, room);
         class.cache.reserve_columns(n_classes);
-        let n = class.len();
         let invalid: Vec<usize> = (0..n).filter(|&m| !class.cache.row_valid[m]).collect();
         if !invalid.is_empty() {
             let rows: Vec<f32> = invalid.iter().flat_map(|&m| class.member(m).iter().copied()).collect();

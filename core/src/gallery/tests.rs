@@ -279,6 +279,54 @@ fn eviction_matches_the_literal_rule() {
     }
 }
 
+/// A class keeps no eviction cache until its first eviction; from then on a row per member,
+/// each entry its similarity to the other centroid (and the shifted exponential of it), the
+/// own column's exponential 0; a member pushed without a seed is filled at the next refresh.
+#[test]
+fn the_eviction_cache_is_kept_from_a_class_s_first_eviction() {
+    let dim = 8;
+    let cfg = GalleryConfig { memory_per_class: 50, ..GalleryConfig::default() };
+    let mut g = SwarmReidGallery::new(RobotId(1), dim, cfg, ExchangeConfig::default());
+    let member = |c: usize, m: u64| {
+        let mut v: Vec<f32> = (0..dim).map(|j| if j == c { 1.0 } else { 0.1 * ((j as u64 + m) % 5) as f32 }).collect();
+        kernels::normalize(&mut v);
+        v
+    };
+    for c in 0..3u32 {
+        let key = ClassKey { origin: RobotId(1), counter: c };
+        let i = g.new_class(key, key);
+        let data: Vec<f32> = (0..6).flat_map(|m| member(c as usize, m)).collect();
+        let metas: Vec<SampleMeta> = (0..6).map(|m| meta(u64::from(c) * 100 + m, 1, 17)).collect();
+        g.extend_class(i, &data, &metas, None, false);
+    }
+    assert!(g.classes.iter().all(|c| !c.cache.active && c.cache.sims.is_empty() && c.cache.row_valid.is_empty()));
+    let check = |g: &SwarmReidGallery| {
+        let (class, inv_nu) = (&g.classes[1], 1.0 / f64::from(g.cfg.nu));
+        let cache = &class.cache;
+        assert!(cache.active);
+        assert_eq!(cache.row_valid, vec![true; class.len()]);
+        for m in 0..class.len() {
+            for k in 0..3 {
+                let (s, e) = (cache.sims[m * cache.stride + k], cache.exps[m * cache.stride + k]);
+                if k == 1 {
+                    assert_eq!(e, 0.0);
+                } else {
+                    assert_eq!(s, kernels::dot(class.member(m), g.classes[k].centroid()), "member {m}, class {k}");
+                    assert_eq!(e, super::class::shifted_exp(s, inv_nu));
+                }
+            }
+        }
+    };
+    g.eviction_victim(1);
+    check(&g);
+    assert!(!g.classes[0].cache.active && !g.classes[2].cache.active);
+    // A member pushed without a seed (as merges push them): its row waits for the next refresh.
+    g.extend_class(1, &member(1, 9), &[meta(999, 2, 17)], None, false);
+    assert_eq!(g.classes[1].cache.row_valid.last(), Some(&false));
+    g.eviction_victim(1);
+    check(&g);
+}
+
 fn offer_all(g: &mut SwarmReidGallery) -> Offer {
     g.offer(SimTime(1000), &OfferRequest::all(true, true))
 }
