@@ -531,7 +531,7 @@ impl Engine for BaselineGallery {
                 return Err(bad(format!("{} members but {} values", c.members.len(), c.embeddings.len())));
             }
             for (row, meta) in c.embeddings.chunks_exact(d).zip(&c.members) {
-                let s = Sample::new(row.to_vec(), *meta, d, self.cfg.joints_total)
+                let s = Sample::restored(row.to_vec(), *meta, d, self.cfg.joints_total)
                     .map_err(|e| bad(format!("member {:?}: {e}", meta.id)))?;
                 let (x, meta) = s.into_parts();
                 // The relaying peer is not kept: its origin is the best guess of who has it.

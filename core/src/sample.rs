@@ -90,6 +90,10 @@ pub struct Observation {
     pub meta: SampleMeta,
 }
 
+/// How far from 1 the norm of a restored row may be for it to be kept as it was (a row
+/// normalised in f32 is within a few 1e-8).
+pub const RESTORED_NORM_SLACK: f64 = 1e-6;
+
 /// A validated sample: finite, unit L2 norm, of the gallery's dimension.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Sample {
@@ -101,6 +105,25 @@ impl Sample {
     /// Validate and L2-normalise. `dim` is the gallery's embedding dimension and `joints_total`
     /// the skeleton's joint count J (17 for COCO keypoints).
     pub fn new(mut embedding: Vec<f32>, meta: SampleMeta, dim: usize, joints_total: u8) -> Result<Sample, SampleError> {
+        Sample::validate_in_place(&mut embedding, &meta, dim, joints_total)?;
+        Ok(Sample { embedding, meta })
+    }
+
+    /// A row read back from a snapshot: [`Sample::new`]'s checks, but a row that is unit norm
+    /// already (within [`RESTORED_NORM_SLACK`]) is kept bit for bit. Normalising is not
+    /// idempotent in floating point: a stored row normalised again can move by an ulp (rows
+    /// decoded from 8-bit offers, multiples of one step, often do), and a resumed robot must
+    /// hold what it wrote. Any other row is normalised.
+    pub fn restored(
+        mut embedding: Vec<f32>,
+        meta: SampleMeta,
+        dim: usize,
+        joints_total: u8,
+    ) -> Result<Sample, SampleError> {
+        let unit = embedding.len() == dim && (kernels::norm_f64(&embedding) - 1.0).abs() <= RESTORED_NORM_SLACK;
+        if unit && meta.joints_visible <= joints_total {
+            return Ok(Sample { embedding, meta });
+        }
         Sample::validate_in_place(&mut embedding, &meta, dim, joints_total)?;
         Ok(Sample { embedding, meta })
     }
@@ -148,5 +171,61 @@ impl Sample {
 
     pub fn into_parts(self) -> (Vec<f32>, SampleMeta) {
         (self.embedding, self.meta)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Precision;
+    use crate::offer::Embedding;
+
+    fn meta(joints: u8) -> SampleMeta {
+        SampleMeta {
+            id: ObservationId(1),
+            origin: RobotId(0),
+            joints_visible: joints,
+            observed_at: SimTime(0),
+            track: None,
+        }
+    }
+
+    /// A stored row comes back bit for bit, where normalising it again would move some
+    /// (rows decoded from 8-bit offers); any other row is checked and normalised as `new` does.
+    #[test]
+    fn a_restored_row_is_kept_as_stored() {
+        let mut s = 0x853c_49e6_748f_ea9bu64;
+        let mut moved = 0;
+        // Short rows move more often (3 in 200 at 8 values): the test takes both lengths.
+        for dim in [8usize, 512] {
+            for _ in 0..200 {
+                let raw: Vec<f32> = (0..dim)
+                    .map(|_| {
+                        s ^= s << 13;
+                        s ^= s >> 7;
+                        s ^= s << 17;
+                        (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+                    })
+                    .collect();
+                let decoded = Embedding::encode(&raw, Precision::I8).to_f32();
+                let stored = Sample::new(decoded, meta(17), dim, 17).unwrap().into_parts().0;
+                let back = Sample::restored(stored.clone(), meta(17), dim, 17).unwrap();
+                assert_eq!(back.embedding(), &stored[..]);
+                moved +=
+                    usize::from(Sample::new(stored.clone(), meta(17), dim, 17).unwrap().embedding() != &stored[..]);
+            }
+        }
+        assert!(moved > 0, "normalising twice moved no row: the case this guards against is gone");
+        let long = vec![3.0f32, 4.0];
+        let want = Sample::new(long.clone(), meta(9), 2, 17).unwrap();
+        assert_eq!(Sample::restored(long, meta(9), 2, 17).unwrap().embedding(), want.embedding());
+        for (bad, joints) in
+            [(vec![f32::NAN, 1.0], 9), (vec![0.0, 0.0], 9), (vec![1.0, 0.0, 0.0], 9), (vec![1.0, 0.0], 18)]
+        {
+            assert_eq!(
+                Sample::restored(bad.clone(), meta(joints), 2, 17).unwrap_err(),
+                Sample::new(bad, meta(joints), 2, 17).unwrap_err()
+            );
+        }
     }
 }

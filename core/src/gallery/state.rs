@@ -90,7 +90,7 @@ impl SwarmReidGallery {
             }
             let mut rows = Vec::with_capacity(c.embeddings.len());
             for (row, meta) in c.embeddings.chunks_exact(self.dim).zip(&c.members) {
-                let s = Sample::new(row.to_vec(), *meta, self.dim, self.cfg.joints_total)
+                let s = Sample::restored(row.to_vec(), *meta, self.dim, self.cfg.joints_total)
                     .map_err(|e| bad(format!("member {:?}: {e}", meta.id)))?;
                 rows.extend_from_slice(s.embedding());
             }
@@ -98,7 +98,7 @@ impl SwarmReidGallery {
         }
         let mut pending = Vec::with_capacity(state.pending.len());
         for o in &state.pending {
-            let s = Sample::new(o.embedding.clone(), o.meta, self.dim, self.cfg.joints_total).map_err(|e| {
+            let s = Sample::restored(o.embedding.clone(), o.meta, self.dim, self.cfg.joints_total).map_err(|e| {
                 RestoreError::BadClass { class: "pending".into(), reason: format!("sample {:?}: {e}", o.meta.id) }
             })?;
             pending.push(s);
