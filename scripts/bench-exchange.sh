@@ -80,9 +80,9 @@ for (ro, pe) in [(4, 25), (8, 50)]:
                      f"1/{m('base','bytes_per_meeting') / max(m('head','bytes_per_meeting'), 1):.1f} | "
                      f"{m('base','strict_cmc1'):.3f} / {m('head','strict_cmc1'):.3f} | {m('base','strict_map'):.3f} / {m('head','strict_map'):.3f} |")
 med = lambda w, k: statistics.median(s[k] for s in speed if s["which"] == w)
-lines += ["", f"8 x 50, 20 min, 10 m, seed 1 (median of 3): base {med('base','wall'):.1f} s / {med('base','rss_mb'):.0f} MB, "
-          f"head {med('head','wall'):.1f} s / {med('head','rss_mb'):.0f} MB: {med('base','wall') / med('head','wall'):.2f}x faster", "",
-          "| scale (head) | wall s | peak RSS MB | bytes/meeting |", "|---|---|---|---|"]
+lines += ["", f"8 x 50, 20 min, 10 m, seed 1 (median of 3): base {med('base','wall'):.1f} s / {med('base','rss_mb'):.0f} MiB, "
+          f"head {med('head','wall'):.1f} s / {med('head','rss_mb'):.0f} MiB: {med('base','wall') / med('head','wall'):.2f}x faster", "",
+          "| scale (head) | wall s | peak RSS MiB | bytes/meeting |", "|---|---|---|---|"]
 for s, name in zip(scale, ["4 x 25", "8 x 50", "16 x 100 (40 x 40 m)"]):
     lines.append(f"| {name} | {s['wall']:.1f} | {s['rss_mb']:.0f} | {s['bytes_per_meeting']:.0f} |")
 text = "\n".join(lines) + "\n"
