@@ -111,6 +111,29 @@ fn bad_run_values_are_all_named() {
         .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("moonwalk"));
+    // A precision that does not exist, by flag or in a config (and the old f16 switch, which
+    // `precision` replaced), gets one line naming what does.
+    let o = Command::new(env!("CARGO_BIN_EXE_swarm-sim"))
+        .args(["run", "--inprocess", "--precision", "i4"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("f32, f16 or i8"));
+    let dir = tempfile::tempdir().unwrap();
+    for (text, named) in
+        [("[exchange]\nprecision = \"i4\"\n", "`i8`"), ("[exchange]\nquantize_f16 = true\n", "`precision`")]
+    {
+        let p = dir.path().join("run.toml");
+        std::fs::write(&p, text).unwrap();
+        let o = Command::new(env!("CARGO_BIN_EXE_swarm-sim"))
+            .args(["run", "--inprocess", "--config"])
+            .arg(&p)
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(e.contains(named) && e.trim().lines().count() == 1, "{e}");
+    }
 }
 
 #[test]
@@ -137,6 +160,7 @@ fn run_json_has_the_promised_fields() {
     ] {
         assert!(v.get(k).is_some(), "missing {k}");
     }
+    assert_eq!(v["precision"], "i8", "offers are 8-bit by default");
 }
 
 #[test]
