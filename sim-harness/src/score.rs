@@ -160,12 +160,22 @@ pub struct Gathered {
     galleries: Vec<LabelledGallery>,
     /// Per gallery, its rows' places in the block (empty for a gallery scored alone).
     maps: Vec<Vec<u32>>,
+    /// Every gallery scored alone, with no block.
+    solo: bool,
 }
 
 impl Gathered {
+    /// Galleries that share no sample (robots that do not communicate): each is scored alone,
+    /// for the same bits, without the block's copy, its fingerprints and the per-gallery
+    /// gather of similarities from the block's product (15-20% of a run without
+    /// communication, where every row is distinct).
+    pub fn solo() -> Gathered {
+        Gathered { solo: true, ..Gathered::default() }
+    }
+
     /// Ranked from the block (else scored alone).
     fn shared(&self, g: &LabelledGallery) -> bool {
-        self.dim > 0 && g.len() > swarm_reid_core::kernels::THIN && g.dim == self.dim
+        !self.solo && self.dim > 0 && g.len() > swarm_reid_core::kernels::THIN && g.dim == self.dim
     }
 
     /// The next robot's gallery.
@@ -513,6 +523,13 @@ mod tests {
             assert_eq!(&alone, t);
         }
         assert!(together[0].evaluated > 100 && together[0].per_query.iter().any(|o| o.hit()));
+        // Scored alone, without the block: the same scores, and no row copied.
+        let mut solo = Gathered::solo();
+        for g in galleries.clone() {
+            solo.add(g);
+        }
+        assert!(solo.rows.is_empty() && solo.galleries()[0].features.len() == 300 * dim);
+        assert_eq!(solo.evaluate(&queries, &labels), together);
     }
 
     #[test]

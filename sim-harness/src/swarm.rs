@@ -7,7 +7,7 @@ use crate::report::{CurvePoint, Initialising, RunReport};
 use crate::run_config::RunConfig;
 use crate::score::{self, Query, QueryPlan, Truth};
 use crate::world::World;
-use swarm_reid_core::Pose;
+use swarm_reid_core::{Pose, Strategy};
 
 /// Where a run is, for a progress line.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -59,10 +59,15 @@ pub fn run_sockets(
 }
 
 /// Every robot's gallery, labelled and gathered for scoring one robot at a time; the snapshots
-/// keep their members (for [`score::swarm_id_agreement`]), not their rows.
-fn gather(fleet: &mut dyn Fleet, truth: &Truth) -> (Vec<swarm_reid_core::GallerySnapshot>, score::Gathered) {
+/// keep their members (for [`score::swarm_id_agreement`]), not their rows. `solo` for robots
+/// that share no sample (no communication).
+fn gather(
+    fleet: &mut dyn Fleet,
+    truth: &Truth,
+    solo: bool,
+) -> (Vec<swarm_reid_core::GallerySnapshot>, score::Gathered) {
     let mut snaps = Vec::new();
-    let mut gathered = score::Gathered::default();
+    let mut gathered = if solo { score::Gathered::solo() } else { score::Gathered::default() };
     fleet.each_snapshot(&mut |mut s| {
         gathered.add(score::label(&mut s, truth));
         snaps.push(s);
@@ -118,7 +123,7 @@ pub fn drive_planned(
         }
         meetings.extend(fleet.step(now, robot_steps));
         if step % eval_every == 0 && step < steps {
-            let (snaps, gathered) = gather(fleet, &truth);
+            let (snaps, gathered) = gather(fleet, &truth, cfg.strategy == Strategy::None);
             let agreement = score::swarm_id_agreement(&snaps, gathered.galleries());
             let seen: Vec<&Query> = queries.iter().filter(|q| q.at <= now).collect();
             let stride = seen.len().div_ceil(cfg.curve_queries).max(1);
@@ -148,7 +153,7 @@ pub fn drive_planned(
     meetings.extend(fleet.close(end));
     meetings.sort_by(|x, y| x.started.total_cmp(&y.started).then((x.a, x.b).cmp(&(y.a, y.b))));
     let final_q: Vec<&Query> = queries.iter().collect();
-    let (snaps, gathered) = gather(fleet, &truth);
+    let (snaps, gathered) = gather(fleet, &truth, cfg.strategy == Strategy::None);
     let agreement = score::swarm_id_agreement(&snaps, gathered.galleries());
     let s = gathered.score(&final_q);
     curve.push(CurvePoint {
