@@ -95,6 +95,8 @@ pub fn drive_planned(
 ) -> RunReport {
     let steps = score::steps(cfg);
     let eval_every = ((cfg.eval_every_secs / cfg.world.dt_secs).round() as u64).max(1);
+    // Robots that do not communicate share no sample: each gallery is scored alone.
+    let solo = cfg.strategy == Strategy::None;
     let mut draw = plan.draw(cfg.seed);
     let mut truth: Truth = Truth::new();
     let mut queries: Vec<Query> = Vec::new();
@@ -123,7 +125,7 @@ pub fn drive_planned(
         }
         meetings.extend(fleet.step(now, robot_steps));
         if step % eval_every == 0 && step < steps {
-            let (snaps, gathered) = gather(fleet, &truth, cfg.strategy == Strategy::None);
+            let (snaps, gathered) = gather(fleet, &truth, solo);
             let agreement = score::swarm_id_agreement(&snaps, gathered.galleries());
             let seen: Vec<&Query> = queries.iter().filter(|q| q.at <= now).collect();
             let stride = seen.len().div_ceil(cfg.curve_queries).max(1);
@@ -153,7 +155,7 @@ pub fn drive_planned(
     meetings.extend(fleet.close(end));
     meetings.sort_by(|x, y| x.started.total_cmp(&y.started).then((x.a, x.b).cmp(&(y.a, y.b))));
     let final_q: Vec<&Query> = queries.iter().collect();
-    let (snaps, gathered) = gather(fleet, &truth, cfg.strategy == Strategy::None);
+    let (snaps, gathered) = gather(fleet, &truth, solo);
     let agreement = score::swarm_id_agreement(&snaps, gathered.galleries());
     let s = gathered.score(&final_q);
     curve.push(CurvePoint {
