@@ -61,6 +61,14 @@ pub fn label_snapshot_taking(snapshot: &mut GallerySnapshot, truth: impl Fn(&Sam
     g
 }
 
+/// [`label_snapshot`] without the features (left empty, the snapshot's embeddings untouched):
+/// for a caller that takes the rows its own way, class by class.
+pub fn label_snapshot_rowless(snapshot: &GallerySnapshot, truth: impl Fn(&SampleMeta) -> i64) -> LabelledGallery {
+    let mut g = labels_of(snapshot, truth);
+    g.features = Vec::new();
+    g
+}
+
 /// Everything of a labelled gallery but its features, for which room is reserved.
 fn labels_of(snapshot: &GallerySnapshot, truth: impl Fn(&SampleMeta) -> i64) -> LabelledGallery {
     let mut g = LabelledGallery {

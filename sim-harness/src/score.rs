@@ -20,12 +20,74 @@ use swarm_reid_core::{GallerySnapshot, ObservationId, RobotId, SimTime};
 /// The ranks CMC is computed to.
 pub const MAX_RANK: usize = 20;
 
-/// A withheld query.
-#[derive(Clone, Debug)]
-pub struct Query {
-    pub embedding: Vec<f32>,
-    pub person: i64,
-    pub at: SimTime,
+/// A run's withheld queries, their unit rows in one row-major block: scoring ranks them from
+/// it as it stands (a copy of every query's row at each scoring was 8 MB of an 8 x 50 run's
+/// peak), and a curve point takes a sample of them.
+#[derive(Clone, Debug, Default)]
+pub struct Queries {
+    dim: usize,
+    rows: Vec<f32>,
+    persons: Vec<i64>,
+    at: Vec<SimTime>,
+}
+
+impl Queries {
+    /// Withhold one more query, its embedding normalised.
+    pub fn push(&mut self, embedding: &[f32], person: i64, at: SimTime) {
+        if self.persons.is_empty() {
+            self.dim = embedding.len();
+        }
+        assert_eq!(embedding.len(), self.dim, "every query has the run's dimension");
+        let start = self.rows.len();
+        self.rows.extend_from_slice(embedding);
+        swarm_reid_core::kernels::normalize(&mut self.rows[start..]);
+        self.persons.push(person);
+        self.at.push(at);
+    }
+
+    pub fn len(&self) -> usize {
+        self.persons.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.persons.is_empty()
+    }
+
+    /// The rows, `len() x dim`.
+    pub fn rows(&self) -> &[f32] {
+        &self.rows
+    }
+
+    /// Each query's person.
+    pub fn persons(&self) -> &[i64] {
+        &self.persons
+    }
+
+    /// At most about `most` of the queries withheld by `now`, evenly spaced in time (every
+    /// `ceil(n / most)`-th, from the first): a curve point's query set.
+    pub fn sample(&self, now: SimTime, most: usize) -> Queries {
+        let seen = self.at.partition_point(|&t| t <= now);
+        let stride = seen.div_ceil(most).max(1);
+        let mut out = Queries { dim: self.dim, ..Queries::default() };
+        for i in (0..seen).step_by(stride) {
+            out.rows.extend_from_slice(&self.rows[i * self.dim..(i + 1) * self.dim]);
+            out.persons.push(self.persons[i]);
+            out.at.push(self.at[i]);
+        }
+        out
+    }
+
+    /// A fingerprint of the query set (person and time of each, in order, FNV-1a): two runs
+    /// whose fingerprints agree scored the same queries, so their per-query outcomes pair.
+    pub fn fingerprint(&self) -> u64 {
+        fnv1a(
+            self.persons
+                .iter()
+                .zip(&self.at)
+                .flat_map(|(p, t)| p.to_le_bytes().into_iter().chain(t.0.to_le_bytes()))
+                .map(u64::from),
+        )
+    }
 }
 
 /// How many queries a run withholds, from how many true detections.
@@ -131,7 +193,7 @@ impl SwarmScores {
 }
 
 /// Score every robot's gallery against `queries`.
-pub fn score(galleries: Vec<LabelledGallery>, queries: &[&Query]) -> SwarmScores {
+pub fn score(galleries: Vec<LabelledGallery>, queries: &Queries) -> SwarmScores {
     let mut gathered = Gathered::default();
     for g in galleries {
         gathered.add(g);
@@ -174,8 +236,8 @@ impl Gathered {
     }
 
     /// Ranked from the block (else scored alone).
-    fn shared(&self, g: &LabelledGallery) -> bool {
-        !self.solo && self.dim > 0 && g.len() > swarm_reid_core::kernels::THIN && g.dim == self.dim
+    fn shared(&self, samples: usize, dim: usize) -> bool {
+        !self.solo && self.dim > 0 && samples > swarm_reid_core::kernels::THIN && dim == self.dim
     }
 
     /// The next robot's gallery.
@@ -183,35 +245,58 @@ impl Gathered {
         if self.galleries.is_empty() {
             self.dim = g.dim;
         }
-        if !self.shared(&g) {
+        if !self.shared(g.len(), g.dim) {
             self.maps.push(Vec::new());
             self.galleries.push(g);
             return;
         }
-        let dim = self.dim;
         // Room for every row of this gallery at once, not the doubling of a growing vector.
         self.rows.reserve_exact(g.features.len());
-        let (rows, index) = (&mut self.rows, &mut self.index);
-        let map = g
-            .features
-            .chunks_exact(dim)
-            .map(|row| {
-                let slot = index.entry(fnv1a(row.iter().map(|v| u64::from(v.to_bits())))).or_default();
-                let found = slot.iter().copied().find(|&u| {
-                    let u = u as usize;
-                    rows[u * dim..(u + 1) * dim].iter().zip(row).all(|(a, b)| a.to_bits() == b.to_bits())
-                });
-                found.unwrap_or_else(|| {
-                    let u = (rows.len() / dim) as u32;
-                    rows.extend_from_slice(row);
-                    slot.push(u);
-                    u
-                })
-            })
-            .collect();
+        let map = g.features.chunks_exact(self.dim).map(|row| self.place(row)).collect();
         g.features = Vec::new();
         self.maps.push(map);
         self.galleries.push(g);
+    }
+
+    /// The next robot's gallery from its snapshot, labelled by `truth`: the rows of a gallery
+    /// ranked from the block go into it straight from the snapshot's classes (each class's let
+    /// go as it is read), never gathered into a labelled gallery's copy first, which was a
+    /// robot's whole gallery more at the peak of a run's memory (the last robot's gathering).
+    /// The snapshot keeps its members, not its rows.
+    pub fn add_snapshot(&mut self, s: &mut GallerySnapshot, truth: &Truth) {
+        if self.galleries.is_empty() {
+            self.dim = s.dim;
+        }
+        if !self.shared(s.samples(), s.dim) {
+            self.add(label(s, truth));
+            return;
+        }
+        let g = eval::label_snapshot_rowless(s, |m| truth.get(&(m.origin, m.id)).copied().unwrap_or(-1));
+        self.rows.reserve_exact(g.len() * self.dim);
+        let mut map = Vec::with_capacity(g.len());
+        for class in &mut s.classes {
+            let rows = std::mem::take(&mut class.embeddings);
+            map.extend(rows.chunks_exact(self.dim).map(|row| self.place(row)));
+        }
+        self.maps.push(map);
+        self.galleries.push(g);
+    }
+
+    /// The block's index of `row`, copied in when no row of the same bits is there yet.
+    fn place(&mut self, row: &[f32]) -> u32 {
+        let dim = self.dim;
+        let rows = &mut self.rows;
+        let slot = self.index.entry(fnv1a(row.iter().map(|v| u64::from(v.to_bits())))).or_default();
+        let found = slot.iter().copied().find(|&u| {
+            let u = u as usize;
+            rows[u * dim..(u + 1) * dim].iter().zip(row).all(|(a, b)| a.to_bits() == b.to_bits())
+        });
+        found.unwrap_or_else(|| {
+            let u = (rows.len() / dim) as u32;
+            rows.extend_from_slice(row);
+            slot.push(u);
+            u
+        })
     }
 
     /// The galleries gathered, in order (the rows of those ranked from the block are gone).
@@ -220,11 +305,9 @@ impl Gathered {
     }
 
     /// Score every gallery against `queries`.
-    pub fn score(mut self, queries: &[&Query]) -> SwarmScores {
+    pub fn score(mut self, queries: &Queries) -> SwarmScores {
         self.rows.shrink_to_fit();
-        let q: Vec<f32> = queries.iter().flat_map(|q| q.embedding.iter().copied()).collect();
-        let labels: Vec<i64> = queries.iter().map(|q| q.person).collect();
-        let nq = labels.len();
+        let nq = queries.len();
         let mut out = SwarmScores {
             cmc: vec![0.0; MAX_RANK],
             map: 0.0,
@@ -235,7 +318,7 @@ impl Gathered {
             hits: Vec::with_capacity(self.galleries.len()),
             quality: self.galleries.iter().map(eval::quality).collect(),
         };
-        for s in self.evaluate(&q, &labels) {
+        for s in self.evaluate(queries.rows(), queries.persons()) {
             if s.evaluated > 0 {
                 out.robots_scored += 1;
                 for (m, v) in out.cmc.iter_mut().zip(&s.cmc) {
@@ -276,7 +359,7 @@ impl Gathered {
         let mut rankers: Vec<Option<eval::Ranker<'_>>> = self
             .galleries
             .iter()
-            .map(|g| self.shared(g).then(|| eval::Ranker::new(g, labels, None, MAX_RANK)))
+            .map(|g| self.shared(g.len(), g.dim).then(|| eval::Ranker::new(g, labels, None, MAX_RANK)))
             .collect();
         let (mut all, mut own) = (Vec::new(), Vec::new());
         for start in (0..nq).step_by(eval::BLOCK) {
@@ -306,12 +389,6 @@ impl Gathered {
             })
             .collect()
     }
-}
-
-/// A fingerprint of a query set (person and time of each, in order, FNV-1a): two runs whose
-/// fingerprints agree scored the same queries, so their per-query outcomes pair.
-pub fn fingerprint(queries: &[&Query]) -> u64 {
-    fnv1a(queries.iter().flat_map(|q| q.person.to_le_bytes().into_iter().chain(q.at.0.to_le_bytes())).map(u64::from))
 }
 
 /// FNV-1a over a sequence of values (bytes, or whole words).
@@ -445,8 +522,12 @@ mod tests {
         }
     }
 
-    fn query(e: [f32; 2], person: i64) -> Query {
-        Query { embedding: e.to_vec(), person, at: SimTime(0) }
+    fn queries(rows: &[([f32; 2], i64)]) -> Queries {
+        let mut q = Queries::default();
+        for (e, person) in rows {
+            q.push(e, *person, SimTime(0));
+        }
+        q
     }
 
     /// A robot with nothing to score counts in the strict means (as misses) and is left out
@@ -456,8 +537,7 @@ mod tests {
         let covers = gallery(&[([1.0, 0.0], 1), ([0.0, 1.0], 2)]);
         let empty = gallery(&[]);
         let other_people = gallery(&[([1.0, 0.0], 7)]);
-        let qs = [query([1.0, 0.0], 1), query([0.0, 1.0], 2)];
-        let refs: Vec<&Query> = qs.iter().collect();
+        let refs = queries(&[([1.0, 0.0], 1), ([0.0, 1.0], 2)]);
         let s = score(vec![covers.clone(), empty, other_people], &refs);
         assert_eq!(s.robots_scored, 1);
         assert_eq!((s.cmc_at(1), s.map), (1.0, 1.0), "the mean over the one robot that scored");
@@ -530,6 +610,83 @@ mod tests {
         }
         assert!(solo.rows.is_empty() && solo.galleries()[0].features.len() == 300 * dim);
         assert_eq!(solo.evaluate(&queries, &labels), together);
+    }
+
+    /// Gathered from snapshots (each class's rows straight into the block) is the same as from
+    /// the labelled galleries: the same block, the same maps, the same scores; the snapshots
+    /// keep their members and let their rows go.
+    #[test]
+    fn gathering_from_snapshots_is_gathering_their_labelled_galleries() {
+        use swarm_reid_core::engine::SnapshotClass;
+        use swarm_reid_core::{ClassKey, SampleMeta};
+        let dim = 32;
+        let mut rng = SplitMix64::new(9);
+        let mut truth = Truth::new();
+        let mut pool = Vec::new();
+        for i in 0..260u64 {
+            let mut v: Vec<f32> = (0..dim).map(|_| rng.next_f64() as f32 - 0.5).collect();
+            swarm_reid_core::kernels::normalize(&mut v);
+            let meta = SampleMeta {
+                id: ObservationId(i),
+                origin: RobotId((i % 2) as u32),
+                joints_visible: 17,
+                observed_at: SimTime(i),
+                track: None,
+            };
+            truth.insert((meta.origin, meta.id), (i % 7) as i64);
+            pool.push((meta, v));
+        }
+        let snapshot = |robot: u32, picks: &[std::ops::Range<usize>]| GallerySnapshot {
+            robot: RobotId(robot),
+            dim,
+            classes: picks
+                .iter()
+                .enumerate()
+                .map(|(c, r)| SnapshotClass {
+                    key: ClassKey { origin: RobotId(robot), counter: c as u32 },
+                    swarm_id: ClassKey { origin: RobotId(robot), counter: c as u32 },
+                    members: pool[r.clone()].iter().map(|p| p.0).collect(),
+                    embeddings: pool[r.clone()].iter().flat_map(|p| p.1.iter().copied()).collect(),
+                })
+                .collect(),
+            pending: 0,
+        };
+        let snaps = [snapshot(0, &[0..90, 90..200]), snapshot(1, &[150..260, 0..40]), snapshot(2, &[5..20, 20..30])];
+        let (mut from_snaps, mut from_labelled) = (Gathered::default(), Gathered::default());
+        for s in &snaps {
+            let mut a = s.clone();
+            from_snaps.add_snapshot(&mut a, &truth);
+            assert!(a.classes.iter().all(|c| c.embeddings.is_empty()) && a.samples() == s.samples());
+            from_labelled.add(label(&mut s.clone(), &truth));
+        }
+        assert_eq!(from_snaps.rows, from_labelled.rows);
+        assert_eq!(from_snaps.maps, from_labelled.maps);
+        assert_eq!(from_snaps.rows.len(), 260 * dim, "every distinct row once");
+        let mut q = Queries::default();
+        for (i, p) in pool.iter().enumerate().step_by(3) {
+            q.push(&p.1, (i % 7) as i64, SimTime(0));
+        }
+        let (a, b) = (from_snaps.score(&q), from_labelled.score(&q));
+        assert_eq!((a.cmc, a.map, a.hits, a.quality), (b.cmc, b.map, b.hits, b.quality));
+        assert!(a.map > 0.0);
+    }
+
+    /// A curve point's queries: those withheld by then, every `ceil(n / most)`-th; the
+    /// fingerprint tells query sets apart by person and time.
+    #[test]
+    fn a_sample_takes_every_stride_th_query_withheld_by_then() {
+        let mut q = Queries::default();
+        for i in 0..10u64 {
+            q.push(&[3.0, 4.0], i as i64, SimTime(i * 100));
+        }
+        assert_eq!(&q.rows()[..2], &[0.6, 0.8], "stored normalised");
+        let s = q.sample(SimTime(650), 3);
+        assert_eq!(s.persons(), &[0, 3, 6], "7 seen, every 3rd");
+        assert_eq!(s.rows().len(), 6);
+        assert_eq!(q.sample(SimTime(10_000), 100).persons().len(), 10);
+        assert!(q.sample(SimTime(0), 5).persons() == [0]);
+        assert_eq!(q.fingerprint(), q.sample(SimTime(10_000), 10).fingerprint());
+        assert_ne!(q.fingerprint(), s.fingerprint());
     }
 
     #[test]

@@ -5,7 +5,7 @@
 use crate::fleet::{Fleet, InProcessFleet, MeetingRecord, RobotStep, SocketFleet, SocketOptions};
 use crate::report::{CurvePoint, Initialising, RunReport};
 use crate::run_config::RunConfig;
-use crate::score::{self, Query, QueryPlan, Truth};
+use crate::score::{self, Queries, QueryPlan, Truth};
 use crate::world::World;
 use swarm_reid_core::{Pose, Strategy};
 
@@ -69,7 +69,7 @@ fn gather(
     let mut snaps = Vec::new();
     let mut gathered = if solo { score::Gathered::solo() } else { score::Gathered::default() };
     fleet.each_snapshot(&mut |mut s| {
-        gathered.add(score::label(&mut s, truth));
+        gathered.add_snapshot(&mut s, truth);
         snaps.push(s);
     });
     (snaps, gathered)
@@ -99,7 +99,7 @@ pub fn drive_planned(
     let solo = cfg.strategy == Strategy::None;
     let mut draw = plan.draw(cfg.seed);
     let mut truth: Truth = Truth::new();
-    let mut queries: Vec<Query> = Vec::new();
+    let mut queries = Queries::default();
     let mut meetings: Vec<MeetingRecord> = Vec::new();
     let mut curve = Vec::new();
     let mut observations = 0u64;
@@ -112,9 +112,7 @@ pub fn drive_planned(
             let mut obs = Vec::with_capacity(f.detections.len());
             for d in f.detections {
                 if d.person >= 0 && draw.is_query() {
-                    let mut e = d.observation.embedding;
-                    swarm_reid_core::kernels::normalize(&mut e);
-                    queries.push(Query { embedding: e, person: d.person, at: now });
+                    queries.push(&d.observation.embedding, d.person, now);
                 } else {
                     truth.insert((d.observation.meta.origin, d.observation.meta.id), d.person);
                     observations += 1;
@@ -127,10 +125,7 @@ pub fn drive_planned(
         if step % eval_every == 0 && step < steps {
             let (snaps, gathered) = gather(fleet, &truth, solo);
             let agreement = score::swarm_id_agreement(&snaps, gathered.galleries());
-            let seen: Vec<&Query> = queries.iter().filter(|q| q.at <= now).collect();
-            let stride = seen.len().div_ceil(cfg.curve_queries).max(1);
-            let sub: Vec<&Query> = seen.into_iter().step_by(stride).collect();
-            let s = gathered.score(&sub);
+            let s = gathered.score(&queries.sample(now, cfg.curve_queries));
             classes = Some(snaps.iter().map(|g| g.classes.len()).sum::<usize>() as f64 / snaps.len().max(1) as f64);
             curve.push(CurvePoint {
                 t_secs: now.as_secs_f64(),
@@ -154,10 +149,9 @@ pub fn drive_planned(
     let end = world.now();
     meetings.extend(fleet.close(end));
     meetings.sort_by(|x, y| x.started.total_cmp(&y.started).then((x.a, x.b).cmp(&(y.a, y.b))));
-    let final_q: Vec<&Query> = queries.iter().collect();
     let (snaps, gathered) = gather(fleet, &truth, solo);
     let agreement = score::swarm_id_agreement(&snaps, gathered.galleries());
-    let s = gathered.score(&final_q);
+    let s = gathered.score(&queries);
     curve.push(CurvePoint {
         t_secs: end.as_secs_f64(),
         cmc1: s.cmc_at(1),
@@ -201,10 +195,10 @@ pub fn drive_planned(
         fragmentation: mean(&|q| q.fragmentation),
         cmc: s.cmc.clone(),
         strict_cmc: s.strict_cmc.clone(),
-        queries: final_q.len(),
+        queries: queries.len(),
         min_queries: cfg.min_queries,
         true_detections: plan.true_detections,
-        query_set: score::fingerprint(&final_q),
+        query_set: queries.fingerprint(),
         observations,
         meetings: meetings.len(),
         meetings_per_sec: meetings.len() as f64 / duration,

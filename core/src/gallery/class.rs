@@ -52,13 +52,17 @@ pub(crate) struct Class {
 }
 
 /// The room for `need` members in a class with room for `room`, expected to hold at most
-/// `bound`: doubling up to the bound, then the bound, then what is asked beyond it (a merged
-/// offer's members, reserved at once, before the bound is enforced again). Plain doubling left
-/// a full class of 51 members in room for 64, a quarter of the storage of every gallery idle
-/// (the member rows, the eviction cache and the Gram matrix are all per member).
+/// `bound`: a quarter more each time up to the bound, then the bound, then what is asked beyond
+/// it (a merged offer's members, reserved at once, before the bound is enforced again). Plain
+/// doubling left a full class of 51 members in room for 64, and the many classes that stop
+/// short of the bound (a swarm's classes hold some 32 members) in up to twice their storage
+/// (the member rows, the eviction cache and the Gram matrix are all per member). Growing by a
+/// quarter moves a class 13 times on its way to 51 members instead of 5, a few hundred
+/// kilobytes each: no measurable time; the 8 x 50 run's peak RSS fell by 3-5% (README "The
+/// exchange").
 fn rows_for(room: usize, need: usize, bound: usize) -> usize {
     // (Not `clamp(4, bound)`: a bound below 4 is valid, and clamp panics on it.)
-    if need <= bound { (2 * room).max(4).min(bound).max(need) } else { need.max(room + room / 4) }
+    if need <= bound { (room + room / 4).max(4).min(bound).max(need) } else { need.max(room + room / 4) }
 }
 
 impl Class {
@@ -699,7 +703,7 @@ mod tests {
     }
 
     #[test]
-    fn room_doubles_up_to_the_bound_then_takes_what_is_asked() {
+    fn room_grows_by_a_quarter_up_to_the_bound_then_takes_what_is_asked() {
         let mut room = 0;
         let mut steps = Vec::new();
         for need in 1..=51 {
@@ -708,7 +712,7 @@ mod tests {
                 steps.push(room);
             }
         }
-        assert_eq!(steps, [4, 8, 16, 32, 51]);
+        assert_eq!(steps, [4, 5, 6, 7, 8, 10, 12, 15, 18, 22, 27, 33, 41, 51]);
         // Past the bound (a merge's members before the bound is enforced): what is asked, and
         // a quarter more when a single push asks.
         assert_eq!(rows_for(51, 61, 51), 63);
