@@ -34,7 +34,7 @@ pub fn run_planned(cfg: &RunConfig, plan: &QueryPlan, mut progress: impl FnMut(&
     let started = std::time::Instant::now();
     let mut world = World::new(cfg.world.clone(), cfg.seed);
     let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
-    let mut fleet = InProcessFleet::new(cfg, poses);
+    let mut fleet = InProcessFleet::new(cfg, poses).releasing();
     let report = drive_planned(cfg, plan, &mut world, &mut fleet, &mut progress);
     RunReport { wall_secs: started.elapsed().as_secs_f64(), ..report }
 }
@@ -60,18 +60,25 @@ pub fn run_sockets(
 
 /// Every robot's gallery, labelled and gathered for scoring one robot at a time; the snapshots
 /// keep their members (for [`score::swarm_id_agreement`]), not their rows. `solo` for robots
-/// that share no sample (no communication).
+/// that share no sample (no communication); `last` at the end of the run (the fleet may let
+/// its robots go, [`Fleet::each_last_snapshot`]).
 fn gather(
     fleet: &mut dyn Fleet,
     truth: &Truth,
     solo: bool,
+    last: bool,
 ) -> (Vec<swarm_reid_core::GallerySnapshot>, score::Gathered) {
     let mut snaps = Vec::new();
     let mut gathered = if solo { score::Gathered::solo() } else { score::Gathered::default() };
-    fleet.each_snapshot(&mut |mut s| {
+    let mut take = |mut s| {
         gathered.add_snapshot(&mut s, truth);
         snaps.push(s);
-    });
+    };
+    if last {
+        fleet.each_last_snapshot(&mut take);
+    } else {
+        fleet.each_snapshot(&mut take);
+    }
     (snaps, gathered)
 }
 
@@ -123,7 +130,7 @@ pub fn drive_planned(
         }
         meetings.extend(fleet.step(now, robot_steps));
         if step % eval_every == 0 && step < steps {
-            let (snaps, gathered) = gather(fleet, &truth, solo);
+            let (snaps, gathered) = gather(fleet, &truth, solo, false);
             let agreement = score::swarm_id_agreement(&snaps, gathered.galleries());
             let s = gathered.score(&queries.sample(now, cfg.curve_queries));
             classes = Some(snaps.iter().map(|g| g.classes.len()).sum::<usize>() as f64 / snaps.len().max(1) as f64);
@@ -149,7 +156,10 @@ pub fn drive_planned(
     let end = world.now();
     meetings.extend(fleet.close(end));
     meetings.sort_by(|x, y| x.started.total_cmp(&y.started).then((x.a, x.b).cmp(&(y.a, y.b))));
-    let (snaps, gathered) = gather(fleet, &truth, solo);
+    // What the report reads from the fleet, before it may let its robots go.
+    let traffic = fleet.traffic();
+    let ids = score::id_correctness(&fleet.identities(), &truth, cfg.world.robots);
+    let (snaps, gathered) = gather(fleet, &truth, solo, true);
     let agreement = score::swarm_id_agreement(&snaps, gathered.galleries());
     let s = gathered.score(&queries);
     curve.push(CurvePoint {
@@ -163,8 +173,6 @@ pub fn drive_planned(
     let quality = &s.quality;
     let n = quality.len().max(1) as f64;
     let mean = |f: &dyn Fn(&swarm_reid_core::eval::Quality) -> f64| quality.iter().map(f).sum::<f64>() / n;
-    let traffic = fleet.traffic();
-    let ids = score::id_correctness(&fleet.identities(), &truth, cfg.world.robots);
     let duration = end.as_secs_f64().max(1e-9);
     RunReport {
         method: cfg.method.as_str().to_string(),

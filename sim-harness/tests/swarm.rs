@@ -403,6 +403,30 @@ fn published_swarm_ids_agree_with_the_final_galleries() {
     assert!(lowered * 2 < checked, "{lowered} of {checked} lowered since");
 }
 
+/// A fleet that lets its robots go at the end (the run's own, `swarm::run`) reports the same
+/// run, field for field, and keeps its traffic; one that does not still has its galleries.
+#[test]
+fn letting_the_robots_go_at_the_end_changes_no_report() {
+    use swarm_reid_core::Pose;
+    use swarm_reid_sim::fleet::{Fleet, InProcessFleet};
+    let cfg = short(Strategy::Both);
+    let run = |release: bool| {
+        let mut world = World::new(cfg.world.clone(), cfg.seed);
+        let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
+        let fleet = InProcessFleet::new(&cfg, poses);
+        let mut fleet = if release { fleet.releasing() } else { fleet };
+        let mut report = swarm::drive(&cfg, &mut world, &mut fleet, &mut |_| {});
+        report.wall_secs = 0.0;
+        (report, fleet.snapshots(), fleet.traffic())
+    };
+    let (kept, kept_galleries, kept_traffic) = run(false);
+    let (let_go, let_go_galleries, let_go_traffic) = run(true);
+    assert!(kept.offers > 10 && kept_galleries.iter().all(|g| !g.classes.is_empty()), "{kept:?}");
+    assert!(let_go_galleries.is_empty());
+    assert_eq!(kept, let_go);
+    assert_eq!(kept_traffic, let_go_traffic);
+}
+
 /// The world's reach (beacons and exchanges only between robots within R_c and a margin)
 /// changes no decision: with it and with every beacon delivered to every robot, the galleries,
 /// meetings and offers are the same, on a wide arena where most pairs are out of reach most of

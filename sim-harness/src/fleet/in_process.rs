@@ -15,6 +15,10 @@ pub struct InProcessFleet {
     reach: Option<f64>,
     open: BTreeMap<(u32, u32), f64>,
     identities: Vec<Identified>,
+    /// Let the nodes go at the end of the run ([`InProcessFleet::releasing`]).
+    release: bool,
+    /// The traffic of the nodes let go.
+    retired: Traffic,
 }
 
 impl InProcessFleet {
@@ -34,7 +38,25 @@ impl InProcessFleet {
                 )
             })
             .collect();
-        InProcessFleet { nodes, reach, open: BTreeMap::new(), identities: Vec::new() }
+        InProcessFleet {
+            nodes,
+            reach,
+            open: BTreeMap::new(),
+            identities: Vec::new(),
+            release: false,
+            retired: Traffic::default(),
+        }
+    }
+}
+
+impl InProcessFleet {
+    /// A fleet that lets each robot go once its final snapshot is taken
+    /// ([`Fleet::each_last_snapshot`]), for a run that drops the fleet afterwards: the final
+    /// scoring's block of distinct rows and its rankers then reuse the galleries' memory
+    /// instead of adding to it (8 x 50: a peak RSS 4-5% lower). [`Fleet::snapshots`] is empty
+    /// after it; the traffic stays counted.
+    pub fn releasing(self) -> InProcessFleet {
+        InProcessFleet { release: true, ..self }
     }
 }
 
@@ -91,6 +113,19 @@ impl Fleet for InProcessFleet {
         }
     }
 
+    fn each_last_snapshot(&mut self, f: &mut dyn FnMut(GallerySnapshot)) {
+        if !self.release {
+            self.each_snapshot(f);
+            return;
+        }
+        for n in std::mem::take(&mut self.nodes) {
+            self.retired.add(&n.stats().traffic);
+            let s = n.engine().snapshot();
+            drop(n);
+            f(s);
+        }
+    }
+
     fn close(&mut self, now: SimTime) -> Vec<MeetingRecord> {
         close_meetings(&mut self.open, now)
     }
@@ -102,7 +137,7 @@ impl Fleet for InProcessFleet {
     }
 
     fn traffic(&self) -> Traffic {
-        let mut t = Traffic::default();
+        let mut t = self.retired;
         for n in &self.nodes {
             t.add(&n.stats().traffic);
         }

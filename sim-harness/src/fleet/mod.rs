@@ -99,6 +99,13 @@ pub trait Fleet {
             f(s);
         }
     }
+    /// The galleries at the end of the run, as [`Fleet::each_snapshot`] hands them over; a fleet
+    /// that holds its galleries may let each robot go once its snapshot is taken
+    /// ([`InProcessFleet::releasing`]), so the final scoring holds the block of distinct rows
+    /// beside what is left of the swarm, not beside all of it.
+    fn each_last_snapshot(&mut self, f: &mut dyn FnMut(GallerySnapshot)) {
+        self.each_snapshot(f);
+    }
     /// Meetings still open at the end, closed at `now`.
     fn close(&mut self, now: SimTime) -> Vec<MeetingRecord>;
     fn traffic(&self) -> Traffic;
