@@ -286,7 +286,11 @@ impl Gathered {
     fn place(&mut self, row: &[f32]) -> u32 {
         let dim = self.dim;
         let rows = &mut self.rows;
-        let slot = self.index.entry(fnv1a(row.iter().map(|v| u64::from(v.to_bits())))).or_default();
+        // The key is a few of the row's values, not all of them: rows of different samples
+        // differ in every value, so the first eight and the last tell them apart, and the bit
+        // comparison below settles any collision. (Hashing all 512 values was 4% of a run.)
+        let key = row.iter().take(8).chain(row.last()).map(|v| u64::from(v.to_bits()));
+        let slot = self.index.entry(fnv1a(key)).or_default();
         let found = slot.iter().copied().find(|&u| {
             let u = u as usize;
             rows[u * dim..(u + 1) * dim].iter().zip(row).all(|(a, b)| a.to_bits() == b.to_bits())
