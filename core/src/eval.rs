@@ -197,7 +197,74 @@ pub struct Ranker<'a> {
     evaluated: usize,
     strict_hits: usize,
     order: Vec<u32>,
+    /// Scratch: the relevant samples in ranking order, and the irrelevant ones ahead of each.
+    ranked: Ranked,
+    ahead: Vec<usize>,
     per_query: Vec<Outcome>,
+}
+
+/// A query's relevant samples in ranking order (higher similarity first, ties by gallery
+/// index), with an index of buckets over their similarities: where an irrelevant sample falls
+/// among them is a binary search within its bucket, not over all of them. The baseline's
+/// classes are large, so most of its gallery scores above the least similar relevant sample,
+/// and those searches (with a gather for every probe) were 60% of an 8 x 50 baseline run.
+///
+/// Exact: a bucket is a monotone function of the similarity (a difference, a product by a
+/// positive scale and a truncation, each correctly rounded), so every relevant sample in an
+/// earlier bucket is more similar than the searched one and every one in a later bucket less,
+/// and the search within the bucket uses the ranking order itself.
+#[derive(Debug, Default)]
+struct Ranked {
+    /// (similarity, gallery index), in ranking order.
+    rel: Vec<(f32, u32)>,
+    /// `start[b]`: the first position whose bucket is at least `b` (`buckets + 2` entries).
+    start: Vec<u32>,
+    hi: f64,
+    scale: f64,
+    buckets: usize,
+}
+
+impl Ranked {
+    /// Fewer relevant samples than this are searched whole.
+    const MIN_INDEXED: usize = 16;
+
+    /// Index `rel` (already in ranking order).
+    fn index(&mut self) {
+        self.start.clear();
+        self.buckets = 0;
+        let (Some(first), Some(last)) = (self.rel.first(), self.rel.last()) else { return };
+        let (hi, lo) = (f64::from(first.0), f64::from(last.0));
+        let span = hi - lo;
+        if self.rel.len() < Self::MIN_INDEXED || !(span.is_finite() && span > 0.0) {
+            return;
+        }
+        self.buckets = self.rel.len();
+        self.hi = hi;
+        self.scale = self.buckets as f64 / span;
+        let mut k = 0;
+        for b in 0..self.buckets + 2 {
+            while k < self.rel.len() && self.bucket(self.rel[k].0) < b {
+                k += 1;
+            }
+            self.start.push(k as u32);
+        }
+    }
+
+    fn bucket(&self, sim: f32) -> usize {
+        // (A negative product, a sample above every relevant one, truncates to 0.)
+        (((self.hi - f64::from(sim)) * self.scale) as usize).min(self.buckets)
+    }
+
+    /// How many relevant samples rank before gallery sample `g` of similarity `sim`.
+    fn position(&self, sim: f32, g: u32) -> usize {
+        let before = |&(s, r): &(f32, u32)| s > sim || (s == sim && r < g);
+        if self.buckets == 0 {
+            return self.rel.partition_point(before);
+        }
+        let b = self.bucket(sim);
+        let (from, to) = (self.start[b] as usize, self.start[b + 1] as usize);
+        from + self.rel[from..to].partition_point(before)
+    }
 }
 
 impl<'a> Ranker<'a> {
@@ -216,6 +283,8 @@ impl<'a> Ranker<'a> {
             evaluated: 0,
             strict_hits: 0,
             order: Vec::with_capacity(gallery.len()),
+            ranked: Ranked::default(),
+            ahead: Vec::new(),
             per_query: Vec::with_capacity(query_labels.len()),
         }
     }
@@ -237,13 +306,19 @@ impl<'a> Ranker<'a> {
                 (Some(qc), Some(gc)) => !(gallery.labels[g] == ql && gc[g] == qc),
                 _ => true,
             };
-            let before =
-                |a: u32, b: u32| row[a as usize] > row[b as usize] || (row[a as usize] == row[b as usize] && a < b);
             let order = &mut self.order;
             order.clear();
             order.extend((0..ng as u32).filter(|&g| keep(g as usize) && gallery.labels[g as usize] == ql));
-            order.sort_unstable_by(|&a, &b| row[b as usize].total_cmp(&row[a as usize]).then(a.cmp(&b)));
-            let mut ahead = vec![0usize; order.len()];
+            // (`+ 0.0` ranks a similarity of -0 as 0, as the comparisons below do: sorted apart,
+            // a mix of both made the search's answer depend on its probes.)
+            order.sort_unstable_by(|&a, &b| (row[b as usize] + 0.0).total_cmp(&(row[a as usize] + 0.0)).then(a.cmp(&b)));
+            let ranked = &mut self.ranked;
+            ranked.rel.clear();
+            ranked.rel.extend(order.iter().map(|&r| (row[r as usize] + 0.0, r)));
+            ranked.index();
+            let ahead = &mut self.ahead;
+            ahead.clear();
+            ahead.resize(order.len(), 0);
             if let Some(&last) = order.last() {
                 let floor = row[last as usize];
                 // (The camera filter only removes samples of the query's label, so every
@@ -255,7 +330,7 @@ impl<'a> Ranker<'a> {
                         continue;
                     }
                     // The first relevant sample this one ranks before; it is ahead of all after.
-                    let pos = order.partition_point(|&r| before(r, g as u32));
+                    let pos = ranked.position(sim, g as u32);
                     if pos < ahead.len() {
                         ahead[pos] += 1;
                     }
@@ -377,6 +452,31 @@ mod tests {
         assert_eq!(ranks, [Some(0), Some(1), None]);
         assert!((s.per_query[0].ap - 5.0 / 6.0).abs() < 1e-6 && s.per_query[2].ap == 0.0);
         assert_eq!(s.per_query.iter().filter(|o| o.hit()).count(), 1);
+    }
+
+    /// The bucket index finds the same place among the relevant samples as a binary search over
+    /// all of them, for similarities with many ties, above, below and between the relevant ones.
+    #[test]
+    fn the_bucket_index_places_as_the_whole_search_does() {
+        let mut rng = crate::synth::SplitMix64::new(17);
+        for (n, levels) in [(5usize, 4u64), (16, 3), (40, 1000), (300, 7), (2000, 50), (700, 1_000_000)] {
+            // Similarities on a coarse grid (ties) in [-1, 1], some exactly 0 and -0.
+            let sim = |rng: &mut crate::synth::SplitMix64| {
+                let v = (rng.next_u64() % (levels + 1)) as f32 / levels as f32 * 2.0 - 1.0;
+                if v == 0.0 && rng.next_u64() % 2 == 0 { -0.0 } else { v }
+            };
+            let mut ranked = Ranked::default();
+            ranked.rel = (0..n as u32).map(|g| (sim(&mut rng) + 0.0, g * 3)).collect();
+            ranked.rel.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+            ranked.index();
+            assert_eq!(ranked.buckets > 0, n >= Ranked::MIN_INDEXED && levels > 1, "n {n}");
+            for probe in 0..3 * n as u32 {
+                let s = if probe % 11 == 0 { 1.5 } else { sim(&mut rng) };
+                let g = probe * 3 + probe % 3;
+                let whole = ranked.rel.partition_point(|&(rs, r)| rs > s || (rs == s && r < g));
+                assert_eq!(ranked.position(s, g), whole, "n {n}, levels {levels}, sim {s}, g {g}");
+            }
+        }
     }
 
     #[test]
