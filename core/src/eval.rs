@@ -311,7 +311,8 @@ impl<'a> Ranker<'a> {
             order.extend((0..ng as u32).filter(|&g| keep(g as usize) && gallery.labels[g as usize] == ql));
             // (`+ 0.0` ranks a similarity of -0 as 0, as the comparisons below do: sorted apart,
             // a mix of both made the search's answer depend on its probes.)
-            order.sort_unstable_by(|&a, &b| (row[b as usize] + 0.0).total_cmp(&(row[a as usize] + 0.0)).then(a.cmp(&b)));
+            order
+                .sort_unstable_by(|&a, &b| (row[b as usize] + 0.0).total_cmp(&(row[a as usize] + 0.0)).then(a.cmp(&b)));
             let ranked = &mut self.ranked;
             ranked.rel.clear();
             ranked.rel.extend(order.iter().map(|&r| (row[r as usize] + 0.0, r)));
