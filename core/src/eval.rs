@@ -464,10 +464,10 @@ mod tests {
             // Similarities on a coarse grid (ties) in [-1, 1], some exactly 0 and -0.
             let sim = |rng: &mut crate::synth::SplitMix64| {
                 let v = (rng.next_u64() % (levels + 1)) as f32 / levels as f32 * 2.0 - 1.0;
-                if v == 0.0 && rng.next_u64() % 2 == 0 { -0.0 } else { v }
+                if v == 0.0 && rng.next_u64().is_multiple_of(2) { -0.0 } else { v }
             };
-            let mut ranked = Ranked::default();
-            ranked.rel = (0..n as u32).map(|g| (sim(&mut rng) + 0.0, g * 3)).collect();
+            let mut ranked =
+                Ranked { rel: (0..n as u32).map(|g| (sim(&mut rng) + 0.0, g * 3)).collect(), ..Ranked::default() };
             ranked.rel.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
             ranked.index();
             assert_eq!(ranked.buckets > 0, n >= Ranked::MIN_INDEXED && levels > 1, "n {n}");
