@@ -637,7 +637,10 @@ const IMAGE_KEY: &str = "0/robot3/camera/image_raw/sensor_msgs::msg::dds_::Image
 
 /// A publisher on `key`, once the daemon's subscriber matches it (at most 10 s).
 async fn matched_publisher(s: &zenoh::Session, key: &'static str) -> zenoh::pubsub::Publisher<'static> {
-    let publisher = s.declare_publisher(key).await.unwrap();
+    // Blocking, not zenoh's default of dropping under congestion: once, with the whole suite on
+    // two cores, one of five frames went missing (the daemon had ingested and published 4), and
+    // the test's own put is the likelier loss (an image, not a 62-byte people frame).
+    let publisher = s.declare_publisher(key).congestion_control(zenoh::qos::CongestionControl::Block).await.unwrap();
     let t0 = Instant::now();
     while !publisher.matching_status().await.unwrap().matching() {
         assert!(t0.elapsed() < Duration::from_secs(10), "the daemon's subscriber never matched");
