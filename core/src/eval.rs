@@ -196,7 +196,6 @@ pub struct Ranker<'a> {
     ap_sum: f64,
     evaluated: usize,
     strict_hits: usize,
-    order: Vec<u32>,
     /// Scratch: the relevant samples in ranking order, and the irrelevant ones ahead of each.
     ranked: Ranked,
     ahead: Vec<usize>,
@@ -282,7 +281,6 @@ impl<'a> Ranker<'a> {
             ap_sum: 0.0,
             evaluated: 0,
             strict_hits: 0,
-            order: Vec::with_capacity(gallery.len()),
             ranked: Ranked::default(),
             ahead: Vec::new(),
             per_query: Vec::with_capacity(query_labels.len()),
@@ -306,22 +304,22 @@ impl<'a> Ranker<'a> {
                 (Some(qc), Some(gc)) => !(gallery.labels[g] == ql && gc[g] == qc),
                 _ => true,
             };
-            let order = &mut self.order;
-            order.clear();
-            order.extend((0..ng as u32).filter(|&g| keep(g as usize) && gallery.labels[g as usize] == ql));
-            // (`+ 0.0` ranks a similarity of -0 as 0, as the comparisons below do: sorted apart,
-            // a mix of both made the search's answer depend on its probes.)
-            order
-                .sort_unstable_by(|&a, &b| (row[b as usize] + 0.0).total_cmp(&(row[a as usize] + 0.0)).then(a.cmp(&b)));
+            // The relevant samples, sorted in place. (`+ 0.0` ranks a similarity of -0 as 0, as
+            // the comparisons below do: sorted apart, a mix of both made the search's answer
+            // depend on its probes.)
             let ranked = &mut self.ranked;
             ranked.rel.clear();
-            ranked.rel.extend(order.iter().map(|&r| (row[r as usize] + 0.0, r)));
+            ranked.rel.extend(
+                (0..ng as u32)
+                    .filter(|&g| keep(g as usize) && gallery.labels[g as usize] == ql)
+                    .map(|g| (row[g as usize] + 0.0, g)),
+            );
+            ranked.rel.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
             ranked.index();
             let ahead = &mut self.ahead;
             ahead.clear();
-            ahead.resize(order.len(), 0);
-            if let Some(&last) = order.last() {
-                let floor = row[last as usize];
+            ahead.resize(ranked.rel.len(), 0);
+            if let Some(&(floor, _)) = ranked.rel.last() {
                 // (The camera filter only removes samples of the query's label, so every
                 // irrelevant sample counts.)
                 for (g, &sim) in row.iter().enumerate() {
@@ -346,7 +344,7 @@ impl<'a> Ranker<'a> {
                 precision_sum += (k + 1) as f64 / (rank + 1) as f64;
                 first_hit.get_or_insert(rank);
             }
-            let hits = order.len();
+            let hits = ahead.len();
             let Some(first) = first_hit else {
                 self.per_query.push(Outcome { first_rank: None, ap: 0.0 });
                 continue;

@@ -47,9 +47,7 @@ impl InProcessFleet {
             retired: Traffic::default(),
         }
     }
-}
 
-impl InProcessFleet {
     /// A fleet that lets each robot go once its final snapshot is taken
     /// ([`Fleet::each_last_snapshot`]), for a run that drops the fleet afterwards: the final
     /// scoring's block of distinct rows and its rankers then reuse the galleries' memory
