@@ -400,7 +400,10 @@ fn other_mass(class: &Class, n_classes: usize, inv_nu: f64) -> (Vec<f64>, Vec<f6
 }
 
 /// [`other_mass`]'s sums, in eight lanes per row (one running sum would be one long latency
-/// chain), element-wise within a row.
+/// chain), element-wise within a row. Each row's terms `e_k u_k` are formed first, element-wise
+/// into a scratch row, and the two sums then add plain f64 lanes: the compiler keeps both
+/// passes in full vectors, where the fused loop (a conversion, two products and two sums per
+/// lane) was left half scalar. The same operations in the same order: the same bits.
 struct Mass<'a> {
     cache: &'a OtherCache,
     n_classes: usize,
@@ -414,26 +417,34 @@ impl WithSimd for Mass<'_> {
     #[inline(always)]
     fn with_simd<S: Simd>(self, _: S) {
         let s = self.cache.stride;
+        let mut terms = vec![0.0f64; self.n_classes];
         for (m, (zo, yo)) in self.zo.iter_mut().zip(self.yo.iter_mut()).enumerate() {
             let sims = &self.cache.sims[m * s..m * s + self.n_classes];
             let exps = &self.cache.exps[m * s..m * s + self.n_classes];
-            let (mut z, mut y) = ([0.0f64; 8], [0.0f64; 8]);
-            let (sc, st) = sims.as_chunks::<8>();
-            let (ec, et) = exps.as_chunks::<8>();
-            for (s8, e8) in sc.iter().zip(ec) {
-                for i in 0..8 {
-                    z[i] += e8[i];
-                    y[i] += e8[i] * ((f64::from(s8[i]) - 1.0) * self.inv_nu);
-                }
+            for ((t, &v), &e) in terms.iter_mut().zip(sims).zip(exps) {
+                *t = e * ((f64::from(v) - 1.0) * self.inv_nu);
             }
-            for (i, (&v, &e)) in st.iter().zip(et).enumerate() {
-                z[i] += e;
-                y[i] += e * ((f64::from(v) - 1.0) * self.inv_nu);
-            }
-            *zo = ((z[0] + z[4]) + (z[2] + z[6])) + ((z[1] + z[5]) + (z[3] + z[7]));
-            *yo = ((y[0] + y[4]) + (y[2] + y[6])) + ((y[1] + y[5]) + (y[3] + y[7]));
+            *zo = lane_sum(exps);
+            *yo = lane_sum(&terms);
         }
     }
+}
+
+/// A sum in eight interleaved lanes (lane `i` adds the values at `i`, `i + 8`, ...; a tail of
+/// fewer than eight goes to the first lanes), combined pairwise.
+#[inline(always)]
+fn lane_sum(v: &[f64]) -> f64 {
+    let mut z = [0.0f64; 8];
+    let (chunks, tail) = v.as_chunks::<8>();
+    for c in chunks {
+        for i in 0..8 {
+            z[i] += c[i];
+        }
+    }
+    for (i, &x) in tail.iter().enumerate() {
+        z[i] += x;
+    }
+    ((z[0] + z[4]) + (z[2] + z[6])) + ((z[1] + z[5]) + (z[3] + z[7]))
 }
 
 #[cfg(test)]
