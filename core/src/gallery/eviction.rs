@@ -270,22 +270,58 @@ struct Expand<'a> {
 
 impl WithSimd for Expand<'_> {
     type Output = ();
+    /// Candidates in blocks of two vectors, each block's three sums kept in registers while m
+    /// runs over the members (the whole-row pass loaded and stored all three per member). Each
+    /// candidate's sums still add the members in order with the same operations (no fused
+    /// multiply-add): the same bits at any vector width.
     #[inline(always)]
-    fn with_simd<S: Simd>(self, _: S) {
+    fn with_simd<S: Simd>(self, simd: S) {
         let Moves { input, a, kappa, rho } = self.moves;
-        let nu = input.inv_nu;
-        for (m, &am) in a.iter().enumerate().take(input.n) {
-            let (g1, g2, b3) = (self.d1[m], 0.5 * self.d2[m], self.third[m] / 6.0);
-            let row = input.row(m);
-            let n = row.len();
-            let (lin, quad, rem) = (&mut self.lin[..n], &mut self.quad[..n], &mut self.rem[..n]);
-            let (kappa, rho) = (&kappa[..n], &rho[..n]);
-            for x in 0..n {
-                let d = (am * kappa[x] - rho[x] * f64::from(row[x])) * nu;
-                lin[x] += g1 * d;
-                quad[x] += g2 * d * d;
-                rem[x] += b3 * (d * d * d).abs();
+        let n = input.n;
+        let nu = simd.splat_f64s(input.inv_nu);
+        let lanes = core::mem::size_of::<S::f64s>() / core::mem::size_of::<f64>();
+        // The Gram rows as f64, once (the generic vector API has no f32 -> f64 conversion).
+        let mut gram = vec![0.0f64; n * n];
+        for (m, out) in gram.chunks_exact_mut(n.max(1)).enumerate().take(n) {
+            for (o, &g) in out.iter_mut().zip(input.row(m)) {
+                *o = f64::from(g);
             }
+        }
+        let coef: Vec<(f64, f64, f64)> = (0..n).map(|m| (self.d1[m], 0.5 * self.d2[m], self.third[m] / 6.0)).collect();
+        let load = |v: &[f64], x: usize| simd.partial_load_f64s(&v[x..n.min(x + lanes)]);
+        let mut x = 0;
+        while x < n {
+            let block = [x, x + lanes];
+            let k = block.map(|b| if b < n { load(kappa, b) } else { simd.splat_f64s(0.0) });
+            let r = block.map(|b| if b < n { load(rho, b) } else { simd.splat_f64s(0.0) });
+            let mut lin = [simd.splat_f64s(0.0); 2];
+            let mut quad = lin;
+            let mut rem = lin;
+            for (m, (&am, &(g1, g2, b3))) in a[..n].iter().zip(&coef).enumerate() {
+                let (am, g1, g2, b3) =
+                    (simd.splat_f64s(am), simd.splat_f64s(g1), simd.splat_f64s(g2), simd.splat_f64s(b3));
+                let row = &gram[m * n..(m + 1) * n];
+                for j in 0..2 {
+                    if block[j] >= n {
+                        continue;
+                    }
+                    let g = simd.partial_load_f64s(&row[block[j]..n.min(block[j] + lanes)]);
+                    let d = simd.mul_f64s(simd.sub_f64s(simd.mul_f64s(am, k[j]), simd.mul_f64s(r[j], g)), nu);
+                    lin[j] = simd.add_f64s(lin[j], simd.mul_f64s(g1, d));
+                    quad[j] = simd.add_f64s(quad[j], simd.mul_f64s(simd.mul_f64s(g2, d), d));
+                    let cube = simd.mul_f64s(simd.mul_f64s(d, d), d);
+                    rem[j] = simd.add_f64s(rem[j], simd.mul_f64s(b3, simd.abs_f64s(cube)));
+                }
+            }
+            for j in 0..2 {
+                if block[j] < n {
+                    let end = n.min(block[j] + lanes);
+                    simd.partial_store_f64s(&mut self.lin[block[j]..end], lin[j]);
+                    simd.partial_store_f64s(&mut self.quad[block[j]..end], quad[j]);
+                    simd.partial_store_f64s(&mut self.rem[block[j]..end], rem[j]);
+                }
+            }
+            x += 2 * lanes;
         }
     }
 }
@@ -605,6 +641,42 @@ mod tests {
                 assert_eq!(input.victim(), exact, "screened vs exact");
                 if gap > 1e-5 {
                     assert_eq!(exact, want, "closed form vs literal (gap {gap})");
+                }
+            });
+        }
+    }
+
+    /// The screen's pass in register blocks gives the bits of the plain per-member loop, for
+    /// class sizes around and between the blocks (1 to 70 members).
+    #[test]
+    fn the_blocked_expansion_is_the_plain_loop_bit_for_bit() {
+        let mut rng = SplitMix64::new(11);
+        for n in 1..=70usize {
+            let c = case(n as u64, n, 5, 16, 0.5);
+            run(&c, |input| {
+                let a: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
+                let kappa: Vec<f64> = (0..n).map(|_| 1e-3 * rng.normal()).collect();
+                let rho: Vec<f64> = (0..n).map(|_| 0.05 * rng.normal()).collect();
+                let d1: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
+                let d2: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
+                let third: Vec<f64> = (0..n).map(|_| rng.normal().abs()).collect();
+                let (mut want, mut got) =
+                    ([vec![0.0; n], vec![0.0; n], vec![0.0; n]], [vec![0.0; n], vec![0.0; n], vec![0.0; n]]);
+                for m in 0..n {
+                    let (g1, g2, b3) = (d1[m], 0.5 * d2[m], third[m] / 6.0);
+                    for x in 0..n {
+                        let d = (a[m] * kappa[x] - rho[x] * input.g(m, x)) * input.inv_nu;
+                        want[0][x] += g1 * d;
+                        want[1][x] += g2 * d * d;
+                        want[2][x] += b3 * (d * d * d).abs();
+                    }
+                }
+                let moves = Moves { input, a: &a, kappa: &kappa, rho: &rho };
+                let [lin, quad, rem] = &mut got;
+                kernels::vectorized(Expand { moves, d1: &d1, d2: &d2, third: &third, lin, quad, rem });
+                for (w, g) in want.iter().zip(&got) {
+                    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(w), bits(g), "n = {n}");
                 }
             });
         }
