@@ -271,14 +271,15 @@ struct Expand<'a> {
 impl WithSimd for Expand<'_> {
     type Output = ();
     /// Candidates in blocks of two vectors, each block's three sums kept in registers while m
-    /// runs over the members (the whole-row pass loaded and stored all three per member). Each
-    /// candidate's sums still add the members in order with the same operations (no fused
-    /// multiply-add): the same bits at any vector width.
+    /// runs over the members, in 8 vector operations per member: `kappa` and `rho` are scaled
+    /// by `1 / nu` once, and the products fused. This rounds differently from the plain
+    /// formula, by ~1e-16 of each term: the screen's slack (1e-9 of the total) covers it, so
+    /// the intervals stay rigorous and the member chosen is the same (tested against the plain
+    /// loop, and against the exact rule).
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
         let Moves { input, a, kappa, rho } = self.moves;
         let n = input.n;
-        let nu = simd.splat_f64s(input.inv_nu);
         let lanes = core::mem::size_of::<S::f64s>() / core::mem::size_of::<f64>();
         // The Gram rows as f64, once (the generic vector API has no f32 -> f64 conversion).
         let mut gram = vec![0.0f64; n * n];
@@ -287,30 +288,37 @@ impl WithSimd for Expand<'_> {
                 *o = f64::from(g);
             }
         }
-        let coef: Vec<(f64, f64, f64)> = (0..n).map(|m| (self.d1[m], 0.5 * self.d2[m], self.third[m] / 6.0)).collect();
-        let load = |v: &[f64], x: usize| simd.partial_load_f64s(&v[x..n.min(x + lanes)]);
+        let kn: Vec<f64> = kappa[..n].iter().map(|k| k * input.inv_nu).collect();
+        let rn: Vec<f64> = rho[..n].iter().map(|r| -r * input.inv_nu).collect();
+        let coef: Vec<[f64; 4]> = (0..n).map(|m| [a[m], self.d1[m], 0.5 * self.d2[m], self.third[m] / 6.0]).collect();
+        let zero = simd.splat_f64s(0.0);
+        let load = |v: &[f64], x: usize| {
+            if x + lanes <= n {
+                S::as_simd_f64s(&v[x..x + lanes]).0[0]
+            } else if x < n {
+                simd.partial_load_f64s(&v[x..n])
+            } else {
+                zero
+            }
+        };
         let mut x = 0;
         while x < n {
             let block = [x, x + lanes];
-            let k = block.map(|b| if b < n { load(kappa, b) } else { simd.splat_f64s(0.0) });
-            let r = block.map(|b| if b < n { load(rho, b) } else { simd.splat_f64s(0.0) });
-            let mut lin = [simd.splat_f64s(0.0); 2];
-            let mut quad = lin;
-            let mut rem = lin;
-            for (m, (&am, &(g1, g2, b3))) in a[..n].iter().zip(&coef).enumerate() {
-                let (am, g1, g2, b3) =
-                    (simd.splat_f64s(am), simd.splat_f64s(g1), simd.splat_f64s(g2), simd.splat_f64s(b3));
+            let k = block.map(|b| load(&kn, b));
+            let r = block.map(|b| load(&rn, b));
+            let (mut lin, mut quad, mut rem) = ([zero; 2], [zero; 2], [zero; 2]);
+            for (m, c) in coef.iter().enumerate() {
+                let [am, g1, g2, b3] = c.map(|v| simd.splat_f64s(v));
                 let row = &gram[m * n..(m + 1) * n];
                 for j in 0..2 {
-                    if block[j] >= n {
-                        continue;
+                    if block[j] < n {
+                        // d = (a_m kappa_x - rho_x g_mx) / nu
+                        let d = simd.mul_add_f64s(r[j], load(row, block[j]), simd.mul_f64s(am, k[j]));
+                        let d2 = simd.mul_f64s(d, d);
+                        lin[j] = simd.mul_add_f64s(g1, d, lin[j]);
+                        quad[j] = simd.mul_add_f64s(g2, d2, quad[j]);
+                        rem[j] = simd.mul_add_f64s(b3, simd.mul_f64s(simd.abs_f64s(d), d2), rem[j]);
                     }
-                    let g = simd.partial_load_f64s(&row[block[j]..n.min(block[j] + lanes)]);
-                    let d = simd.mul_f64s(simd.sub_f64s(simd.mul_f64s(am, k[j]), simd.mul_f64s(r[j], g)), nu);
-                    lin[j] = simd.add_f64s(lin[j], simd.mul_f64s(g1, d));
-                    quad[j] = simd.add_f64s(quad[j], simd.mul_f64s(simd.mul_f64s(g2, d), d));
-                    let cube = simd.mul_f64s(simd.mul_f64s(d, d), d);
-                    rem[j] = simd.add_f64s(rem[j], simd.mul_f64s(b3, simd.abs_f64s(cube)));
                 }
             }
             for j in 0..2 {
@@ -646,10 +654,11 @@ mod tests {
         }
     }
 
-    /// The screen's pass in register blocks gives the bits of the plain per-member loop, for
-    /// class sizes around and between the blocks (1 to 70 members).
+    /// The screen's pass in register blocks gives the plain per-member loop's sums to within
+    /// 1e-13 of the sum of the terms' magnitudes, far inside the screen's slack, for class
+    /// sizes around and between the blocks (1 to 70 members).
     #[test]
-    fn the_blocked_expansion_is_the_plain_loop_bit_for_bit() {
+    fn the_blocked_expansion_is_the_plain_loop() {
         let mut rng = SplitMix64::new(11);
         for n in 1..=70usize {
             let c = case(n as u64, n, 5, 16, 0.5);
@@ -660,23 +669,32 @@ mod tests {
                 let d1: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
                 let d2: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
                 let third: Vec<f64> = (0..n).map(|_| rng.normal().abs()).collect();
-                let (mut want, mut got) =
-                    ([vec![0.0; n], vec![0.0; n], vec![0.0; n]], [vec![0.0; n], vec![0.0; n], vec![0.0; n]]);
+                let zeros = || [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
+                let (mut want, mut size, mut got) = (zeros(), zeros(), zeros());
                 for m in 0..n {
                     let (g1, g2, b3) = (d1[m], 0.5 * d2[m], third[m] / 6.0);
                     for x in 0..n {
                         let d = (a[m] * kappa[x] - rho[x] * input.g(m, x)) * input.inv_nu;
-                        want[0][x] += g1 * d;
-                        want[1][x] += g2 * d * d;
-                        want[2][x] += b3 * (d * d * d).abs();
+                        let terms = [g1 * d, g2 * d * d, b3 * (d * d * d).abs()];
+                        for i in 0..3 {
+                            want[i][x] += terms[i];
+                            size[i][x] += terms[i].abs();
+                        }
                     }
                 }
                 let moves = Moves { input, a: &a, kappa: &kappa, rho: &rho };
                 let [lin, quad, rem] = &mut got;
                 kernels::vectorized(Expand { moves, d1: &d1, d2: &d2, third: &third, lin, quad, rem });
-                for (w, g) in want.iter().zip(&got) {
-                    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                    assert_eq!(bits(w), bits(g), "n = {n}");
+                for i in 0..3 {
+                    for x in 0..n {
+                        let err = (want[i][x] - got[i][x]).abs();
+                        assert!(
+                            err <= 1e-13 * size[i][x],
+                            "n = {n}, sum {i}, x = {x}: {} vs {}",
+                            want[i][x],
+                            got[i][x]
+                        );
+                    }
                 }
             });
         }
