@@ -21,6 +21,11 @@ use crate::kernels;
 use crate::sample::SampleMeta;
 use std::collections::VecDeque;
 
+/// How far below the eps threshold the linking screen's bound must be to skip a pair's exact
+/// dot: far above the rounding of the two products for unit rows of up to a few thousand
+/// values (~1e-5 at 256, ~2e-4 at 4,096) and of the bound itself in f32 (~3e-7).
+const SCREEN_SLACK: f32 = 1e-3;
+
 #[derive(Clone, Debug)]
 struct Slot {
     meta: SampleMeta,
@@ -40,6 +45,14 @@ pub(crate) struct UnknownBuffer {
     capacity: Option<usize>,
     /// `len x dim`, row-major, live rows only (in no particular order).
     data: Vec<f32>,
+    /// The first `head` values of every row of `data` (`len x head`), and each row's norm over
+    /// the rest, for the linking screen (see [`UnknownBuffer::link`]).
+    heads: Vec<f32>,
+    tail_norms: Vec<f32>,
+    head: usize,
+    /// Pairs the linking screen let through to their exact dot, and all pairs it saw.
+    exact_dots: u64,
+    screened_pairs: u64,
     /// Dense row -> slot.
     slot_at: Vec<u32>,
     slots: Vec<Option<Slot>>,
@@ -59,6 +72,11 @@ impl UnknownBuffer {
             min_sim: 1.0 - eps,
             capacity: capacity.map(|c| c.max(1)),
             data: Vec::new(),
+            heads: Vec::new(),
+            tail_norms: Vec::new(),
+            head: dim * 3 / 8,
+            exact_dots: 0,
+            screened_pairs: 0,
             slot_at: Vec::new(),
             slots: Vec::new(),
             free: Vec::new(),
@@ -103,7 +121,11 @@ impl UnknownBuffer {
             };
             let pos = self.slot_at.len() as u32;
             self.slot_at.push(slot);
-            self.data.extend_from_slice(&rows[i * d..(i + 1) * d]);
+            let row = &rows[i * d..(i + 1) * d];
+            self.data.extend_from_slice(row);
+            self.heads.extend_from_slice(&row[..self.head]);
+            self.tail_norms
+                .push(row[self.head..].iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>().sqrt() as f32);
             self.slots[slot as usize] =
                 Some(Slot { meta: *meta, seq: seqs[i], pos, neighbours: Vec::new(), linked: false });
             self.order.push_back(slot);
@@ -112,10 +134,20 @@ impl UnknownBuffer {
         dropped
     }
 
-    /// Link the samples stored since the last call into the eps-graph: their similarities to
-    /// every live row in one product, each pair counted once (a new sample against the linked
-    /// ones and the new ones before it). The graph is then exactly the one of all live pairs
-    /// within eps, as if each sample had been linked on arrival.
+    /// Link the samples stored since the last call into the eps-graph: each pair counted once
+    /// (a new sample against the linked ones and the new ones before it). The graph is then
+    /// exactly the one of all live pairs within eps, as if each sample had been linked on
+    /// arrival, by [`kernels::dot`] of each pair.
+    ///
+    /// A screen spares most of those dot products. With `x = (x_h, x_t)` split after the first
+    /// three eighths of the values, `x . y <= x_h . y_h + |x_t| |y_t|` (Cauchy-Schwarz on the
+    /// rest), and the heads' products for all new rows against all live rows are one product
+    /// of 3/8 the size. A pair whose bound is below the threshold by more than [`SCREEN_SLACK`]
+    /// (far above the rounding of both products for unit rows, ~1e-5) cannot be within eps:
+    /// only the others get their exact dot, and the decision is that dot's, as without the
+    /// screen. On the oracle stream (256 values; different people at a median similarity of
+    /// 0.5, eps 0.1) the bound lets 4% of random pairs through, against 28% with a quarter of
+    /// the values and 3% with half.
     fn link(&mut self) {
         /// New rows per product: bounds the scratch to `LINK_CHUNK x live` (a reference-profile
         /// robot's leftovers are unbounded) without changing a bit.
@@ -123,7 +155,7 @@ impl UnknownBuffer {
         if self.unlinked.is_empty() {
             return;
         }
-        let d = self.dim;
+        let (d, h) = (self.dim, self.head);
         let live = self.slot_at.len();
         // Index of each unlinked slot among the new ones (u32::MAX: already linked).
         let mut rank = vec![u32::MAX; self.slots.len()];
@@ -131,22 +163,36 @@ impl UnknownBuffer {
             rank[s as usize] = i as u32;
         }
         let unlinked = std::mem::take(&mut self.unlinked);
+        let cut = self.min_sim - SCREEN_SLACK;
         for (c, chunk) in unlinked.chunks(LINK_CHUNK).enumerate() {
             self.rows_scratch.clear();
             for &s in chunk {
                 let p = self.slots[s as usize].as_ref().map_or(0, |x| x.pos as usize);
-                self.rows_scratch.extend_from_slice(&self.data[p * d..(p + 1) * d]);
+                self.rows_scratch.extend_from_slice(&self.heads[p * h..(p + 1) * h]);
             }
             self.scratch.clear();
             self.scratch.resize(chunk.len() * live, 0.0);
-            // The same bits as linking each sample alone with `dots_rows`.
-            kernels::gemm_nt_exact(&self.rows_scratch, &self.data, d, &mut self.scratch);
+            if h > 0 {
+                kernels::gemm_nt(&self.rows_scratch, &self.heads, h, &mut self.scratch);
+            }
             for (k, &slot) in chunk.iter().enumerate() {
                 let i = (c * LINK_CHUNK + k) as u32;
-                for (pos, &sim) in self.scratch[k * live..(k + 1) * live].iter().enumerate() {
+                let Some(p) = self.slots[slot as usize].as_ref().map(|x| x.pos as usize) else { continue };
+                let tn = self.tail_norms[p];
+                let row = &self.scratch[k * live..(k + 1) * live];
+                self.screened_pairs += live as u64;
+                for (pos, (&head_sim, &tail)) in row.iter().zip(&self.tail_norms).enumerate() {
+                    if head_sim + tn * tail < cut {
+                        continue;
+                    }
                     let other = self.slot_at[pos];
                     // A pair of new samples is linked from the later one.
-                    if sim < self.min_sim || (rank[other as usize] != u32::MAX && rank[other as usize] >= i) {
+                    if rank[other as usize] != u32::MAX && rank[other as usize] >= i {
+                        continue;
+                    }
+                    self.exact_dots += 1;
+                    let sim = kernels::dot(&self.data[p * d..(p + 1) * d], &self.data[pos * d..(pos + 1) * d]);
+                    if sim < self.min_sim {
                         continue;
                     }
                     if let Some(o) = self.slots[other as usize].as_mut() {
@@ -184,6 +230,9 @@ impl UnknownBuffer {
         let last = self.slot_at.len() - 1;
         if pos != last {
             self.data.copy_within(last * d..(last + 1) * d, pos * d);
+            let h = self.head;
+            self.heads.copy_within(last * h..(last + 1) * h, pos * h);
+            self.tail_norms[pos] = self.tail_norms[last];
             let moved = self.slot_at[last];
             self.slot_at[pos] = moved;
             if let Some(m) = self.slots[moved as usize].as_mut() {
@@ -192,6 +241,8 @@ impl UnknownBuffer {
         }
         self.slot_at.pop();
         self.data.truncate(last * d);
+        self.heads.truncate(last * self.head);
+        self.tail_norms.truncate(last);
         self.free.push(slot);
     }
 
@@ -618,6 +669,54 @@ mod tests {
         let labels = buf.dbscan(2);
         assert!(labels.clusters().len() >= 2);
         assert_eq!(labels, dbscan::dbscan(&rows, dim, 0.1, 2));
+    }
+
+    /// Wide rows (256 values) of a few people, spread so that many same-person pairs sit near
+    /// the eps threshold: with the linking screen, the graph is still exactly the one of every
+    /// pair's dot (through batches, removals and the capacity), and the screen spares most
+    /// of the exact dots.
+    #[test]
+    fn the_linking_screen_keeps_the_exact_graph() {
+        let dim = 256;
+        let mut rng = SplitMix64::new(5);
+        let centres: Vec<Vec<f32>> = (0..8).map(|_| rng.unit(dim)).collect();
+        let mut buf = UnknownBuffer::new(dim, 0.1, Some(500));
+        let mut next = 0u64;
+        let mut near = 0;
+        for round in 0..8 {
+            let (mut rows, mut metas, mut seqs) = (Vec::new(), Vec::new(), Vec::new());
+            for _ in 0..100 {
+                let c = &centres[rng.below(8)];
+                let s = [0.25, 0.33, 0.4][rng.below(3)];
+                let mut x: Vec<f32> = c.iter().map(|v| v + s * rng.normal() as f32 / (dim as f32).sqrt()).collect();
+                kernels::normalize(&mut x);
+                rows.extend(x);
+                metas.push(meta(next));
+                seqs.push(next);
+                next += 1;
+            }
+            buf.push_batch(&rows, &metas, &seqs);
+            if round % 3 == 2 {
+                let keep: Vec<bool> = (0..buf.len()).map(|_| rng.below(4) != 0).collect();
+                buf.retain(&keep);
+            }
+            let live: Vec<&[f32]> = buf.iter().map(|e| e.0).collect();
+            let graph: Vec<Vec<usize>> = (0..live.len())
+                .map(|i| {
+                    (0..live.len())
+                        .filter(|&j| {
+                            let s = kernels::dot(live[j], live[i]);
+                            near += usize::from(j > i && (s - 0.9).abs() < 0.01);
+                            j != i && s >= 0.9
+                        })
+                        .collect()
+                })
+                .collect();
+            assert_eq!(buf.dbscan(2), dbscan::dbscan_graph(&graph, 2), "round {round}");
+        }
+        assert!(near > 500, "pairs near the threshold: {near}");
+        let share = buf.exact_dots as f64 / buf.screened_pairs as f64;
+        assert!(share < 0.3, "exact dots for {share:.2} of the pairs");
     }
 
     /// A batch larger than the capacity keeps its newest rows, as one-by-one pushes would.
