@@ -103,6 +103,8 @@ struct Thin<'a> {
     a: &'a [f32],
     b: &'a [f32],
     dim: usize,
+    /// Distance between the starts of `b`'s rows (`dim`, or more to use each row's head).
+    b_stride: usize,
     out: &'a mut [f32],
 }
 
@@ -112,8 +114,9 @@ impl WithSimd for Thin<'_> {
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
         let d = self.dim;
-        let nb = self.b.len() / d;
-        let b_rows: Vec<(&[S::f32s], &[f32])> = self.b.chunks_exact(d).map(S::as_simd_f32s).collect();
+        let nb = (self.b.len() + self.b_stride - d) / self.b_stride;
+        let b_rows: Vec<(&[S::f32s], &[f32])> =
+            (0..nb).map(|j| S::as_simd_f32s(&self.b[j * self.b_stride..j * self.b_stride + d])).collect();
         // Whole rows only (a ragged end would be a row of fewer than `d` values).
         let (mut a, mut out) = (&self.a[..self.a.len() / d * d], self.out);
         while !a.is_empty() {
@@ -238,7 +241,7 @@ pub fn gemm_nt(a: &[f32], b: &[f32], dim: usize, out: &mut [f32]) {
     }
     // A thin side: packing for a blocked product costs more than it saves.
     if nb <= THIN || na <= THIN || dim <= SMALL {
-        ARCH.dispatch(Thin { a, b, dim, out });
+        ARCH.dispatch(Thin { a, b, dim, b_stride: dim, out });
         return;
     }
     // Row-major (na x dim) is column-major (dim x na): A^T as a plain view, then A = its
@@ -262,7 +265,25 @@ pub fn gemm_nt_exact(a: &[f32], b: &[f32], dim: usize, out: &mut [f32]) {
         out.fill(0.0);
         return;
     }
-    ARCH.dispatch(Thin { a, b, dim, out });
+    ARCH.dispatch(Thin { a, b, dim, b_stride: dim, out });
+}
+
+/// [`gemm_nt_exact`] against the first `head` values of each row of `b`, whose rows are
+/// `b_stride` apart (no copy of the heads): `out[i][j] = dot(a_i, b_j[..head])`, `a` being
+/// `na x head`.
+pub fn gemm_nt_heads(a: &[f32], b: &[f32], b_stride: usize, head: usize, out: &mut [f32]) {
+    assert!(head <= b_stride, "gemm_nt_heads: a head longer than the row");
+    let na = a.len().checked_div(head).unwrap_or(0);
+    let nb = b.len().checked_div(b_stride).unwrap_or(0);
+    assert_eq!(out.len(), na * nb, "gemm_nt_heads: output is not na x nb");
+    if na == 0 || nb == 0 {
+        return;
+    }
+    if head == 0 {
+        out.fill(0.0);
+        return;
+    }
+    ARCH.dispatch(Thin { a, b: &b[..nb * b_stride], dim: head, b_stride, out });
 }
 
 /// The same product as [`gemm_nt`] with plain slices (one plain dot per pair). Kept public so
@@ -406,6 +427,23 @@ mod tests {
                     let one = dot(&a[i * dim..(i + 1) * dim], &b[j * dim..(j + 1) * dim]);
                     assert_eq!(g[i * nb + j].to_bits(), one.to_bits(), "{na}x{nb}x{dim} ({i},{j})");
                     assert_eq!(row[j].to_bits(), one.to_bits());
+                }
+            }
+        }
+    }
+
+    /// The product against the heads of strided rows is the dots of the heads, bit for bit.
+    #[test]
+    fn the_heads_product_is_the_dots_of_the_heads() {
+        for (na, nb, dim, head) in [(5, 37, 64, 24), (130, 101, 256, 96), (1, 9, 19, 7), (3, 4, 8, 8)] {
+            let a = pseudo(na * head, 5);
+            let b = pseudo(nb * dim, 6);
+            let mut g = vec![0.0; na * nb];
+            gemm_nt_heads(&a, &b, dim, head, &mut g);
+            for i in 0..na {
+                for j in 0..nb {
+                    let one = dot(&a[i * head..(i + 1) * head], &b[j * dim..j * dim + head]);
+                    assert_eq!(g[i * nb + j].to_bits(), one.to_bits(), "{na}x{nb}x{dim}/{head} ({i},{j})");
                 }
             }
         }

@@ -45,9 +45,8 @@ pub(crate) struct UnknownBuffer {
     capacity: Option<usize>,
     /// `len x dim`, row-major, live rows only (in no particular order).
     data: Vec<f32>,
-    /// The first `head` values of every row of `data` (`len x head`), and each row's norm over
-    /// the rest, for the linking screen (see [`UnknownBuffer::link`]).
-    heads: Vec<f32>,
+    /// Each row's norm over its values after the first `head`, for the linking screen (see
+    /// [`UnknownBuffer::link`]).
     tail_norms: Vec<f32>,
     head: usize,
     /// Pairs the linking screen let through to their exact dot, and all pairs it saw.
@@ -72,7 +71,6 @@ impl UnknownBuffer {
             min_sim: 1.0 - eps,
             capacity: capacity.map(|c| c.max(1)),
             data: Vec::new(),
-            heads: Vec::new(),
             tail_norms: Vec::new(),
             head: dim * 3 / 8,
             exact_dots: 0,
@@ -123,7 +121,6 @@ impl UnknownBuffer {
             self.slot_at.push(slot);
             let row = &rows[i * d..(i + 1) * d];
             self.data.extend_from_slice(row);
-            self.heads.extend_from_slice(&row[..self.head]);
             self.tail_norms
                 .push(row[self.head..].iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>().sqrt() as f32);
             self.slots[slot as usize] =
@@ -168,13 +165,11 @@ impl UnknownBuffer {
             self.rows_scratch.clear();
             for &s in chunk {
                 let p = self.slots[s as usize].as_ref().map_or(0, |x| x.pos as usize);
-                self.rows_scratch.extend_from_slice(&self.heads[p * h..(p + 1) * h]);
+                self.rows_scratch.extend_from_slice(&self.data[p * d..p * d + h]);
             }
             self.scratch.clear();
             self.scratch.resize(chunk.len() * live, 0.0);
-            if h > 0 {
-                kernels::gemm_nt(&self.rows_scratch, &self.heads, h, &mut self.scratch);
-            }
+            kernels::gemm_nt_heads(&self.rows_scratch, &self.data, d, h, &mut self.scratch);
             for (k, &slot) in chunk.iter().enumerate() {
                 let i = (c * LINK_CHUNK + k) as u32;
                 let Some(p) = self.slots[slot as usize].as_ref().map(|x| x.pos as usize) else { continue };
@@ -230,8 +225,6 @@ impl UnknownBuffer {
         let last = self.slot_at.len() - 1;
         if pos != last {
             self.data.copy_within(last * d..(last + 1) * d, pos * d);
-            let h = self.head;
-            self.heads.copy_within(last * h..(last + 1) * h, pos * h);
             self.tail_norms[pos] = self.tail_norms[last];
             let moved = self.slot_at[last];
             self.slot_at[pos] = moved;
@@ -241,7 +234,6 @@ impl UnknownBuffer {
         }
         self.slot_at.pop();
         self.data.truncate(last * d);
-        self.heads.truncate(last * self.head);
         self.tail_norms.truncate(last);
         self.free.push(slot);
     }
