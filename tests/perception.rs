@@ -264,6 +264,7 @@ fn a_camera_daemon_publishes_its_people_and_answers_identity_queries() {
     });
     let page = wait_page(&url, Duration::from_secs(10), |p| {
         metric(p, "swarmreid_identity_queries_total", "result=\"malformed\"") >= 1.0
+            && metric(p, "swarmreid_people_frames_total", "") >= 5.0
     });
     stop(child);
     assert_eq!(frames, twins, "the JSON twin carries the same frames");
@@ -328,7 +329,12 @@ fn a_tracked_person_gives_one_sample_per_interval() {
     let source = format!("kind = \"images\"\nfolder = \"{}\"\nrate_hz = 10.0\nqueue = 8", frames.display());
     let (child, ready) = start(&config(&dir, &source), &["--set", "perception.sample_every_secs=60.0"]);
     let url = ready["ready"]["metrics_url"].as_str().unwrap().to_string();
-    let page = wait_page(&url, Duration::from_secs(90), |p| metric(p, "swarmreid_frames_ingested_total", "") >= 6.0);
+    // The people frames go out from their own task, after the frame is ingested: wait for the
+    // sixth to be told (published, dropped or failed: the sum over the results), not only
+    // ingested.
+    let page = wait_page(&url, Duration::from_secs(90), |p| {
+        metric(p, "swarmreid_frames_ingested_total", "") >= 6.0 && metric(p, "swarmreid_people_frames_total", "") >= 6.0
+    });
     stop(child);
     assert_eq!(metric(&page, "swarmreid_frames_ingested_total", ""), 6.0, "{page}");
     assert_eq!(metric(&page, "swarmreid_detections_total", ""), 6.0);
