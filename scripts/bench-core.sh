@@ -2,7 +2,8 @@
 # The core's speed against a previous revision, measured side by side in one run (machines
 # here differ from session to session by 2-3x, so only the ratios mean much):
 # - `swarm-sim replay` samples/s on the --demo stream and on the oracle stream
-#   (sim-harness/tests/data/oracle/stream), median of 5 runs each, interleaved;
+#   (sim-harness/tests/data/oracle/stream), median of 15 runs each, interleaved (a run is
+#   a second or less, and the same binary's runs here vary by up to 1.5x);
 # - criterion's gallery/observe_* and merge/* medians (core/benches/core.rs);
 # - the 20-minute in-process run of 8 robots and 50 people (comm both, 10 m), wall seconds,
 #   median of 3.
@@ -70,7 +71,7 @@ def criterion(which):
 rows = []
 for label, args in [("replay --demo (samples/s)", ["--demo"]), ("replay oracle stream (samples/s)", ["--stream", stream])]:
     b, h = [], []
-    for _ in range(5):
+    for _ in range(15):
         b.append(sps("base", args)); h.append(sps("head", args))
     rows.append((label, statistics.median(b), statistics.median(h), statistics.median(h) / statistics.median(b)))
 cb, ch = criterion("base"), criterion("head")
