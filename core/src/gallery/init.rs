@@ -47,6 +47,8 @@ impl SwarmReidGallery {
         // Angular distance is a metric: a candidate whose bounding ball lies farther than
         // acos(1 - eps_init) from x has no member within eps_init, so it cannot be chosen.
         let reach = f64::from(1.0 - self.cfg.eps_init).clamp(-1.0, 1.0).acos() + 1e-3;
+        // The best candidate's member dots, kept for its push below.
+        let mut best_dots = Vec::new();
         for (c, cand) in self.candidates.iter().enumerate() {
             let to_centre = f64::from(kernels::dot(cand.class.centroid(), x)).clamp(-1.0, 1.0).acos();
             if to_centre - cand.radius_rad > reach {
@@ -56,6 +58,7 @@ impl SwarmReidGallery {
             let near = self.scratch.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             if best.is_none_or(|(_, b)| near > b) {
                 best = Some((c, near));
+                std::mem::swap(&mut self.scratch, &mut best_dots);
             }
         }
         if cfg!(debug_assertions) {
@@ -91,8 +94,7 @@ impl SwarmReidGallery {
                 return;
             }
         };
-        let mut dots = Vec::new();
-        self.candidates[target].class.member_dots(&x, &mut dots);
+        let dots = best_dots;
         let min_size = self.cfg.min_class_size;
         let len = self.candidates[target].class.len();
         let (selection, became) = if len < min_size {
