@@ -121,8 +121,7 @@ impl UnknownBuffer {
             self.slot_at.push(slot);
             let row = &rows[i * d..(i + 1) * d];
             self.data.extend_from_slice(row);
-            self.tail_norms
-                .push(row[self.head..].iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>().sqrt() as f32);
+            self.tail_norms.push(kernels::norm_f64(&row[self.head..]) as f32);
             self.slots[slot as usize] =
                 Some(Slot { meta: *meta, seq: seqs[i], pos, neighbours: Vec::new(), linked: false });
             self.order.push_back(slot);
@@ -162,17 +161,18 @@ impl UnknownBuffer {
         let unlinked = std::mem::take(&mut self.unlinked);
         let cut = self.min_sim - SCREEN_SLACK;
         for (c, chunk) in unlinked.chunks(LINK_CHUNK).enumerate() {
+            // (An unlinked slot is always live: `release` takes it off the list.)
+            let at: Vec<usize> =
+                chunk.iter().map(|&s| self.slots[s as usize].as_ref().map_or(0, |x| x.pos as usize)).collect();
             self.rows_scratch.clear();
-            for &s in chunk {
-                let p = self.slots[s as usize].as_ref().map_or(0, |x| x.pos as usize);
+            for &p in &at {
                 self.rows_scratch.extend_from_slice(&self.data[p * d..p * d + h]);
             }
             self.scratch.clear();
             self.scratch.resize(chunk.len() * live, 0.0);
             kernels::gemm_nt_heads(&self.rows_scratch, &self.data, d, h, &mut self.scratch);
-            for (k, &slot) in chunk.iter().enumerate() {
+            for (k, (&slot, &p)) in chunk.iter().zip(&at).enumerate() {
                 let i = (c * LINK_CHUNK + k) as u32;
-                let Some(p) = self.slots[slot as usize].as_ref().map(|x| x.pos as usize) else { continue };
                 let tn = self.tail_norms[p];
                 let row = &self.scratch[k * live..(k + 1) * live];
                 self.screened_pairs += live as u64;
@@ -523,6 +523,14 @@ mod tests {
         }
     }
 
+    /// A unit row near `centre`: Gaussian noise of norm about `spread` added, normalised.
+    fn noisy_unit(rng: &mut SplitMix64, centre: &[f32], spread: f32) -> Vec<f32> {
+        let dim = centre.len() as f32;
+        let mut x: Vec<f32> = centre.iter().map(|v| v + spread * rng.normal() as f32 / dim.sqrt()).collect();
+        kernels::normalize(&mut x);
+        x
+    }
+
     /// The incremental graph gives the clusters that DBSCAN on the buffer's rows gives, through
     /// arrivals one by one and in batches, evictions of the oldest and removals.
     #[test]
@@ -539,9 +547,7 @@ mod tests {
                 let mut metas = Vec::new();
                 for k in i..i + batch {
                     let c = &centres[rng.below(5)];
-                    let mut x: Vec<f32> =
-                        c.iter().map(|v| v + 0.12 * rng.normal() as f32 / (dim as f32).sqrt()).collect();
-                    kernels::normalize(&mut x);
+                    let x = noisy_unit(&mut rng, c, 0.12);
                     rows.extend(x);
                     metas.push(meta(k));
                 }
@@ -588,8 +594,7 @@ mod tests {
                 let mut seqs = Vec::new();
                 for _ in 0..b {
                     let c = &centres[rng.below(4)];
-                    let mut x: Vec<f32> = c.iter().map(|v| v + 0.15 * rng.normal() as f32 / (dim as f32).sqrt()).collect();
-                    kernels::normalize(&mut x);
+                    let x = noisy_unit(&mut rng, c, 0.15);
                     single.push_batch(&x, &[meta(next)], &[next]);
                     rows.extend(x);
                     metas.push(meta(next));
@@ -653,8 +658,7 @@ mod tests {
         let mut rows = Vec::new();
         for i in 0..300u64 {
             let c = &centres[rng.below(5)];
-            let mut x: Vec<f32> = c.iter().map(|v| v + 0.1 * rng.normal() as f32 / (dim as f32).sqrt()).collect();
-            kernels::normalize(&mut x);
+            let x = noisy_unit(&mut rng, c, 0.1);
             buf.push_batch(&x, &[meta(i)], &[i]);
             rows.extend(x);
         }
@@ -680,9 +684,7 @@ mod tests {
             for _ in 0..100 {
                 let c = &centres[rng.below(8)];
                 let s = [0.25, 0.33, 0.4][rng.below(3)];
-                let mut x: Vec<f32> = c.iter().map(|v| v + s * rng.normal() as f32 / (dim as f32).sqrt()).collect();
-                kernels::normalize(&mut x);
-                rows.extend(x);
+                rows.extend(noisy_unit(&mut rng, c, s));
                 metas.push(meta(next));
                 seqs.push(next);
                 next += 1;
