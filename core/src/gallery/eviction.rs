@@ -46,6 +46,43 @@ pub(crate) struct EvictionInput<'a> {
     pub div_weight: f64,
 }
 
+/// The buffers of one eviction, reused by the next: a class's eviction takes a few
+/// microseconds, and its two dozen fresh vectors (the largest the Gram matrix in f64, 20 kB at
+/// 51 members) were a tenth of that. Nothing carries over: each use sizes and fills what it
+/// reads, so the results are those of fresh buffers.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct EvictionScratch {
+    /// The rule's inputs as the gallery gathers them (see [`EvictionInput`]).
+    div: Vec<f32>,
+    stamps: Vec<u64>,
+    zo: Vec<f64>,
+    yo: Vec<f64>,
+    terms: Vec<f64>,
+    /// [`SwarmReidGallery::refresh_other_cache`]'s centroid versions, rows and products.
+    versions: Vec<u64>,
+    picked: Vec<usize>,
+    block: Vec<f32>,
+    products: Vec<f32>,
+    screen: ScreenScratch,
+}
+
+/// [`EvictionInput::victim_screened_in`]'s buffers.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct ScreenScratch {
+    /// The Gram matrix in f64, `n x n`.
+    gram: Vec<f64>,
+    f: [Vec<f64>; 17],
+    coef: Vec<[f64; 4]>,
+    survivors: Vec<usize>,
+}
+
+/// `v` as `n` zeros.
+fn zeroed<T: Copy + Default>(v: &mut Vec<T>, n: usize) -> &mut Vec<T> {
+    v.clear();
+    v.resize(n, T::default());
+    v
+}
+
 impl EvictionInput<'_> {
     fn g(&self, a: usize, b: usize) -> f64 {
         f64::from(self.gram[a * self.stride + b])
@@ -69,6 +106,18 @@ impl EvictionInput<'_> {
         let w2: f64 = (0..n).map(|m| r(m) * a[m]).sum();
         let norms = (0..n).map(|x| (w2 - 2.0 * r(x) * a[x] + r(x) * r(x) * self.g(x, x)).max(1e-24).sqrt()).collect();
         (a, w2, norms)
+    }
+
+    /// [`Self::closed_form`] from the Gram rows in f64 (`n x n`; the same products in the same
+    /// order, so the same bits), into `a` and `norms`; returns `|W|^2`.
+    fn closed_form_in(&self, gram: &[f64], a: &mut Vec<f64>, norms: &mut Vec<f64>) -> f64 {
+        let n = self.n;
+        let r = |m: usize| f64::from(self.weights[m]);
+        kernels::vectorized(WeightedRows { gram, weights: &self.weights[..n], a: zeroed(a, n) });
+        let w2: f64 = (0..n).map(|m| r(m) * a[m]).sum();
+        norms.clear();
+        norms.extend((0..n).map(|x| (w2 - 2.0 * r(x) * a[x] + r(x) * r(x) * gram[x * n + x]).max(1e-24).sqrt()));
+        w2
     }
 
     fn diversity_term(&self, x: usize) -> f64 {
@@ -98,12 +147,19 @@ impl EvictionInput<'_> {
     }
 
     /// The rule with the screen: the same member as [`Self::victim_exact`].
+    #[cfg(test)]
     pub fn victim(&self) -> usize {
         self.victim_screened().0
     }
 
-    /// The member, and how many candidates were scored exactly.
+    /// The member, and how many candidates were scored exactly (in fresh buffers).
+    #[cfg(test)]
     pub fn victim_screened(&self) -> (usize, usize) {
+        self.victim_screened_in(&mut ScreenScratch::default())
+    }
+
+    /// [`Self::victim_screened`] in reused buffers.
+    pub fn victim_screened_in(&self, scratch: &mut ScreenScratch) -> (usize, usize) {
         let n = self.n;
         if self.n_classes <= 1 {
             return (self.oldest(), 0);
@@ -111,18 +167,26 @@ impl EvictionInput<'_> {
         if n <= 2 {
             return (self.victim_exact(), n);
         }
-        let (a, w2, norms) = self.closed_form();
+        let ScreenScratch { gram, f, coef, survivors } = scratch;
+        let [a, norms, h0, d1, d2, centre, e_centre, kappa, rho, reach, third, lin, quad, rem, lower, upper, kr] = f;
+        // The Gram rows as f64, once, for the closed form and the screen's pass.
+        gram.clear();
+        for m in 0..n {
+            gram.extend(self.row(m).iter().map(|&g| f64::from(g)));
+        }
+        let w2 = self.closed_form_in(gram, a, norms);
+        let (a, norms) = (&a[..], &norms[..]);
         let n0 = w2.max(1e-24).sqrt();
         let nu = self.inv_nu;
         // Each member's entropy H, its first two derivatives in its own logit u, and what the
         // remainder bound needs. With p its own probability, t = u - ln zo (p = sigmoid t) and
         // the other logits' mean m_o = yo / zo: H' = -p (1 - p)(u - m_o),
         // H'' = -p (1 - p) [(1 - 2p)(u - m_o) + 1], and |H'''| <= p (1 - p)(|u - m_o| + 2).
-        let mut h0 = vec![0.0f64; n];
-        let mut d1 = vec![0.0f64; n];
-        let mut d2 = vec![0.0f64; n];
-        let mut centre = vec![0.0f64; n];
-        let mut e_centre = vec![0.0f64; n];
+        let h0 = zeroed(h0, n);
+        let d1 = zeroed(d1, n);
+        let d2 = zeroed(d2, n);
+        let centre = zeroed(centre, n);
+        let e_centre = zeroed(e_centre, n);
         for m in 0..n {
             let c = (a[m] / n0 - 1.0) * nu;
             centre[m] = c;
@@ -139,61 +203,53 @@ impl EvictionInput<'_> {
                 e_centre[m] = e;
             }
         }
-        let kappa: Vec<f64> = norms.iter().map(|&nx| 1.0 / nx - 1.0 / n0).collect();
-        let rho: Vec<f64> = (0..n).map(|x| f64::from(self.weights[x]) / norms[x]).collect();
+        kappa.clear();
+        kappa.extend(norms.iter().map(|&nx| 1.0 / nx - 1.0 / n0));
+        rho.clear();
+        rho.extend((0..n).map(|x| f64::from(self.weights[x]) / norms[x]));
+        let (kappa, rho) = (&kappa[..], &rho[..]);
         // Removing x moves member m's own logit by d_mx = (a_m kappa_x - rho_x g_mx) / nu, so
         // by at most w_m = (|a_m| max |kappa| + max rho) / nu (|g| <= 1): the range each
         // member's logit can take, in O(n).
         let k_max = kappa.iter().fold(0.0f64, |m, k| m.max(k.abs()));
         let r_max = rho.iter().fold(0.0f64, |m, r| m.max(r.abs()));
-        let reach: Vec<f64> = a.iter().map(|am| (am.abs() * k_max + r_max * 1.0001) * nu).collect();
-        let moves = Moves { input: self, a: &a, kappa: &kappa, rho: &rho };
+        reach.clear();
+        reach.extend(a.iter().map(|am| (am.abs() * k_max + r_max * 1.0001) * nu));
+        let moves = Moves { input: self, a, kappa, rho };
         // The bound on |H'''| over each member's range [c - w, c + w]: p (1 - p) is largest
         // where t is nearest 0; with r = e^t, p (1 - p) = r / (1 + r)^2, and r at the ends is
         // bracketed by e^c (1 - w) / zo and e^c (1 + w + w^2) / zo (valid for w < 1).
-        let third: Vec<f64> = (0..n)
-            .map(|m| {
-                let zo = self.zo[m];
-                if zo <= 0.0 {
-                    return 0.0;
-                }
-                let w = reach[m];
-                let (lo, hi) = (centre[m] - w, centre[m] + w);
-                let q = if w >= 1.0 {
-                    0.25
+        third.clear();
+        third.extend((0..n).map(|m| {
+            let zo = self.zo[m];
+            if zo <= 0.0 {
+                return 0.0;
+            }
+            let w = reach[m];
+            let (lo, hi) = (centre[m] - w, centre[m] + w);
+            let q = if w >= 1.0 {
+                0.25
+            } else {
+                let (at_lo, at_hi) = (e_centre[m] * (1.0 - w) / zo, e_centre[m] * (1.0 + w + w * w) / zo);
+                let peak = |r: f64| r / ((1.0 + r) * (1.0 + r));
+                if at_lo > 1.0 {
+                    peak(at_lo)
+                } else if at_hi < 1.0 {
+                    peak(at_hi)
                 } else {
-                    let (at_lo, at_hi) = (e_centre[m] * (1.0 - w) / zo, e_centre[m] * (1.0 + w + w * w) / zo);
-                    let peak = |r: f64| r / ((1.0 + r) * (1.0 + r));
-                    if at_lo > 1.0 {
-                        peak(at_lo)
-                    } else if at_hi < 1.0 {
-                        peak(at_hi)
-                    } else {
-                        0.25
-                    }
-                };
-                let mean_other = self.yo[m] / zo;
-                q * (2.0 + (lo - mean_other).abs().max((hi - mean_other).abs()))
-            })
-            .collect();
+                    0.25
+                }
+            };
+            let mean_other = self.yo[m] / zo;
+            q * (2.0 + (lo - mean_other).abs().max((hi - mean_other).abs()))
+        }));
         // Pass 2: every candidate's second-order terms and remainder bound, accumulated over m
         // for all x at once (element-wise over x); the m = x terms leave the expansion after
         // (the remainder keeps its own, which only loosens the bound).
         let total: f64 = h0.iter().sum();
-        let mut lin = vec![0.0f64; n];
-        let mut quad = vec![0.0f64; n];
-        let mut rem = vec![0.0f64; n];
-        kernels::vectorized(Expand {
-            moves,
-            d1: &d1,
-            d2: &d2,
-            third: &third,
-            lin: &mut lin,
-            quad: &mut quad,
-            rem: &mut rem,
-        });
-        let mut lower = vec![0.0f64; n];
-        let mut upper = vec![0.0f64; n];
+        let (lin, quad, rem) = (zeroed(lin, n), zeroed(quad, n), zeroed(rem, n));
+        expand(moves, gram, [d1, d2, third], kr, coef, [lin, quad, rem]);
+        let (lower, upper) = (zeroed(lower, n), zeroed(upper, n));
         for x in 0..n {
             let d = (a[x] * kappa[x] - rho[x] * self.g(x, x)) * nu;
             let own = d1[x] * d + 0.5 * d2[x] * d * d;
@@ -205,14 +261,15 @@ impl EvictionInput<'_> {
         // Rounding in both computations is far below this.
         let slack = 1e-9 * (1.0 + self.gamma * total.abs());
         let best_upper = upper.iter().copied().fold(f64::INFINITY, f64::min);
-        let survivors: Vec<usize> = (0..n).filter(|&x| lower[x] <= best_upper + slack).collect();
+        survivors.clear();
+        survivors.extend((0..n).filter(|&x| lower[x] <= best_upper + slack));
         if let [only] = survivors[..] {
             // Every other candidate's score is above this one's upper bound: it is the argmin,
             // and the only one (an equal score would have survived too).
             return (only, 0);
         }
         let scored = survivors.len();
-        (self.argmin(survivors.into_iter().map(|x| (x, self.score(&a, &norms, x)))), scored)
+        (self.argmin(survivors.iter().map(|&x| (x, self.score(a, norms, x)))), scored)
     }
 
     /// The paper's Eq. 9 read literally: argmax of `gamma H(x) ln(1/N) - (1 - gamma) D_i(x)`,
@@ -246,6 +303,28 @@ impl EvictionInput<'_> {
     }
 }
 
+/// `a_m = sum_j r_j g_jm` over f64 Gram rows (`n x n`), summed in j order for every m at once:
+/// [`gram_weighted_sums`]'s products in its order.
+struct WeightedRows<'a> {
+    gram: &'a [f64],
+    weights: &'a [f32],
+    a: &'a mut [f64],
+}
+
+impl WithSimd for WeightedRows<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let n = self.a.len();
+        for (j, &w) in self.weights.iter().enumerate() {
+            let rj = f64::from(w);
+            for (am, &g) in self.a.iter_mut().zip(&self.gram[j * n..(j + 1) * n]) {
+                *am += g * rj;
+            }
+        }
+    }
+}
+
 /// What removing member x does to member m's own logit: `d_mx = (a_m kappa_x - rho_x g_mx) / nu`.
 #[derive(Clone, Copy)]
 struct Moves<'a> {
@@ -259,13 +338,37 @@ struct Moves<'a> {
 /// second-order terms `sum_m H'_m d_mx`, `sum_m H''_m d_mx^2 / 2` and the remainder bound
 /// `sum_m B_m |d_mx|^3 / 6`, over all m (the caller takes the m = x terms out).
 struct Expand<'a> {
-    moves: Moves<'a>,
-    d1: &'a [f64],
-    d2: &'a [f64],
-    third: &'a [f64],
+    /// The Gram rows in f64, `n x n` (the generic vector API has no f32 -> f64 conversion).
+    gram: &'a [f64],
+    a: &'a [f64],
+    /// `kappa / nu` and `-rho / nu` of each candidate, one after the other: `[kn.., rn..]`.
+    kr: &'a [f64],
+    /// Per member `[a_m, H'_m, H''_m / 2, B_m / 6]`.
+    coef: &'a [[f64; 4]],
     lin: &'a mut [f64],
     quad: &'a mut [f64],
     rem: &'a mut [f64],
+}
+
+/// The screen's pass ([`Expand`]) for `moves`, with the Gram rows in f64 (`n x n`), the
+/// members' `[H', H'', B]` and the candidates' sums zeroed in `out`; `kr` and `coef` are
+/// buffers.
+fn expand(
+    moves: Moves,
+    gram: &[f64],
+    [d1, d2, third]: [&[f64]; 3],
+    kr: &mut Vec<f64>,
+    coef: &mut Vec<[f64; 4]>,
+    [lin, quad, rem]: [&mut [f64]; 3],
+) {
+    let Moves { input, a, kappa, rho } = moves;
+    let n = input.n;
+    kr.clear();
+    kr.extend(kappa[..n].iter().map(|k| k * input.inv_nu));
+    kr.extend(rho[..n].iter().map(|r| -r * input.inv_nu));
+    coef.clear();
+    coef.extend((0..n).map(|m| [a[m], d1[m], 0.5 * d2[m], third[m] / 6.0]));
+    kernels::vectorized(Expand { gram, a, kr, coef, lin, quad, rem });
 }
 
 impl WithSimd for Expand<'_> {
@@ -278,19 +381,10 @@ impl WithSimd for Expand<'_> {
     /// loop, and against the exact rule).
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
-        let Moves { input, a, kappa, rho } = self.moves;
-        let n = input.n;
+        let Expand { gram, a, kr, coef, .. } = self;
+        let n = a.len();
+        let (kn, rn) = kr.split_at(n);
         let lanes = core::mem::size_of::<S::f64s>() / core::mem::size_of::<f64>();
-        // The Gram rows as f64, once (the generic vector API has no f32 -> f64 conversion).
-        let mut gram = vec![0.0f64; n * n];
-        for (m, out) in gram.chunks_exact_mut(n.max(1)).enumerate().take(n) {
-            for (o, &g) in out.iter_mut().zip(input.row(m)) {
-                *o = f64::from(g);
-            }
-        }
-        let kn: Vec<f64> = kappa[..n].iter().map(|k| k * input.inv_nu).collect();
-        let rn: Vec<f64> = rho[..n].iter().map(|r| -r * input.inv_nu).collect();
-        let coef: Vec<[f64; 4]> = (0..n).map(|m| [a[m], self.d1[m], 0.5 * self.d2[m], self.third[m] / 6.0]).collect();
         let zero = simd.splat_f64s(0.0);
         let load = |v: &[f64], x: usize| {
             if x + lanes <= n {
@@ -304,8 +398,8 @@ impl WithSimd for Expand<'_> {
         let mut x = 0;
         while x < n {
             let block = [x, x + lanes];
-            let k = block.map(|b| load(&kn, b));
-            let r = block.map(|b| load(&rn, b));
+            let k = block.map(|b| load(kn, b));
+            let r = block.map(|b| load(rn, b));
             let (mut lin, mut quad, mut rem) = ([zero; 2], [zero; 2], [zero; 2]);
             for (m, c) in coef.iter().enumerate() {
                 let [am, g1, g2, b3] = c.map(|v| simd.splat_f64s(v));
@@ -354,37 +448,42 @@ impl SwarmReidGallery {
         let n_classes = self.classes.len();
         let d = self.dim;
         let inv_nu = 1.0 / f64::from(self.cfg.nu);
-        let versions: Vec<u64> = self.classes.iter().map(|c| c.version).collect();
+        let EvictionScratch { versions, picked, block, products, .. } = &mut self.evict;
+        versions.clear();
+        versions.extend(self.classes.iter().map(|c| c.version));
         let class = &mut self.classes[i];
         let (n, room) = (class.len(), class.room());
         class.cache.activate(n, room);
         class.cache.reserve_columns(n_classes);
-        let invalid: Vec<usize> = (0..n).filter(|&m| !class.cache.row_valid[m]).collect();
-        if !invalid.is_empty() {
-            let rows: Vec<f32> = invalid.iter().flat_map(|&m| class.member(m).iter().copied()).collect();
-            let mut sims = vec![0.0f32; invalid.len() * n_classes];
-            kernels::gemm_nt(&rows, &self.centroids, d, &mut sims);
+        picked.clear();
+        picked.extend((0..n).filter(|&m| !class.cache.row_valid[m]));
+        if !picked.is_empty() {
+            block.clear();
+            for &m in picked.iter() {
+                block.extend_from_slice(class.member(m));
+            }
+            kernels::gemm_nt(block, &self.centroids, d, zeroed(products, picked.len() * n_classes));
             let cache = &mut class.cache;
-            for (&m, row) in invalid.iter().zip(sims.chunks_exact(n_classes)) {
+            for (&m, row) in picked.iter().zip(products.chunks_exact(n_classes)) {
                 write_row(cache, m, row.iter().copied().enumerate(), i, inv_nu);
                 cache.row_valid[m] = true;
             }
         }
-        let stale: Vec<usize> =
-            (0..n_classes).filter(|&k| k != i && class.cache.col_version[k] != versions[k]).collect();
+        picked.clear();
+        picked.extend((0..n_classes).filter(|&k| k != i && class.cache.col_version[k] != versions[k]));
+        let stale = &picked[..];
         if !stale.is_empty() && n > 0 {
-            let mut block = Vec::with_capacity(stale.len() * d);
-            for &k in &stale {
+            block.clear();
+            for &k in stale {
                 block.extend_from_slice(&self.centroids[k * d..(k + 1) * d]);
             }
-            let mut sims = vec![0.0f32; n * stale.len()];
-            kernels::gemm_nt(class.data(), &block, d, &mut sims);
+            kernels::gemm_nt(class.data(), block, d, zeroed(products, n * stale.len()));
             let cache = &mut class.cache;
-            for (m, row) in sims.chunks_exact(stale.len()).enumerate() {
+            for (m, row) in products.chunks_exact(stale.len()).enumerate() {
                 write_row(cache, m, stale.iter().copied().zip(row.iter().copied()), i, inv_nu);
             }
         }
-        for k in stale {
+        for &k in stale {
             class.cache.col_version[k] = versions[k];
         }
     }
@@ -396,26 +495,29 @@ impl SwarmReidGallery {
             self.refresh_other_cache(i);
         }
         let class = &self.classes[i];
-        let (zo, yo) = other_mass(class, n_classes, 1.0 / f64::from(self.cfg.nu));
-        let div: Vec<f32> = (0..class.len()).map(|m| class.member_diversity(m)).collect();
-        let stamps: Vec<u64> = (0..class.len()).map(|m| class.stamp(m)).collect();
+        let EvictionScratch { div, stamps, zo, yo, terms, screen, .. } = &mut self.evict;
+        other_mass(class, n_classes, 1.0 / f64::from(self.cfg.nu), [zo, yo, terms]);
+        div.clear();
+        div.extend((0..class.len()).map(|m| class.member_diversity(m)));
+        stamps.clear();
+        stamps.extend((0..class.len()).map(|m| class.stamp(m)));
         let (gram, stride) = class.gram_block();
         let input = EvictionInput {
             n: class.len(),
             gram,
             stride,
             weights: class.weights(),
-            div: &div,
-            stamps: &stamps,
-            zo: &zo,
-            yo: &yo,
+            div,
+            stamps,
+            zo,
+            yo,
             n_classes,
             gamma: f64::from(self.cfg.gamma),
             inv_nu: 1.0 / f64::from(self.cfg.nu),
             div_weight: (1.0 - f64::from(self.cfg.gamma)) * (n_classes as f64).ln(),
         };
         match self.cfg.eviction {
-            EvictionRule::Reference => input.victim(),
+            EvictionRule::Reference => input.victim_screened_in(screen).0,
             EvictionRule::PaperEq9 => input.victim_eq9(),
         }
     }
@@ -433,14 +535,13 @@ fn write_row(cache: &mut OtherCache, m: usize, entries: impl Iterator<Item = (us
 
 /// Per member, the other classes' `zo = sum_k e^{u_k}` and `yo = sum_k e^{u_k} u_k` (the own
 /// column's exponential is kept at 0, so it adds nothing).
-fn other_mass(class: &Class, n_classes: usize, inv_nu: f64) -> (Vec<f64>, Vec<f64>) {
+/// `terms` is a buffer.
+fn other_mass(class: &Class, n_classes: usize, inv_nu: f64, [zo, yo, terms]: [&mut Vec<f64>; 3]) {
     let n = class.len();
-    let mut zo = vec![0.0f64; n];
-    let mut yo = vec![0.0f64; n];
+    let (zo, yo) = (zeroed(zo, n), zeroed(yo, n));
     if n_classes > 1 {
-        kernels::vectorized(Mass { cache: &class.cache, n_classes, inv_nu, zo: &mut zo, yo: &mut yo });
+        kernels::vectorized(Mass { cache: &class.cache, n_classes, inv_nu, zo, yo, terms: zeroed(terms, n_classes) });
     }
-    (zo, yo)
 }
 
 /// [`other_mass`]'s sums, in eight lanes per row (one running sum would be one long latency
@@ -454,6 +555,8 @@ struct Mass<'a> {
     inv_nu: f64,
     zo: &'a mut [f64],
     yo: &'a mut [f64],
+    /// One row's terms (a buffer).
+    terms: &'a mut [f64],
 }
 
 impl WithSimd for Mass<'_> {
@@ -461,7 +564,7 @@ impl WithSimd for Mass<'_> {
     #[inline(always)]
     fn with_simd<S: Simd>(self, _: S) {
         let s = self.cache.stride;
-        let mut terms = vec![0.0f64; self.n_classes];
+        let terms = self.terms;
         for (m, (zo, yo)) in self.zo.iter_mut().zip(self.yo.iter_mut()).enumerate() {
             let sims = &self.cache.sims[m * s..m * s + self.n_classes];
             let exps = &self.cache.exps[m * s..m * s + self.n_classes];
@@ -469,7 +572,7 @@ impl WithSimd for Mass<'_> {
                 *t = e * ((f64::from(v) - 1.0) * self.inv_nu);
             }
             *zo = lane_sum(exps);
-            *yo = lane_sum(&terms);
+            *yo = lane_sum(terms);
         }
     }
 }
@@ -683,8 +786,10 @@ mod tests {
                     }
                 }
                 let moves = Moves { input, a: &a, kappa: &kappa, rho: &rho };
+                let gram: Vec<f64> = (0..n).flat_map(|m| input.row(m).iter().map(|&g| f64::from(g))).collect();
                 let [lin, quad, rem] = &mut got;
-                kernels::vectorized(Expand { moves, d1: &d1, d2: &d2, third: &third, lin, quad, rem });
+                let (mut kr, mut coef) = (Vec::new(), Vec::new());
+                expand(moves, &gram, [&d1, &d2, &third], &mut kr, &mut coef, [lin, quad, rem]);
                 for i in 0..3 {
                     for x in 0..n {
                         let err = (want[i][x] - got[i][x]).abs();

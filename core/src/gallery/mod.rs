@@ -88,6 +88,7 @@ pub struct SwarmReidGallery {
     /// Reused across calls: member dot products, centroid similarities.
     scratch: Vec<f32>,
     sims: Vec<f32>,
+    evict: eviction::EvictionScratch,
     trace: Option<Box<Tracer>>,
 }
 
@@ -119,6 +120,7 @@ impl SwarmReidGallery {
             stats: Stats::default(),
             scratch: Vec::new(),
             sims: Vec::new(),
+            evict: eviction::EvictionScratch::default(),
             trace: None,
         }
     }
