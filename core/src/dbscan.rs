@@ -51,12 +51,22 @@ pub fn dbscan(points: &[f32], dim: usize, eps: f32, min_samples: usize) -> Label
     dbscan_graph(&neighbours, min_samples)
 }
 
-/// DBSCAN on a precomputed neighbourhood graph: `neighbours[i]` lists, in ascending order, the
-/// points within eps of point i (itself excluded). A point is core when it has at least
-/// `min_samples - 1` neighbours.
+/// DBSCAN on a precomputed neighbourhood graph: `neighbours[i]` lists the points within eps of
+/// point i (itself excluded). A point is core when it has at least `min_samples - 1` neighbours.
 pub fn dbscan_graph(neighbours: &[Vec<usize>], min_samples: usize) -> Labels {
-    let n = neighbours.len();
-    let is_core: Vec<bool> = neighbours.iter().map(|nb| nb.len() + 1 >= min_samples).collect();
+    dbscan_by(neighbours.len(), min_samples, |i| neighbours[i].len(), |i| neighbours[i].iter().copied())
+}
+
+/// [`dbscan_graph`] on a graph given by each point's degree and its neighbours, in any order:
+/// a cluster is expanded whole before the next start is looked at, so the points it takes do
+/// not depend on the order its members' neighbours are visited in.
+pub fn dbscan_by<I: IntoIterator<Item = usize>>(
+    n: usize,
+    min_samples: usize,
+    degree: impl Fn(usize) -> usize,
+    neighbours: impl Fn(usize) -> I,
+) -> Labels {
+    let is_core: Vec<bool> = (0..n).map(|i| degree(i) + 1 >= min_samples).collect();
     let mut labels: Vec<Option<usize>> = vec![None; n];
     let mut n_clusters = 0;
     let mut stack = Vec::new();
@@ -70,7 +80,7 @@ pub fn dbscan_graph(neighbours: &[Vec<usize>], min_samples: usize) -> Labels {
         stack.push(start);
         while let Some(p) = stack.pop() {
             // Only core points extend a cluster; border points join it and stop.
-            for &q in &neighbours[p] {
+            for q in neighbours(p) {
                 if labels[q].is_none() {
                     labels[q] = Some(cluster);
                     if is_core[q] {

@@ -254,19 +254,14 @@ impl UnknownBuffer {
         for (i, &s) in self.order.iter().enumerate() {
             position[s as usize] = i;
         }
-        let graph: Vec<Vec<usize>> = self
-            .order
-            .iter()
-            .map(|&s| {
-                let mut nb: Vec<usize> = self.slots[s as usize]
-                    .as_ref()
-                    .map(|slot| slot.neighbours.iter().map(|&n| position[n as usize]).collect())
-                    .unwrap_or_default();
-                nb.sort_unstable();
-                nb
-            })
-            .collect();
-        dbscan::dbscan_graph(&graph, min_samples)
+        // Read in place: every listed neighbour is a live slot (its position is set).
+        let slot = |i: usize| self.slots[self.order[i] as usize].as_ref();
+        dbscan::dbscan_by(
+            self.order.len(),
+            min_samples,
+            |i| slot(i).map_or(0, |s| s.neighbours.len()),
+            |i| slot(i).into_iter().flat_map(|s| s.neighbours.iter().map(|&n| position[n as usize])),
+        )
     }
 
     /// Keep the samples whose flag (in [`Self::iter`] order) is true.
