@@ -25,17 +25,28 @@ pub(super) struct Candidate {
     pub serial: u64,
     /// The class counter it was given on reaching `min_class_size` members.
     pub counter: Option<u32>,
-    /// Angle from the centroid to the farthest member: a ball that bounds every member, for
-    /// exact pruning of the nearest-member search.
-    pub radius_rad: f64,
+    /// For exact pruning of the nearest-member search: the cosine of `radius + reach`, where
+    /// `radius` is the angle from the centroid to the farthest member (a ball that bounds every
+    /// member) and `reach` the search's angle ([`search_reach`]), or -infinity from pi on. A
+    /// sample whose similarity to the centroid is below it lies farther than `reach` from
+    /// every member (angular distance is a metric). Angles compared in cosines: one `cos` per
+    /// refresh instead of one `acos` per sample and candidate.
+    pub prune_below: f64,
+}
+
+/// The nearest-member search's angle: `acos(1 - eps_init)`, and 1e-3 rad for the rounding of
+/// the dots and the angles (far above it).
+fn search_reach(eps_init: f32) -> f64 {
+    f64::from(1.0 - eps_init).clamp(-1.0, 1.0).acos() + 1e-3
 }
 
 impl Candidate {
-    fn refresh_radius(&mut self) {
+    fn refresh_radius(&mut self, eps_init: f32) {
         let mut dots = Vec::new();
         self.class.member_dots(self.class.centroid(), &mut dots);
         let lowest = dots.iter().copied().fold(1.0f32, f32::min);
-        self.radius_rad = f64::from(lowest).clamp(-1.0, 1.0).acos();
+        let angle = f64::from(lowest).clamp(-1.0, 1.0).acos() + search_reach(eps_init);
+        self.prune_below = if angle < std::f64::consts::PI { angle.cos() } else { f64::NEG_INFINITY };
     }
 }
 
@@ -45,13 +56,12 @@ impl SwarmReidGallery {
         let x = sample.embedding();
         let mut best: Option<(usize, f32)> = None;
         // Angular distance is a metric: a candidate whose bounding ball lies farther than
-        // acos(1 - eps_init) from x has no member within eps_init, so it cannot be chosen.
-        let reach = f64::from(1.0 - self.cfg.eps_init).clamp(-1.0, 1.0).acos() + 1e-3;
+        // acos(1 - eps_init) from x has no member within eps_init, so it cannot be chosen
+        // (`Candidate::prune_below`).
         // The best candidate's member dots, kept for its push below.
         let mut best_dots = Vec::new();
         for (c, cand) in self.candidates.iter().enumerate() {
-            let to_centre = f64::from(kernels::dot(cand.class.centroid(), x)).clamp(-1.0, 1.0).acos();
-            if to_centre - cand.radius_rad > reach {
+            if f64::from(kernels::dot(cand.class.centroid(), x)) < cand.prune_below {
                 continue;
             }
             cand.class.member_dots(x, &mut self.scratch);
@@ -85,8 +95,8 @@ impl SwarmReidGallery {
                 let unset = ClassKey { origin: self.robot, counter: u32::MAX };
                 let mut class = Class::new(unset, unset, self.dim, self.cfg.optimize, self.cfg.class_bound());
                 class.push(&x, meta, w, None, self.bump_seq());
-                let mut cand = Candidate { class, serial, counter: None, radius_rad: 0.0 };
-                cand.refresh_radius();
+                let mut cand = Candidate { class, serial, counter: None, prune_below: 0.0 };
+                cand.refresh_radius(self.cfg.eps_init);
                 self.candidates.push(cand);
                 self.candidate_samples += 1;
                 self.note_candidate(self.candidates.len() - 1, false, Selection::NewCandidate);
@@ -110,7 +120,7 @@ impl SwarmReidGallery {
         } else {
             (self.select_into_candidate(target, &x, meta, w, &dots), false)
         };
-        self.candidates[target].refresh_radius();
+        self.candidates[target].refresh_radius(self.cfg.eps_init);
         self.note_candidate(target, became, selection);
         self.bound_candidates();
     }
@@ -173,7 +183,7 @@ impl SwarmReidGallery {
             if cand.class.len() == 0 {
                 self.candidates.remove(c);
             } else {
-                cand.refresh_radius();
+                cand.refresh_radius(self.cfg.eps_init);
             }
         }
     }

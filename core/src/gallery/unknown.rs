@@ -425,14 +425,16 @@ impl SwarmReidGallery {
         let mut best: Option<(f32, usize)> = None;
         let (mut pair, mut kept) = (Vec::new(), Vec::new());
         for &k in &cands {
-            let radius = f64::from(self.radius(k)).clamp(-1.0, 1.0).acos();
+            // The angles compared in cosines: below `prune_below`, a sample lies farther than
+            // the radius plus the reach from the centroid (cos decreases on [0, pi]).
+            let angle = f64::from(self.radius(k)).clamp(-1.0, 1.0).acos() + reach;
+            let prune_below = if angle < std::f64::consts::PI { angle.cos() } else { f64::NEG_INFINITY };
             let class = &self.classes[k];
             // The samples not pruned, against every member in one thin product (the same bits
             // as one dot per pair; twice the speed of one sample's dots at a time).
             kept.clear();
             for (x, row) in data.chunks_exact(self.dim).zip(sims.chunks_exact(n_classes)) {
-                let to_centroid = f64::from(row[k]).clamp(-1.0, 1.0).acos();
-                if !exact && to_centroid - radius > reach {
+                if !exact && f64::from(row[k]) < prune_below {
                     continue;
                 }
                 kept.extend_from_slice(x);
