@@ -48,7 +48,7 @@ impl Embedding {
         let inv = 127.0 / max;
         // `x * inv` is within [-127, 127] up to rounding, so the clamp only guards that rounding;
         // NaN values (a vector with NaN and finite values) become 0.
-        let values = v.iter().map(|&x| (x * inv).round().clamp(-127.0, 127.0) as i8).collect();
+        let values = v.iter().map(|&x| round_half_away(x * inv).clamp(-127.0, 127.0) as i8).collect();
         Embedding::I8 { scale, values }
     }
 
@@ -93,6 +93,16 @@ impl Embedding {
             Embedding::I8 { values, .. } => values.len() + 4,
         }
     }
+}
+
+/// `f32::round` (half away from zero) from operations that vectorise: `round` itself is a
+/// call per value (no instruction rounds half away from zero), `trunc` is one. `x - trunc(x)`
+/// is exact, so this is `round(x)` for every input, infinities included, and NaN for NaN
+/// (tested).
+#[inline(always)]
+fn round_half_away(x: f32) -> f32 {
+    let t = x.trunc();
+    if (x - t).abs() >= 0.5 { t + 1.0f32.copysign(x) } else { t }
 }
 
 /// One shared sample: provenance plus vector.
@@ -452,6 +462,27 @@ mod tests {
             track: None,
         };
         SharedSample { meta, embedding }
+    }
+
+    /// The quantiser's rounding is `f32::round`, bit for bit: halves either side of zero,
+    /// their neighbours one step away, signed zeros, large values, infinities, NaN, and a
+    /// million random bit patterns.
+    #[test]
+    fn round_half_away_is_round() {
+        let mut xs = vec![0.0f32, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, f32::MAX, f32::MIN, 8388608.5];
+        for k in -300..=300 {
+            let half = k as f32 + 0.5;
+            xs.extend([half, half.next_up(), half.next_down(), k as f32, (k as f32).next_up(), (k as f32).next_down()]);
+        }
+        let mut rng = crate::synth::SplitMix64::new(5);
+        xs.extend((0..1_000_000).map(|_| f32::from_bits(rng.next_u64() as u32)));
+        for x in xs {
+            if x.is_nan() {
+                assert!(round_half_away(x).is_nan()); // (a NaN's payload is not kept either way)
+            } else {
+                assert_eq!(round_half_away(x).to_bits(), x.round().to_bits(), "{x:e}");
+            }
+        }
     }
 
     /// The slice conversions are the value-by-value ones, bit for bit, both ways: rounding

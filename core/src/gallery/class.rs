@@ -35,6 +35,8 @@ pub(crate) struct Class {
     stamps: Vec<u64>,
     /// Per member: the publication stamp of its first offer (0: never offered).
     shared: Vec<u64>,
+    /// The highest stamp `set_shared` gave (an upper bound of the members' stamps).
+    max_shared: u64,
     wsum: Vec<f64>,
     centroid: Vec<f32>,
     /// Kept only when the optimisation is on.
@@ -81,6 +83,7 @@ impl Class {
             metas: Vec::new(),
             stamps: Vec::new(),
             shared: Vec::new(),
+            max_shared: 0,
             wsum: vec![0.0; dim],
             centroid: vec![0.0; dim],
             gram: track_gram.then(Gram::default),
@@ -157,6 +160,12 @@ impl Class {
 
     pub fn set_shared(&mut self, m: usize, stamp: u64) {
         self.shared[m] = stamp;
+        self.max_shared = self.max_shared.max(stamp);
+    }
+
+    /// No member has a publication stamp above this one.
+    pub fn max_shared(&self) -> u64 {
+        self.max_shared
     }
 
     /// Member indices in insertion order (the reference's list order).

@@ -101,6 +101,9 @@ impl SwarmReidGallery {
                 headers.push((c.published.summary, i));
             }
             let after = req.after[Tier::Members.index()];
+            if c.max_shared() <= after {
+                continue; // (no member is newer: skip the scan of every member of every class)
+            }
             for m in 0..c.len() {
                 let stamp = c.shared(m);
                 // Later members: our own observations only. A member another robot observed
