@@ -300,14 +300,6 @@ impl Class {
         (lowest - slack) as f32
     }
 
-    /// `dot(x_a, x_b)` from the Gram matrix (or computed without one).
-    pub fn sim(&self, a: usize, b: usize) -> f32 {
-        match self.gram.as_ref() {
-            Some(g) => g.get(a, b),
-            None => kernels::dot(self.member(a), self.member(b)),
-        }
-    }
-
     /// The Gram matrix as `(n x stride block, stride)`; empty without one.
     pub fn gram_block(&self) -> (&[f32], usize) {
         match self.gram.as_ref() {
@@ -368,7 +360,9 @@ impl Class {
         let first = kernels::argmax(&to_centroid);
         let mut chosen = vec![first];
         // nearest[m]: best similarity of m to any chosen member.
-        let mut nearest: Vec<f32> = (0..n).map(|m| self.sim(m, first)).collect();
+        let mut nearest = Vec::new();
+        self.sims_to(first, &mut nearest);
+        let mut to_pick = Vec::new();
         while chosen.len() < k.min(n) {
             let mut pick = None;
             let mut lowest = f32::INFINITY;
@@ -380,11 +374,25 @@ impl Class {
             }
             let Some(p) = pick else { break };
             chosen.push(p);
-            for (m, s) in nearest.iter_mut().enumerate() {
-                *s = s.max(self.sim(m, p));
+            self.sims_to(p, &mut to_pick);
+            for (s, &t) in nearest.iter_mut().zip(&to_pick) {
+                *s = s.max(t);
             }
         }
         chosen
+    }
+
+    /// `out[m] = dot(x_m, x_p)` for every member: read from the Gram matrix, or without one in
+    /// one pass over the rows (each the bits of the pair's `kernels::dot`; one call a pair was
+    /// a tenth of a run without the optimisation, whose classes hold up to 1,000 members).
+    fn sims_to(&self, p: usize, out: &mut Vec<f32>) {
+        match self.gram.as_ref() {
+            Some(g) => {
+                out.clear();
+                out.extend((0..self.len()).map(|m| g.get(m, p)));
+            }
+            None => self.member_dots(self.member(p), out),
+        }
     }
 }
 
