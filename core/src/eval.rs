@@ -226,9 +226,17 @@ struct Ranked {
 impl Ranked {
     /// Fewer relevant samples than this are searched whole.
     const MIN_INDEXED: usize = 16;
+    /// At most this many buckets per relevant sample. With many samples to place, more
+    /// buckets than relevant samples leave most buckets empty, so most searches end at the
+    /// bucket: an 8 x 50 baseline run (most of its gallery above the least similar relevant
+    /// sample), 2026-12-21, interleaved: one bucket a sample 15.2-19.4 s (9 runs), four
+    /// 10.8-16.1 s (6), eight 14.1-15.2 s (5); the same report. With few (Swarm-ReID's small
+    /// classes), building the larger index costs more than it saves: a query's index widens
+    /// only once this many samples per relevant one have been placed.
+    const MAX_BUCKETS_PER_SAMPLE: usize = 8;
 
-    /// Index `rel` (already in ranking order).
-    fn index(&mut self) {
+    /// Index `rel` (already in ranking order) with `per_sample` buckets per relevant sample.
+    fn index(&mut self, per_sample: usize) {
         self.start.clear();
         self.buckets = 0;
         let (Some(first), Some(last)) = (self.rel.first(), self.rel.last()) else { return };
@@ -237,7 +245,7 @@ impl Ranked {
         if self.rel.len() < Self::MIN_INDEXED || !(span.is_finite() && span > 0.0) {
             return;
         }
-        self.buckets = self.rel.len();
+        self.buckets = self.rel.len() * per_sample.max(1);
         self.hi = hi;
         self.scale = self.buckets as f64 / span;
         let mut k = 0;
@@ -315,18 +323,25 @@ impl<'a> Ranker<'a> {
                     .map(|g| (row[g as usize] + 0.0, g)),
             );
             ranked.rel.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-            ranked.index();
             let ahead = &mut self.ahead;
             ahead.clear();
             ahead.resize(ranked.rel.len(), 0);
             if let Some(&(floor, _)) = ranked.rel.last() {
                 // (The camera filter only removes samples of the query's label, so every
-                // irrelevant sample counts.)
+                // irrelevant sample counts.) One bucket per relevant sample, and more once the
+                // samples to place outnumber them (an index costs about its buckets to build).
+                ranked.index(1);
+                let widen_at = Ranked::MAX_BUCKETS_PER_SAMPLE * ranked.rel.len();
+                let mut placed = 0;
                 for (g, &sim) in row.iter().enumerate() {
                     // Ranked after every relevant sample: it changes no precision. Most of the
                     // gallery is here, so one comparison settles it.
                     if sim < floor || gallery.labels[g] == ql {
                         continue;
+                    }
+                    placed += 1;
+                    if placed == widen_at {
+                        ranked.index(Ranked::MAX_BUCKETS_PER_SAMPLE);
                     }
                     // The first relevant sample this one ranks before; it is ahead of all after.
                     let pos = ranked.position(sim, g as u32);
@@ -467,7 +482,7 @@ mod tests {
             let mut ranked =
                 Ranked { rel: (0..n as u32).map(|g| (sim(&mut rng) + 0.0, g * 3)).collect(), ..Ranked::default() };
             ranked.rel.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-            ranked.index();
+            ranked.index(if levels % 2 == 0 { Ranked::MAX_BUCKETS_PER_SAMPLE } else { 1 });
             assert_eq!(ranked.buckets > 0, n >= Ranked::MIN_INDEXED && levels > 1, "n {n}");
             for probe in 0..3 * n as u32 {
                 let s = if probe % 11 == 0 { 1.5 } else { sim(&mut rng) };
