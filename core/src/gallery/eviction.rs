@@ -71,6 +71,7 @@ pub(crate) struct EvictionScratch {
 pub(crate) struct ScreenScratch {
     /// The Gram matrix in f64, `n x n`.
     gram: Vec<f64>,
+    /// The per-member and per-candidate vectors, named where the screen takes them apart.
     f: [Vec<f64>; 17],
     coef: Vec<[f64; 4]>,
     survivors: Vec<usize>,
