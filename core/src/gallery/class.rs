@@ -414,18 +414,24 @@ fn sum_squares(v: &[f64]) -> f64 {
 /// the eviction rule's closed form and the class radius both read it.
 pub(crate) fn gram_weighted_sums(gram: &[f32], stride: usize, weights: &[f32], n: usize) -> Vec<f64> {
     let mut a = vec![0.0f64; n];
-    kernels::vectorized(WeightedRows { gram, stride, weights: &weights[..n], a: &mut a });
+    weighted_sums_into(gram, stride, &weights[..n], &mut a);
     a
 }
 
-struct WeightedRows<'a> {
-    gram: &'a [f32],
+/// [`gram_weighted_sums`] into `a` (zeroed, one entry per member), from Gram rows of f32 or of
+/// f64 (the same products in the same order, so the same bits either way).
+pub(crate) fn weighted_sums_into<T: Copy + Into<f64>>(gram: &[T], stride: usize, weights: &[f32], a: &mut [f64]) {
+    kernels::vectorized(WeightedRows { gram, stride, weights, a });
+}
+
+struct WeightedRows<'a, T> {
+    gram: &'a [T],
     stride: usize,
     weights: &'a [f32],
     a: &'a mut [f64],
 }
 
-impl WithSimd for WeightedRows<'_> {
+impl<T: Copy + Into<f64>> WithSimd for WeightedRows<'_, T> {
     type Output = ();
     #[inline(always)]
     fn with_simd<S: Simd>(self, _: S) {
@@ -433,7 +439,7 @@ impl WithSimd for WeightedRows<'_> {
         for (j, &w) in self.weights.iter().enumerate() {
             let rj = f64::from(w);
             for (am, &g) in self.a.iter_mut().zip(&self.gram[j * self.stride..j * self.stride + n]) {
-                *am += f64::from(g) * rj;
+                *am += g.into() * rj;
             }
         }
     }

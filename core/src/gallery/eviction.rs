@@ -21,7 +21,7 @@
 //!   tested against the reference's literal computation).
 
 use super::SwarmReidGallery;
-use super::class::{Class, OtherCache, gram_weighted_sums, shifted_exp};
+use super::class::{Class, OtherCache, gram_weighted_sums, shifted_exp, weighted_sums_into};
 use crate::config::EvictionRule;
 use crate::kernels;
 use pulp::{Simd, WithSimd};
@@ -114,7 +114,7 @@ impl EvictionInput<'_> {
     fn closed_form_in(&self, gram: &[f64], a: &mut Vec<f64>, norms: &mut Vec<f64>) -> f64 {
         let n = self.n;
         let r = |m: usize| f64::from(self.weights[m]);
-        kernels::vectorized(WeightedRows { gram, weights: &self.weights[..n], a: zeroed(a, n) });
+        weighted_sums_into(gram, n, &self.weights[..n], zeroed(a, n));
         let w2: f64 = (0..n).map(|m| r(m) * a[m]).sum();
         norms.clear();
         norms.extend((0..n).map(|x| (w2 - 2.0 * r(x) * a[x] + r(x) * r(x) * gram[x * n + x]).max(1e-24).sqrt()));
@@ -301,28 +301,6 @@ impl EvictionInput<'_> {
             }
         }
         best.2
-    }
-}
-
-/// `a_m = sum_j r_j g_jm` over f64 Gram rows (`n x n`), summed in j order for every m at once:
-/// [`gram_weighted_sums`]'s products in its order.
-struct WeightedRows<'a> {
-    gram: &'a [f64],
-    weights: &'a [f32],
-    a: &'a mut [f64],
-}
-
-impl WithSimd for WeightedRows<'_> {
-    type Output = ();
-    #[inline(always)]
-    fn with_simd<S: Simd>(self, _: S) {
-        let n = self.a.len();
-        for (j, &w) in self.weights.iter().enumerate() {
-            let rj = f64::from(w);
-            for (am, &g) in self.a.iter_mut().zip(&self.gram[j * n..(j + 1) * n]) {
-                *am += g * rj;
-            }
-        }
     }
 }
 
