@@ -64,35 +64,48 @@ impl WithSimd for Dots<'_> {
             self.out.fill(0.0);
             return;
         }
+        // Eight rows at a time (eight accumulator chains, enough to keep two FMA units busy),
+        // then four, then one by one; each row's sum is the same chain whichever group it is in.
+        let (rows, out) = dots_group::<S, 8>(simd, self.rows, self.x, self.out);
+        let (rows, out) = dots_group::<S, 4>(simd, rows, self.x, out);
         let (xh, xt) = S::as_simd_f32s(self.x);
-        let zero = simd.splat_f32s(0.0);
-        let mut rows = self.rows.chunks_exact(d);
-        let mut outs = self.out.chunks_mut(4);
-        for o in &mut outs {
-            if o.len() < 4 {
-                for (v, r) in o.iter_mut().zip(&mut rows) {
-                    let (rh, rt) = S::as_simd_f32s(r);
-                    let mut acc = zero;
-                    for (p, q) in rh.iter().zip(xh) {
-                        acc = simd.mul_add_f32s(*p, *q, acc);
-                    }
-                    *v = finish(simd, acc, rt, xt);
-                }
-                break;
+        for (v, r) in out.iter_mut().zip(rows.chunks_exact(d)) {
+            let (rh, rt) = S::as_simd_f32s(r);
+            let mut acc = simd.splat_f32s(0.0);
+            for (p, q) in rh.iter().zip(xh) {
+                acc = simd.mul_add_f32s(*p, *q, acc);
             }
-            let r: [&[f32]; 4] = std::array::from_fn(|_| rows.next().unwrap_or(&[]));
-            let split: [(&[S::f32s], &[f32]); 4] = std::array::from_fn(|i| S::as_simd_f32s(r[i]));
-            let mut acc = [zero; 4];
-            for (k, q) in xh.iter().enumerate() {
-                for i in 0..4 {
-                    acc[i] = simd.mul_add_f32s(split[i].0[k], *q, acc[i]);
-                }
-            }
-            for i in 0..4 {
-                o[i] = finish(simd, acc[i], split[i].1, xt);
-            }
+            *v = finish(simd, acc, rt, xt);
         }
     }
+}
+
+/// [`Dots`] over whole groups of `G` rows; returns the rows and outputs left over.
+#[inline(always)]
+fn dots_group<'r, 'o, S: Simd, const G: usize>(
+    simd: S,
+    rows: &'r [f32],
+    x: &[f32],
+    out: &'o mut [f32],
+) -> (&'r [f32], &'o mut [f32]) {
+    let d = x.len();
+    let whole = out.len() / G * G;
+    let (done, rest) = out.split_at_mut(whole);
+    let (xh, xt) = S::as_simd_f32s(x);
+    let zero = simd.splat_f32s(0.0);
+    for (o, group) in done.chunks_exact_mut(G).zip(rows.chunks_exact(G * d)) {
+        let split: [(&[S::f32s], &[f32]); G] = std::array::from_fn(|i| S::as_simd_f32s(&group[i * d..(i + 1) * d]));
+        let mut acc = [zero; G];
+        for (k, q) in xh.iter().enumerate() {
+            for i in 0..G {
+                acc[i] = simd.mul_add_f32s(split[i].0[k], *q, acc[i]);
+            }
+        }
+        for i in 0..G {
+            o[i] = finish(simd, acc[i], split[i].1, xt);
+        }
+    }
+    (&rows[whole * d..], rest)
 }
 
 /// `out = a b^T` for a thin product, in register tiles of R x C pairs (each `b` row is read

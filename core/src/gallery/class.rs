@@ -51,6 +51,9 @@ pub(crate) struct Class {
     /// The most members the class is expected to hold (its bound and the one member over it
     /// before an eviction): see [`rows_for`].
     bound: usize,
+    /// `(version, members)`: the order of [`Class::gate_refuses`]'s scan as of that centroid
+    /// version (only the order of the scan, never a decision, depends on it).
+    gate_order: (u64, Vec<u32>),
 }
 
 /// The room for `need` members in a class with room for `room`, expected to hold at most
@@ -91,6 +94,7 @@ impl Class {
             radius: (u64::MAX, 0.0),
             diverse: (u64::MAX, 0, Vec::new()),
             bound: bound.max(1),
+            gate_order: (u64::MAX, Vec::new()),
         }
     }
 
@@ -185,6 +189,39 @@ impl Class {
         out.clear();
         out.resize(self.len(), 0.0);
         kernels::dots_rows(&self.data, x, out);
+    }
+
+    /// Eq. 8's refusal of `x` by a class of diversity `cd`: `1 - max_m dot(x_m, x) <= cd`.
+    /// On `false`, `out` holds every member's dot product, as [`Class::member_dots`] gives
+    /// them (the accepted sample's row of the Gram matrix).
+    ///
+    /// Most samples of a covered person are refused (99% of the benchmark's), and one member
+    /// within `cd` settles it, so the scan stops at the first that refuses. It reads the
+    /// members most similar to the centroid first (a sample near its class is most likely
+    /// near them), in an order kept per centroid version. Exact: each dot is the same per-row
+    /// computation as [`Class::member_dots`]'s, and `1 - v <= cd` for one member implies it
+    /// for the maximum (`1 - v` is monotone in `v` under rounding); when no member refuses
+    /// alone, the literal test over all of them decides.
+    pub fn gate_refuses(&mut self, x: &[f32], cd: f32, out: &mut Vec<f32>) -> bool {
+        let (n, d) = (self.len(), self.dim);
+        if self.gate_order.0 != self.version || self.gate_order.1.len() != n {
+            let mut order = std::mem::take(&mut self.gate_order.1);
+            self.member_dots(&self.centroid, out);
+            order.clear();
+            order.extend(0..n as u32);
+            order.sort_by(|&a, &b| out[b as usize].total_cmp(&out[a as usize]).then(a.cmp(&b)));
+            self.gate_order = (self.version, order);
+        }
+        out.clear();
+        out.resize(n, 0.0);
+        for &m in &self.gate_order.1 {
+            let m = m as usize;
+            kernels::dots_rows(&self.data[m * d..(m + 1) * d], x, &mut out[m..=m]);
+            if 1.0 - out[m] <= cd {
+                return true;
+            }
+        }
+        1.0 - out.iter().copied().fold(f32::NEG_INFINITY, f32::max) <= cd
     }
 
     /// Add a member with arrival stamp `stamp` (increasing). `dots` are its dot products with
@@ -721,6 +758,51 @@ mod tests {
                 let bound = c.radius_lower_bound();
                 proptest::prop_assert!(bound <= literal, "{bound} > {literal}");
                 proptest::prop_assert!(literal - bound < 2e-3, "{bound} far below {literal}");
+            }
+        }
+
+        /// The diversity gate's early-stopping scan refuses exactly when the literal test over
+        /// every member does (`1 - max_m dot <= D`), and a sample it lets through gets every
+        /// member's dot product, bit for bit: through pushes and removes (a stale scan order
+        /// included), for thresholds at, around and away from the sample's own distance.
+        #[test]
+        fn the_gate_scan_is_the_literal_gate(
+            seed in proptest::prelude::any::<u64>(), dim in 1usize..600, spread in 0.0f32..3.0,
+            ops in proptest::collection::vec((0u8..4, -0.05f32..0.05), 1..80),
+        ) {
+            let key = ClassKey { origin: RobotId(0), counter: 0 };
+            let mut c = Class::new(key, key, dim, true, 60);
+            let mut rng = crate::synth::SplitMix64::new(seed);
+            let centre = rng.unit(dim);
+            let meta = |i: u64| SampleMeta {
+                id: ObservationId(i), origin: RobotId(0), joints_visible: 17, observed_at: SimTime(i), track: None,
+            };
+            let mut sample = |rng: &mut crate::synth::SplitMix64| {
+                let mut x: Vec<f32> = centre.iter().map(|&v| v + spread * rng.normal() as f32 / (dim as f32).sqrt()).collect();
+                crate::kernels::normalize(&mut x);
+                x
+            };
+            let (mut got, mut literal) = (Vec::new(), Vec::new());
+            for (i, &(op, shift)) in ops.iter().enumerate() {
+                match op {
+                    0 | 1 => c.push(&sample(&mut rng), meta(i as u64), 1.0, None, i as u64),
+                    2 if c.len() > 0 => { c.remove(rng.below(c.len())); }
+                    _ => c.version += 1,
+                }
+                let x = if c.len() > 0 && op == 3 { c.member(rng.below(c.len())).to_vec() } else { sample(&mut rng) };
+                c.member_dots(&x, &mut literal);
+                let own = 1.0 - literal.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let near = f32::from_bits(own.to_bits().wrapping_add(rng.below(3) as u32).wrapping_sub(1));
+                for cd in [own, near, own + shift, c.diversity().unwrap_or(0.0), f32::INFINITY, -1.0] {
+                    let refused = c.gate_refuses(&x, cd, &mut got);
+                    proptest::prop_assert_eq!(refused, own <= cd, "cd {} own {}", cd, own);
+                    if !refused {
+                        proptest::prop_assert_eq!(
+                            got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                            literal.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                        );
+                    }
+                }
             }
         }
     }

@@ -16,15 +16,22 @@ impl SwarmReidGallery {
         let w = self.cfg.joint_fraction(sample.meta.joints_visible);
         let (x, meta) = sample.into_parts();
         if self.cfg.optimize {
-            self.classes[i].member_dots(&x, &mut self.scratch);
-            let query_div = 1.0 - self.scratch.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let class_div = self.classes[i].diversity();
-            if let Some(t) = self.trace.as_mut() {
-                t.row.query_diversity = Some(query_div);
-                t.row.class_diversity = class_div;
-            }
-            // D_i(x_q) > D(C): the sample must add diversity.
-            if class_div.is_some_and(|cd| query_div <= cd) {
+            // D_i(x_q) > D(C): the sample must add diversity. (A trace records D_i(x_q), so
+            // it reads every member; otherwise the scan stops at the first that refuses.)
+            let refused = match (class_div, self.trace.as_mut()) {
+                (Some(cd), None) => self.classes[i].gate_refuses(&x, cd, &mut self.scratch),
+                (_, trace) => {
+                    self.classes[i].member_dots(&x, &mut self.scratch);
+                    let query_div = 1.0 - self.scratch.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    if let Some(t) = trace {
+                        t.row.query_diversity = Some(query_div);
+                        t.row.class_diversity = class_div;
+                    }
+                    class_div.is_some_and(|cd| query_div <= cd)
+                }
+            };
+            if refused {
                 self.note_selection(Selection::RejectedDiversity);
                 return false;
             }
@@ -96,18 +103,20 @@ impl SwarmReidGallery {
         let before = self.trace.is_some().then(|| self.member_ids(i));
         self.classes[i].reserve(metas.len());
         for (row, meta) in data.chunks_exact(self.dim).zip(metas) {
-            if gated && self.classes[i].len() > 0 {
-                // D_i(x) > D(C), as for a local sample (Eq. 8).
-                self.classes[i].member_dots(row, &mut self.scratch);
-                let query_div = 1.0 - self.scratch.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                if self.classes[i].diversity().is_some_and(|cd| query_div <= cd) {
+            // D_i(x) > D(C), as for a local sample (Eq. 8). Passed, the gate leaves the row's
+            // dot products with every member in the scratch, for the Gram matrix.
+            let mut passed = false;
+            if gated && let Some(cd) = self.classes[i].diversity() {
+                if self.classes[i].gate_refuses(row, cd, &mut self.scratch) {
                     refused += 1;
                     continue;
                 }
+                passed = true;
             }
             let w = self.cfg.joint_fraction(meta.joints_visible);
             let stamp = self.bump_seq();
-            self.classes[i].push(row, *meta, w, None, stamp);
+            let dots = passed.then_some(&self.scratch[..]);
+            self.classes[i].push(row, *meta, w, dots, stamp);
         }
         self.refresh_row(i);
         let evicted = self.bound_class(i);
