@@ -777,7 +777,7 @@ mod tests {
             let meta = |i: u64| SampleMeta {
                 id: ObservationId(i), origin: RobotId(0), joints_visible: 17, observed_at: SimTime(i), track: None,
             };
-            let mut sample = |rng: &mut crate::synth::SplitMix64| {
+            let sample = |rng: &mut crate::synth::SplitMix64| {
                 let mut x: Vec<f32> = centre.iter().map(|&v| v + spread * rng.normal() as f32 / (dim as f32).sqrt()).collect();
                 crate::kernels::normalize(&mut x);
                 x
