@@ -346,6 +346,27 @@ pub fn argmax(v: &[f32]) -> usize {
 /// The L2 norm, accumulated in f64 (so huge finite values cannot overflow) over 8 independent
 /// lanes (a single running sum would be one long latency chain).
 pub fn norm_f64(v: &[f32]) -> f64 {
+    ARCH.dispatch(Wide(|| norm_f64_plain(v)))
+}
+
+/// A plain loop compiled for the widest vector unit the CPU has: `pulp` runs the closure
+/// inside a function with that unit's target features enabled, so the compiler may vectorise
+/// it with them (a build for the baseline x86-64 has SSE2 alone). It changes no bit: the loops
+/// it runs are element by element or keep their order of summation, which the compiler never
+/// changes for floats.
+struct Wide<F>(F);
+
+impl<R, F: FnOnce() -> R> WithSimd for Wide<F> {
+    type Output = R;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _simd: S) -> R {
+        (self.0)()
+    }
+}
+
+#[inline(always)]
+fn norm_f64_plain(v: &[f32]) -> f64 {
     let (chunks, tail) = v.as_chunks::<8>();
     let mut acc = [0.0f64; 8];
     for c in chunks {
@@ -357,6 +378,25 @@ pub fn norm_f64(v: &[f32]) -> f64 {
     (((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7])) + tail).sqrt()
 }
 
+/// `v[i] = (v[i] as f64 * inv) as f32`: the scaling of a normalisation.
+pub fn scale_f64(v: &mut [f32], inv: f64) {
+    ARCH.dispatch(Wide(|| {
+        for x in v.iter_mut() {
+            *x = (f64::from(*x) * inv) as f32;
+        }
+    }))
+}
+
+/// `out[i] = values[i] as f32 * scale`: an 8-bit vector decoded (`out` as long as `values`).
+pub fn dequantize_i8(values: &[i8], scale: f32, out: &mut [f32]) {
+    debug_assert_eq!(values.len(), out.len());
+    ARCH.dispatch(Wide(|| {
+        for (o, &q) in out.iter_mut().zip(values) {
+            *o = f32::from(q) * scale;
+        }
+    }))
+}
+
 /// L2-normalise in place (f64 accumulation). Returns false, leaving `v` untouched, if its norm is
 /// zero or not finite.
 pub fn normalize(v: &mut [f32]) -> bool {
@@ -364,10 +404,7 @@ pub fn normalize(v: &mut [f32]) -> bool {
     if !(norm.is_finite() && norm > 0.0) {
         return false;
     }
-    let inv = 1.0 / norm;
-    for x in v.iter_mut() {
-        *x = (f64::from(*x) * inv) as f32;
-    }
+    scale_f64(v, 1.0 / norm);
     true
 }
 
@@ -492,6 +529,32 @@ mod tests {
                 let want: f64 =
                     a[r * len..(r + 1) * len].iter().zip(&x).map(|(p, q)| f64::from(*p) * f64::from(*q)).sum();
                 assert!((f64::from(o) - want).abs() < 1e-5, "len {len}");
+            }
+        }
+    }
+
+    /// The loops run for the widest vector unit give the bits of the same loops compiled for
+    /// the baseline: every length (tails of the 8 lanes), huge and tiny values.
+    #[test]
+    fn wide_loops_are_the_plain_loops() {
+        for len in 0..70 {
+            for scale in [1.0f32, 1e-30, 3e30] {
+                let v: Vec<f32> = pseudo(len, len as u32 + 3).iter().map(|x| x * scale).collect();
+                assert_eq!(norm_f64(&v).to_bits(), norm_f64_plain(&v).to_bits(), "{len} {scale}");
+                let inv = 1.0 / norm_f64_plain(&v);
+                let mut a = v.clone();
+                scale_f64(&mut a, inv);
+                let b: Vec<f32> = v.iter().map(|&x| (f64::from(x) * inv) as f32).collect();
+                assert_eq!(
+                    a.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                    b.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+                );
+                let q: Vec<i8> = (0..len).map(|i| (i as i64 * 37 % 255 - 127) as i8).collect();
+                let mut out = vec![0.0; len];
+                dequantize_i8(&q, scale * 0.007, &mut out);
+                for (o, &q) in out.iter().zip(&q) {
+                    assert_eq!(o.to_bits(), (f32::from(q) * (scale * 0.007)).to_bits());
+                }
             }
         }
     }

@@ -69,7 +69,11 @@ impl Embedding {
                 out.resize(start + v.len(), 0.0);
                 v.convert_to_f32_slice(&mut out[start..]);
             }
-            Embedding::I8 { scale, values } => out.extend(values.iter().map(|&q| f32::from(q) * scale)),
+            Embedding::I8 { scale, values } => {
+                let start = out.len();
+                out.resize(start + values.len(), 0.0);
+                crate::kernels::dequantize_i8(values, *scale, &mut out[start..]);
+            }
         }
     }
 
@@ -401,6 +405,13 @@ impl<T: Eq + Hash + Clone> BoundedSet<T> {
     /// Oldest first.
     pub fn iter(&self) -> impl Iterator<Item = &T> {
         self.order.iter()
+    }
+    /// Room for `extra` more entries (as far as the capacity goes) at once, rather than the
+    /// rehashes of a set growing entry by entry.
+    pub fn reserve(&mut self, extra: usize) {
+        let extra = extra.min(self.cap.saturating_sub(self.set.len()));
+        self.set.reserve(extra);
+        self.order.reserve(extra);
     }
     /// Returns false if it was already there.
     pub fn insert(&mut self, t: T) -> bool {

@@ -153,10 +153,7 @@ impl Sample {
         if norm <= 0.0 || (norm as f32) < f32::MIN_POSITIVE {
             return Err(SampleError::ZeroNorm);
         }
-        let inv = 1.0 / norm;
-        for v in embedding.iter_mut() {
-            *v = (f64::from(*v) * inv) as f32;
-        }
+        kernels::scale_f64(embedding, 1.0 / norm);
         debug_assert!((kernels::dot(embedding, embedding) - 1.0).abs() < 1e-4);
         Ok(())
     }

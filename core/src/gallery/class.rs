@@ -204,7 +204,11 @@ impl Class {
     /// alone, the literal test over all of them decides.
     pub fn gate_refuses(&mut self, x: &[f32], cd: f32, out: &mut Vec<f32>) -> bool {
         let (n, d) = (self.len(), self.dim);
-        if self.gate_order.0 != self.version || self.gate_order.1.len() != n {
+        let order_len = self.gate_order.1.len();
+        if self.gate_order.0 == self.version && order_len < n {
+            // Members appended since (a merge's run of them, under one version): scanned last.
+            self.gate_order.1.extend(order_len as u32..n as u32);
+        } else if self.gate_order.0 != self.version || order_len != n {
             let mut order = std::mem::take(&mut self.gate_order.1);
             self.member_dots(&self.centroid, out);
             order.clear();
@@ -228,6 +232,14 @@ impl Class {
     /// the current members (computed if `None` and a Gram matrix is kept). The centroid is
     /// recomputed; the caller stamps the version.
     pub fn push(&mut self, x: &[f32], meta: SampleMeta, weight: f32, dots: Option<&[f32]>, stamp: u64) {
+        self.append(x, meta, weight, dots, stamp);
+        self.refresh_centroid();
+    }
+
+    /// [`Class::push`] without recomputing the centroid, for a run of members added at once:
+    /// the centroid stays as it was until [`Class::refresh_centroid`], which gives the same
+    /// bits as after each push (it is a function of the weighted sum alone).
+    pub fn append(&mut self, x: &[f32], meta: SampleMeta, weight: f32, dots: Option<&[f32]>, stamp: u64) {
         debug_assert_eq!(x.len(), self.dim);
         self.reserve(1);
         if self.gram.is_some() {
@@ -255,7 +267,6 @@ impl Class {
         for (s, &v) in self.wsum.iter_mut().zip(x) {
             *s += f64::from(weight) * f64::from(v);
         }
-        self.refresh_centroid();
     }
 
     /// Remove member `m` (swap-remove: the last member takes its place); returns its
@@ -297,7 +308,8 @@ impl Class {
         self.len() == 0 || sum_squares(&self.wsum) < 1e-12
     }
 
-    fn refresh_centroid(&mut self) {
+    /// The centroid from the weighted sum (the members' mean direction).
+    pub fn refresh_centroid(&mut self) {
         let norm = sum_squares(&self.wsum).sqrt();
         if norm > 1e-12 && norm.is_finite() {
             for (c, s) in self.centroid.iter_mut().zip(&self.wsum) {

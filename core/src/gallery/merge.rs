@@ -158,6 +158,8 @@ impl SwarmReidGallery {
         }
         // Bounded: at most so many class items (three tiers) and unknowns from one offer.
         let max_classes = self.xcfg.max_classes_per_offer.saturating_mul(3);
+        let samples = offer.classes().map(|c| c.members.len()).sum::<usize>() + offer.unknowns().count();
+        self.seen.reserve(samples);
         let mut classes = 0;
         let mut unknowns = Vec::new();
         for chunk in &offer.chunks {

@@ -99,7 +99,7 @@ impl SwarmReidGallery {
             return 0;
         }
         let gated = source.is_some() && self.cfg.optimize;
-        let mut refused = 0;
+        let (mut refused, mut appended) = (0, false);
         let before = self.trace.is_some().then(|| self.member_ids(i));
         self.classes[i].reserve(metas.len());
         for (row, meta) in data.chunks_exact(self.dim).zip(metas) {
@@ -116,7 +116,13 @@ impl SwarmReidGallery {
             let w = self.cfg.joint_fraction(meta.joints_visible);
             let stamp = self.bump_seq();
             let dots = passed.then_some(&self.scratch[..]);
-            self.classes[i].push(row, *meta, w, dots, stamp);
+            // The centroid once for the run, not once a member (the gate reads it only for the
+            // order of its scan).
+            self.classes[i].append(row, *meta, w, dots, stamp);
+            appended = true;
+        }
+        if appended {
+            self.classes[i].refresh_centroid();
         }
         self.refresh_row(i);
         let evicted = self.bound_class(i);
