@@ -199,27 +199,38 @@ pub struct Ranker<'a> {
     /// Scratch: the relevant samples in ranking order, and the irrelevant ones ahead of each.
     ranked: Ranked,
     ahead: Vec<usize>,
+    /// Scratch: each gallery sample's bucket in `ranked`'s index.
+    keys: Vec<u32>,
+    /// The gallery's samples by label, in gallery order (a query's relevant samples).
+    by_label: BTreeMap<i64, Vec<u32>>,
     per_query: Vec<Outcome>,
 }
 
 /// A query's relevant samples in ranking order (higher similarity first, ties by gallery
 /// index), with an index of buckets over their similarities: where an irrelevant sample falls
-/// among them is a binary search within its bucket, not over all of them. The baseline's
-/// classes are large, so most of its gallery scores above the least similar relevant sample,
-/// and those searches (with a gather for every probe) were 60% of an 8 x 50 baseline run.
+/// among them is a binary search within its bucket, not over all of them, and no search at all
+/// when its bucket holds no relevant sample (most buckets, with several a sample). The
+/// baseline's classes are large, so most of its gallery scores above the least similar
+/// relevant sample, and those searches (with a gather for every probe) were 60% of an 8 x 50
+/// baseline run.
 ///
 /// Exact: a bucket is a monotone function of the similarity (a difference, a product by a
-/// positive scale and a truncation, each correctly rounded), so every relevant sample in an
-/// earlier bucket is more similar than the searched one and every one in a later bucket less,
-/// and the search within the bucket uses the ranking order itself.
+/// positive scale and a saturating truncation, each correctly rounded), so every relevant
+/// sample in an earlier bucket is more similar than the searched one and every one in a later
+/// bucket less, and the search within the bucket uses the ranking order itself. Which function
+/// it is (its precision, its number of buckets) moves no rank.
 #[derive(Debug, Default)]
 struct Ranked {
     /// (similarity, gallery index), in ranking order.
     rel: Vec<(f32, u32)>,
     /// `start[b]`: the first position whose bucket is at least `b` (`buckets + 2` entries).
     start: Vec<u32>,
-    hi: f64,
-    scale: f64,
+    /// `slot[b]`: the position of every sample in bucket `b` when the bucket holds no relevant
+    /// sample (`start[b]`), else [`Ranked::SEARCH`]; `slot[buckets + 1]`, the key of a sample
+    /// below every relevant one, is `rel.len()`.
+    slot: Vec<u32>,
+    hi: f32,
+    scale: f32,
     buckets: usize,
 }
 
@@ -231,46 +242,95 @@ impl Ranked {
     /// bucket: an 8 x 50 baseline run (most of its gallery above the least similar relevant
     /// sample), 2026-12-21, interleaved: one bucket a sample 15.2-19.4 s (9 runs), four
     /// 10.8-16.1 s (6), eight 14.1-15.2 s (5); the same report. With few (Swarm-ReID's small
-    /// classes), building the larger index costs more than it saves: a query's index widens
-    /// only once this many samples per relevant one have been placed.
+    /// classes), building the larger index costs more than it saves: a query's index has this
+    /// many only when it has this many samples to place per relevant one.
     const MAX_BUCKETS_PER_SAMPLE: usize = 8;
+    /// A bucket that holds a relevant sample: its samples are searched.
+    const SEARCH: u32 = u32::MAX;
 
     /// Index `rel` (already in ranking order) with `per_sample` buckets per relevant sample.
     fn index(&mut self, per_sample: usize) {
         self.start.clear();
+        self.slot.clear();
         self.buckets = 0;
         let (Some(first), Some(last)) = (self.rel.first(), self.rel.last()) else { return };
-        let (hi, lo) = (f64::from(first.0), f64::from(last.0));
+        let (hi, lo) = (first.0, last.0);
         let span = hi - lo;
         if self.rel.len() < Self::MIN_INDEXED || !(span.is_finite() && span > 0.0) {
             return;
         }
         self.buckets = self.rel.len() * per_sample.max(1);
         self.hi = hi;
-        self.scale = self.buckets as f64 / span;
+        self.scale = self.buckets as f32 / span;
         let mut k = 0;
         for b in 0..self.buckets + 2 {
-            while k < self.rel.len() && self.bucket(self.rel[k].0) < b {
+            while k < self.rel.len() && (self.bucket(self.rel[k].0) as usize) < b {
                 k += 1;
             }
             self.start.push(k as u32);
         }
+        self.slot.extend(self.start.windows(2).map(|w| if w[0] == w[1] { w[0] } else { Self::SEARCH }));
+        self.slot.push(self.rel.len() as u32);
     }
 
-    fn bucket(&self, sim: f32) -> usize {
-        // (A negative product, a sample above every relevant one, truncates to 0.)
-        (((self.hi - f64::from(sim)) * self.scale) as usize).min(self.buckets)
+    #[inline(always)]
+    fn bucket(&self, sim: f32) -> u32 {
+        // (A negative product, a sample above every relevant one, saturates to 0.)
+        (((self.hi - sim) * self.scale) as u32).min(self.buckets as u32)
     }
 
     /// How many relevant samples rank before gallery sample `g` of similarity `sim`.
     fn position(&self, sim: f32, g: u32) -> usize {
-        let before = |&(s, r): &(f32, u32)| s > sim || (s == sim && r < g);
         if self.buckets == 0 {
-            return self.rel.partition_point(before);
+            return self.rel.partition_point(|&r| Self::before(r, sim, g));
         }
-        let b = self.bucket(sim);
+        self.search(self.bucket(sim) as usize, sim, g)
+    }
+
+    /// [`Ranked::position`] of a sample in bucket `b`.
+    fn search(&self, b: usize, sim: f32, g: u32) -> usize {
         let (from, to) = (self.start[b] as usize, self.start[b + 1] as usize);
-        from + self.rel[from..to].partition_point(before)
+        from + self.rel[from..to].partition_point(|&r| Self::before(r, sim, g))
+    }
+
+    /// Whether relevant sample `(s, r)` ranks before gallery sample `g` of similarity `sim`.
+    #[inline(always)]
+    fn before((s, r): (f32, u32), sim: f32, g: u32) -> bool {
+        s > sim || (s == sim && r < g)
+    }
+
+    /// Every sample of `row` at or above `floor` (the least similar relevant sample) counted
+    /// into `ahead` at its position among the relevant samples (`ahead[rel.len()]` takes those
+    /// after all of them); the relevant samples are counted too, each at its own position.
+    /// Needs an index (`buckets > 0`). The buckets are computed in one pass the compiler
+    /// vectorises, and only the samples of a bucket that holds a relevant sample are searched.
+    fn place_all(&self, row: &[f32], floor: f32, keys: &mut Vec<u32>, ahead: &mut [usize]) {
+        debug_assert!(self.buckets > 0 && ahead.len() == self.rel.len() + 1);
+        let below = self.buckets as u32 + 1;
+        keys.clear();
+        keys.resize(row.len(), 0);
+        kernels::wide(|| {
+            for (k, &sim) in keys.iter_mut().zip(row) {
+                let b = self.bucket(sim);
+                *k = if sim < floor { below } else { b };
+            }
+        });
+        const RUN: usize = 64;
+        for (c, run) in keys.chunks(RUN).enumerate() {
+            // Runs wholly below the floor (most of a gallery of small classes) at a glance.
+            if run.iter().fold(true, |all, &k| all & (k == below)) {
+                continue;
+            }
+            for (j, &k) in run.iter().enumerate() {
+                let slot = self.slot[k as usize];
+                if slot != Self::SEARCH {
+                    ahead[slot as usize] += 1;
+                } else {
+                    let g = c * RUN + j;
+                    ahead[self.search(k as usize, row[g], g as u32)] += 1;
+                }
+            }
+        }
     }
 }
 
@@ -291,6 +351,11 @@ impl<'a> Ranker<'a> {
             strict_hits: 0,
             ranked: Ranked::default(),
             ahead: Vec::new(),
+            keys: Vec::new(),
+            by_label: gallery.labels.iter().enumerate().fold(BTreeMap::new(), |mut m, (g, &l)| {
+                m.entry(l).or_insert_with(Vec::new).push(g as u32);
+                m
+            }),
             per_query: Vec::with_capacity(query_labels.len()),
         }
     }
@@ -317,39 +382,42 @@ impl<'a> Ranker<'a> {
             // depend on its probes.)
             let ranked = &mut self.ranked;
             ranked.rel.clear();
-            ranked.rel.extend(
-                (0..ng as u32)
-                    .filter(|&g| keep(g as usize) && gallery.labels[g as usize] == ql)
-                    .map(|g| (row[g as usize] + 0.0, g)),
-            );
+            let relevant = self.by_label.get(&ql).map_or(&[][..], Vec::as_slice);
+            ranked.rel.extend(relevant.iter().filter(|&&g| keep(g as usize)).map(|&g| (row[g as usize] + 0.0, g)));
             ranked.rel.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
             let ahead = &mut self.ahead;
             ahead.clear();
-            ahead.resize(ranked.rel.len(), 0);
+            ahead.resize(ranked.rel.len() + 1, 0);
             if let Some(&(floor, _)) = ranked.rel.last() {
-                // (The camera filter only removes samples of the query's label, so every
-                // irrelevant sample counts.) One bucket per relevant sample, and more once the
-                // samples to place outnumber them (an index costs about its buckets to build).
-                ranked.index(1);
-                let widen_at = Ranked::MAX_BUCKETS_PER_SAMPLE * ranked.rel.len();
-                let mut placed = 0;
-                for (g, &sim) in row.iter().enumerate() {
-                    // Ranked after every relevant sample: it changes no precision. Most of the
-                    // gallery is here, so one comparison settles it.
-                    if sim < floor || gallery.labels[g] == ql {
-                        continue;
+                // Ranked after every relevant sample: it changes no precision. (The camera
+                // filter only removes samples of the query's label, so every irrelevant sample
+                // counts.) One bucket per relevant sample, and more when the samples to place
+                // outnumber them (an index costs about its buckets to build).
+                let above = kernels::wide(|| row.iter().filter(|&&sim| sim >= floor).count());
+                let per_sample = if above >= Ranked::MAX_BUCKETS_PER_SAMPLE * ranked.rel.len() {
+                    Ranked::MAX_BUCKETS_PER_SAMPLE
+                } else {
+                    1
+                };
+                ranked.index(per_sample);
+                if ranked.buckets > 0 && qc.is_none() {
+                    // Every sample at or above the floor, the relevant ones included: each of
+                    // those lands at its own position, and is taken out again below.
+                    ranked.place_all(row, floor, &mut self.keys, ahead);
+                    for a in &mut ahead[..ranked.rel.len()] {
+                        *a -= 1;
                     }
-                    placed += 1;
-                    if placed == widen_at {
-                        ranked.index(Ranked::MAX_BUCKETS_PER_SAMPLE);
-                    }
-                    // The first relevant sample this one ranks before; it is ahead of all after.
-                    let pos = ranked.position(sim, g as u32);
-                    if pos < ahead.len() {
-                        ahead[pos] += 1;
+                } else {
+                    for (g, &sim) in row.iter().enumerate() {
+                        // Most of the gallery is here, so one comparison settles it.
+                        if sim < floor || gallery.labels[g] == ql {
+                            continue;
+                        }
+                        ahead[ranked.position(sim, g as u32)] += 1;
                     }
                 }
             }
+            ahead.pop();
             let mut first_hit = None;
             let mut precision_sum = 0.0;
             let mut irrelevant_ahead = 0usize;
@@ -489,6 +557,26 @@ mod tests {
                 let g = probe * 3 + probe % 3;
                 let whole = ranked.rel.partition_point(|&(rs, r)| rs > s || (rs == s && r < g));
                 assert_eq!(ranked.position(s, g), whole, "n {n}, levels {levels}, sim {s}, g {g}");
+            }
+            // All of a row at once: every sample at or above the floor counted at its place,
+            // the relevant ones (at their own gallery index) included.
+            if ranked.buckets > 0 {
+                let floor = ranked.rel[n - 1].0;
+                let len = 3 * n + 200;
+                let mut row: Vec<f32> = (0..len).map(|_| sim(&mut rng)).collect();
+                row[len - 1] = 1.5;
+                for &(s, g) in &ranked.rel {
+                    row[g as usize] = s;
+                }
+                let mut want = vec![0usize; n + 1];
+                for (g, &s) in row.iter().enumerate() {
+                    if s >= floor {
+                        want[ranked.rel.partition_point(|&(rs, r)| rs > s || (rs == s && r < g as u32))] += 1;
+                    }
+                }
+                let (mut keys, mut got) = (Vec::new(), vec![0usize; n + 1]);
+                ranked.place_all(&row, floor, &mut keys, &mut got);
+                assert_eq!(got, want, "n {n}, levels {levels}");
             }
         }
     }

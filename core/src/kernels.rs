@@ -356,6 +356,13 @@ pub fn norm_f64(v: &[f32]) -> f64 {
 /// changes for floats.
 struct Wide<F>(F);
 
+/// Run `f` as a plain loop for the widest vector unit ([`Wide`]); for loops elsewhere in the
+/// core that are element by element (or keep their order of summation).
+#[inline(always)]
+pub fn wide<R>(f: impl FnOnce() -> R) -> R {
+    ARCH.dispatch(Wide(f))
+}
+
 impl<R, F: FnOnce() -> R> WithSimd for Wide<F> {
     type Output = R;
 

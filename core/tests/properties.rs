@@ -87,7 +87,7 @@ proptest! {
     }
 
     #[test]
-    fn evaluation_equals_a_full_sort(seed in any::<u64>(), n in 1usize..80, nq in 1usize..20, labels in 1i64..5) {
+    fn evaluation_equals_a_full_sort(seed in any::<u64>(), n in 1usize..400, nq in 1usize..20, labels in 1i64..5) {
         let mut rng = SplitMix64::new(seed);
         let dim = 4;
         // Coarse vectors so that exact similarity ties happen.

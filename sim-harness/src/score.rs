@@ -376,10 +376,17 @@ impl Gathered {
             swarm_reid_core::kernels::gemm_nt(&queries[start * dim..end * dim], &self.rows, dim, &mut all);
             for (ranker, map) in rankers.iter_mut().zip(&self.maps) {
                 let Some(ranker) = ranker else { continue };
+                // This gallery's similarities gathered from the block's (`get`, not indexing:
+                // a gather with no panic in it, which the compiler vectorises).
                 own.clear();
-                for q in 0..end - start {
-                    own.extend(map.iter().map(|&u| all[q * distinct + u as usize]));
-                }
+                own.resize((end - start) * map.len(), 0.0);
+                swarm_reid_core::kernels::wide(|| {
+                    for (dst, src) in own.chunks_exact_mut(map.len().max(1)).zip(all.chunks_exact(distinct)) {
+                        for (d, &u) in dst.iter_mut().zip(map) {
+                            *d = src.get(u as usize).copied().unwrap_or(0.0);
+                        }
+                    }
+                });
                 ranker.block(start, &own);
             }
         }
