@@ -51,9 +51,9 @@ pub(crate) struct Class {
     /// The most members the class is expected to hold (its bound and the one member over it
     /// before an eviction): see [`rows_for`].
     bound: usize,
-    /// `(version, members)`: the order of [`Class::gate_refuses`]'s scan as of that centroid
-    /// version (only the order of the scan, never a decision, depends on it).
-    gate_order: (u64, Vec<u32>),
+    /// The member that last refused a sample in [`Class::gate_refuses`], where its next scan
+    /// starts: only the order of that scan, never a decision, depends on it.
+    gate_hint: usize,
 }
 
 /// The room for `need` members in a class with room for `room`, expected to hold at most
@@ -94,7 +94,7 @@ impl Class {
             radius: (u64::MAX, 0.0),
             diverse: (u64::MAX, 0, Vec::new()),
             bound: bound.max(1),
-            gate_order: (u64::MAX, Vec::new()),
+            gate_hint: 0,
         }
     }
 
@@ -196,33 +196,33 @@ impl Class {
     /// them (the accepted sample's row of the Gram matrix).
     ///
     /// Most samples of a covered person are refused (99% of the benchmark's), and one member
-    /// within `cd` settles it, so the scan stops at the first that refuses. It reads the
-    /// members most similar to the centroid first (a sample near its class is most likely
-    /// near them), in an order kept per centroid version. Exact: each dot is the same per-row
-    /// computation as [`Class::member_dots`]'s, and `1 - v <= cd` for one member implies it
-    /// for the maximum (`1 - v` is monotone in `v` under rounding); when no member refuses
-    /// alone, the literal test over all of them decides.
+    /// within `cd` settles it: the members are read four rows at a time, from the four that
+    /// refused the last sample on, and the scan stops at the first that refuses. Exact: each
+    /// dot is the same per-row computation whichever rows share a call, and `1 - v <= cd` for
+    /// one member implies it for the maximum (`1 - v` is monotone in `v` under rounding);
+    /// when no member refuses alone, the literal test over all of them decides. (Scanning the
+    /// members nearest the centroid first read fewer rows in the benchmark, 12 of 50 against
+    /// 21, but keeping that order per centroid version cost more than it saved: the demo
+    /// replay ran 1.24x slower.)
     pub fn gate_refuses(&mut self, x: &[f32], cd: f32, out: &mut Vec<f32>) -> bool {
+        const STEP: usize = 4;
         let (n, d) = (self.len(), self.dim);
-        let order_len = self.gate_order.1.len();
-        if self.gate_order.0 == self.version && order_len < n {
-            // Members appended since (a merge's run of them, under one version): scanned last.
-            self.gate_order.1.extend(order_len as u32..n as u32);
-        } else if self.gate_order.0 != self.version || order_len != n {
-            let mut order = std::mem::take(&mut self.gate_order.1);
-            self.member_dots(&self.centroid, out);
-            order.clear();
-            order.extend(0..n as u32);
-            order.sort_by(|&a, &b| out[b as usize].total_cmp(&out[a as usize]).then(a.cmp(&b)));
-            self.gate_order = (self.version, order);
-        }
         out.clear();
         out.resize(n, 0.0);
-        for &m in &self.gate_order.1 {
-            let m = m as usize;
-            kernels::dots_rows(&self.data[m * d..(m + 1) * d], x, &mut out[m..=m]);
-            if 1.0 - out[m] <= cd {
-                return true;
+        if n > 0 {
+            let first = self.gate_hint.min(n - 1) / STEP * STEP;
+            let mut b = first;
+            loop {
+                let e = (b + STEP).min(n);
+                kernels::dots_rows(&self.data[b * d..e * d], x, &mut out[b..e]);
+                if let Some(k) = out[b..e].iter().position(|&v| 1.0 - v <= cd) {
+                    self.gate_hint = b + k;
+                    return true;
+                }
+                b = if e == n { 0 } else { e };
+                if b == first {
+                    break;
+                }
             }
         }
         1.0 - out.iter().copied().fold(f32::NEG_INFINITY, f32::max) <= cd
@@ -775,8 +775,8 @@ mod tests {
 
         /// The diversity gate's early-stopping scan refuses exactly when the literal test over
         /// every member does (`1 - max_m dot <= D`), and a sample it lets through gets every
-        /// member's dot product, bit for bit: through pushes and removes (a stale scan order
-        /// included), for thresholds at, around and away from the sample's own distance.
+        /// member's dot product, bit for bit: through pushes and removes (a stale starting
+        /// member included), for thresholds at, around and away from the sample's own distance.
         #[test]
         fn the_gate_scan_is_the_literal_gate(
             seed in proptest::prelude::any::<u64>(), dim in 1usize..600, spread in 0.0f32..3.0,

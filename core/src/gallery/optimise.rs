@@ -116,8 +116,7 @@ impl SwarmReidGallery {
             let w = self.cfg.joint_fraction(meta.joints_visible);
             let stamp = self.bump_seq();
             let dots = passed.then_some(&self.scratch[..]);
-            // The centroid once for the run, not once a member (the gate reads it only for the
-            // order of its scan).
+            // The centroid once for the run, not once a member (the gate does not read it).
             self.classes[i].append(row, *meta, w, dots, stamp);
             appended = true;
         }
