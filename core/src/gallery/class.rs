@@ -264,9 +264,12 @@ impl Class {
         self.stamps.push(stamp);
         self.shared.push(0);
         self.cache.push_row();
-        for (s, &v) in self.wsum.iter_mut().zip(x) {
-            *s += f64::from(weight) * f64::from(v);
-        }
+        let wsum = &mut self.wsum;
+        kernels::wide(|| {
+            for (s, &v) in wsum.iter_mut().zip(x) {
+                *s += f64::from(weight) * f64::from(v);
+            }
+        });
     }
 
     /// Remove member `m` (swap-remove: the last member takes its place); returns its
@@ -274,9 +277,12 @@ impl Class {
     pub fn remove(&mut self, m: usize) -> SampleMeta {
         let w = f64::from(self.weights[m]);
         let last = self.len() - 1;
-        for (s, &v) in self.wsum.iter_mut().zip(&self.data[m * self.dim..(m + 1) * self.dim]) {
-            *s -= w * f64::from(v);
-        }
+        let (wsum, row) = (&mut self.wsum, &self.data[m * self.dim..(m + 1) * self.dim]);
+        kernels::wide(|| {
+            for (s, &v) in wsum.iter_mut().zip(row) {
+                *s -= w * f64::from(v);
+            }
+        });
         if m != last {
             let (head, tail) = self.data.split_at_mut(last * self.dim);
             head[m * self.dim..(m + 1) * self.dim].copy_from_slice(&tail[..self.dim]);
@@ -312,9 +318,12 @@ impl Class {
     pub fn refresh_centroid(&mut self) {
         let norm = sum_squares(&self.wsum).sqrt();
         if norm > 1e-12 && norm.is_finite() {
-            for (c, s) in self.centroid.iter_mut().zip(&self.wsum) {
-                *c = (s / norm) as f32;
-            }
+            let (centroid, wsum) = (&mut self.centroid, &self.wsum);
+            kernels::wide(|| {
+                for (c, s) in centroid.iter_mut().zip(wsum) {
+                    *c = (s / norm) as f32;
+                }
+            });
         } else if self.len() > 0 {
             self.centroid.copy_from_slice(&self.data[..self.dim]);
         }
@@ -447,6 +456,11 @@ impl Class {
 
 /// `sum v^2` in eight lanes (a single running sum is one long latency chain).
 fn sum_squares(v: &[f64]) -> f64 {
+    kernels::wide(|| sum_squares_plain(v))
+}
+
+#[inline(always)]
+fn sum_squares_plain(v: &[f64]) -> f64 {
     let (chunks, tail) = v.as_chunks::<8>();
     let mut acc = [0.0f64; 8];
     for c in chunks {
@@ -816,6 +830,16 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The weighted sum's norm, for the widest vector unit, is the plain loop's, bit for bit.
+    #[test]
+    fn the_wide_sum_of_squares_is_the_plain_one() {
+        let mut rng = crate::synth::SplitMix64::new(9);
+        for len in 0..80 {
+            let v: Vec<f64> = (0..len).map(|_| rng.normal() * 1e3).collect();
+            assert_eq!(super::sum_squares(&v).to_bits(), super::sum_squares_plain(&v).to_bits(), "{len}");
         }
     }
 
