@@ -201,8 +201,8 @@ impl Class {
     /// dot is the same per-row computation whichever rows share a call, and `1 - v <= cd` for
     /// one member implies it for the maximum (`1 - v` is monotone in `v` under rounding);
     /// when no member refuses alone, the literal test over all of them decides. (Scanning the
-    /// members nearest the centroid first read fewer rows in the benchmark, 12 of 50 against
-    /// 21, but keeping that order per centroid version cost more than it saved: the demo
+    /// members nearest the centroid first read fewer rows in the benchmark, about 13 of 50
+    /// against 21, but keeping that order per centroid version cost more than it saved: the demo
     /// replay ran 1.24x slower.)
     pub fn gate_refuses(&mut self, x: &[f32], cd: f32, out: &mut Vec<f32>) -> bool {
         const STEP: usize = 4;
