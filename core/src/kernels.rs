@@ -68,15 +68,7 @@ impl WithSimd for Dots<'_> {
         // then four, then one by one; each row's sum is the same chain whichever group it is in.
         let (rows, out) = dots_group::<S, 8>(simd, self.rows, self.x, self.out);
         let (rows, out) = dots_group::<S, 4>(simd, rows, self.x, out);
-        let (xh, xt) = S::as_simd_f32s(self.x);
-        for (v, r) in out.iter_mut().zip(rows.chunks_exact(d)) {
-            let (rh, rt) = S::as_simd_f32s(r);
-            let mut acc = simd.splat_f32s(0.0);
-            for (p, q) in rh.iter().zip(xh) {
-                acc = simd.mul_add_f32s(*p, *q, acc);
-            }
-            *v = finish(simd, acc, rt, xt);
-        }
+        dots_group::<S, 1>(simd, rows, self.x, out);
     }
 }
 
@@ -346,7 +338,7 @@ pub fn argmax(v: &[f32]) -> usize {
 /// The L2 norm, accumulated in f64 (so huge finite values cannot overflow) over 8 independent
 /// lanes (a single running sum would be one long latency chain).
 pub fn norm_f64(v: &[f32]) -> f64 {
-    ARCH.dispatch(Wide(|| norm_f64_plain(v)))
+    wide(|| norm_f64_plain(v))
 }
 
 /// A plain loop compiled for the widest vector unit the CPU has: `pulp` runs the closure
@@ -387,21 +379,21 @@ fn norm_f64_plain(v: &[f32]) -> f64 {
 
 /// `v[i] = (v[i] as f64 * inv) as f32`: the scaling of a normalisation.
 pub fn scale_f64(v: &mut [f32], inv: f64) {
-    ARCH.dispatch(Wide(|| {
+    wide(|| {
         for x in v.iter_mut() {
             *x = (f64::from(*x) * inv) as f32;
         }
-    }))
+    })
 }
 
 /// `out[i] = values[i] as f32 * scale`: an 8-bit vector decoded (`out` as long as `values`).
 pub fn dequantize_i8(values: &[i8], scale: f32, out: &mut [f32]) {
     debug_assert_eq!(values.len(), out.len());
-    ARCH.dispatch(Wide(|| {
+    wide(|| {
         for (o, &q) in out.iter_mut().zip(values) {
             *o = f32::from(q) * scale;
         }
-    }))
+    })
 }
 
 /// L2-normalise in place (f64 accumulation). Returns false, leaving `v` untouched, if its norm is

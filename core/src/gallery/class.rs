@@ -722,19 +722,23 @@ mod tests {
     use crate::ids::{ClassKey, ObservationId, RobotId, SimTime};
     use crate::sample::SampleMeta;
 
+    /// Member `i` of robot 0, seen at time `i`.
+    fn meta(i: u64) -> SampleMeta {
+        SampleMeta {
+            id: ObservationId(i),
+            origin: RobotId(0),
+            joints_visible: 17,
+            observed_at: SimTime(i),
+            track: None,
+        }
+    }
+
     /// A class fills its room up to the bound and no further, a clone included (its vectors
     /// come with no room beyond their length).
     #[test]
     fn a_class_and_its_clone_grow_to_the_bound() {
         let key = ClassKey { origin: RobotId(0), counter: 0 };
         let mut c = Class::new(key, key, 4, true, 51);
-        let meta = |i: u64| SampleMeta {
-            id: ObservationId(i),
-            origin: RobotId(0),
-            joints_visible: 17,
-            observed_at: SimTime(i),
-            track: None,
-        };
         let x = |i: u64| [1.0, (i as f32).sin(), (i as f32).cos(), 0.5];
         for i in 0..40 {
             c.push(&x(i), meta(i), 1.0, None, i);
@@ -767,9 +771,6 @@ mod tests {
             let mut c = Class::new(key, key, dim, true, 20);
             let mut rng = crate::synth::SplitMix64::new(seed);
             let centre = rng.unit(dim);
-            let meta = |i: u64| SampleMeta {
-                id: ObservationId(i), origin: RobotId(0), joints_visible: 17, observed_at: SimTime(i), track: None,
-            };
             for (i, &(add, w)) in ops.iter().enumerate() {
                 if add || c.len() < 2 {
                     let mut x: Vec<f32> = centre.iter().map(|&v| v + spread * rng.normal() as f32 / (dim as f32).sqrt()).collect();
@@ -800,9 +801,6 @@ mod tests {
             let mut c = Class::new(key, key, dim, true, 60);
             let mut rng = crate::synth::SplitMix64::new(seed);
             let centre = rng.unit(dim);
-            let meta = |i: u64| SampleMeta {
-                id: ObservationId(i), origin: RobotId(0), joints_visible: 17, observed_at: SimTime(i), track: None,
-            };
             let sample = |rng: &mut crate::synth::SplitMix64| {
                 let mut x: Vec<f32> = centre.iter().map(|&v| v + spread * rng.normal() as f32 / (dim as f32).sqrt()).collect();
                 crate::kernels::normalize(&mut x);
