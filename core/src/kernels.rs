@@ -4,7 +4,7 @@
 //! cosine distance is `1 - dot`. Two shapes of work exist:
 //! - one vector against a few rows (classify, the diversity gate, neighbour searches, the
 //!   eviction cache's columns): [`dot`], [`dots_rows`], and [`gemm_nt`] when one side is thin,
-//!   through explicit SIMD: four fused multiply-add accumulators in the widest vector unit the
+//!   through explicit SIMD: four to eight fused multiply-add accumulators in the widest vector unit the
 //!   CPU has (AVX-512, AVX2+FMA, or the SSE2 baseline), chosen at run time by `pulp`, so one
 //!   portable binary runs at the machine's speed. The compiler alone cannot do it: without
 //!   `-C target-cpu` it may only use SSE2, and Rust never reassociates or contracts float
@@ -37,7 +37,7 @@ static ARCH: LazyLock<Arch> = LazyLock::new(Arch::new);
 /// one vector accumulator over the vector-width chunks in order, the lanes reduced, then the
 /// tail elements added one by one with fused multiply-adds. So `dot(a, b)`, an entry of
 /// [`dots_rows`] and an entry of [`gemm_nt`]'s thin path are the same bits. Independent pairs
-/// are interleaved (4 rows, or 4 x 4 pairs) so the accumulators' latency overlaps.
+/// are interleaved (8 or 4 rows, or 4 x 4 pairs) so the accumulators' latency overlaps.
 #[inline(always)]
 fn finish<S: Simd>(simd: S, acc: S::f32s, a_tail: &[f32], b_tail: &[f32]) -> f32 {
     let mut total = simd.reduce_sum_f32s(acc);
