@@ -5,8 +5,8 @@
 //! - one vector against a few rows (classify, the diversity gate, neighbour searches, the
 //!   eviction cache's columns): [`dot`], [`dots_rows`], and [`gemm_nt`] when one side is thin,
 //!   through explicit SIMD: four to eight fused multiply-add accumulators in the widest vector
-//!   unit the CPU has (AVX-512, AVX2+FMA, or the SSE2 baseline), chosen at run time by `pulp`, so one
-//!   portable binary runs at the machine's speed. The compiler alone cannot do it: without
+//!   unit the CPU has (AVX-512, AVX2+FMA, or the SSE2 baseline), chosen at run time by `pulp`,
+//!   so one portable binary runs at the machine's speed. The compiler alone cannot do it: without
 //!   `-C target-cpu` it may only use SSE2, and Rust never reassociates or contracts float
 //!   arithmetic, so a plain loop is one latency-bound chain of separate multiplies and adds.
 //!   `pulp` (the SIMD layer of the `faer` linear algebra stack) gives this with no `unsafe` here;
