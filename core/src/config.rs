@@ -104,6 +104,9 @@ pub enum Precision {
     /// exchange"), where 4 bits a value cost 0.01-0.015 strict CMC@1.
     #[default]
     I8,
+    /// Four bits a value after a fixed random rotation, with one f32 scale ([`crate::q4`]):
+    /// 264 bytes for 512 values.
+    Q4,
 }
 
 impl Precision {
@@ -112,6 +115,7 @@ impl Precision {
             Precision::F32 => "f32",
             Precision::F16 => "f16",
             Precision::I8 => "i8",
+            Precision::Q4 => "q4",
         }
     }
 }

@@ -22,6 +22,7 @@ pub mod kernels;
 pub mod method;
 pub mod node;
 pub mod offer;
+pub mod q4;
 pub mod radio;
 pub mod sample;
 pub mod synth;

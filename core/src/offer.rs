@@ -14,13 +14,15 @@ use half::slice::HalfFloatSliceExt;
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::hash::Hash;
 
-/// An offered vector: full precision, IEEE half precision, or one signed byte a value times a
-/// scale (value `i` is `values[i] as f32 * scale`).
+/// An offered vector: full precision, IEEE half precision, one signed byte a value times a
+/// scale (value `i` is `values[i] as f32 * scale`), or four bits a value of a rotated vector
+/// ([`crate::q4`]: `len` values, the codes covering their padded length).
 #[derive(Clone, Debug, PartialEq)]
 pub enum Embedding {
     F32(Vec<f32>),
     F16(Vec<f16>),
     I8 { scale: f32, values: Vec<i8> },
+    Q4 { scale: f32, len: u32, codes: Vec<u8> },
 }
 
 impl Embedding {
@@ -33,6 +35,12 @@ impl Embedding {
                 Embedding::F16(h)
             }
             Precision::I8 => Embedding::quantize_i8(v),
+            Precision::Q4 => {
+                let (scale, codes) = crate::q4::encode(v);
+                // (An embedding of 2^32 values or more is no embedding; it saturates, and the
+                // receiver refuses the length.)
+                Embedding::Q4 { scale, len: u32::try_from(v.len()).unwrap_or(u32::MAX), codes }
+            }
         }
     }
 
@@ -74,6 +82,7 @@ impl Embedding {
                 out.resize(start + values.len(), 0.0);
                 crate::kernels::dequantize_i8(values, *scale, &mut out[start..]);
             }
+            Embedding::Q4 { scale, len, codes } => crate::q4::decode_onto(*scale, codes, *len as usize, out),
         }
     }
 
@@ -82,6 +91,7 @@ impl Embedding {
             Embedding::F32(v) => v.len(),
             Embedding::F16(v) => v.len(),
             Embedding::I8 { values, .. } => values.len(),
+            Embedding::Q4 { len, .. } => *len as usize,
         }
     }
 
@@ -95,6 +105,7 @@ impl Embedding {
             Embedding::F32(v) => 4 * v.len(),
             Embedding::F16(v) => 2 * v.len(),
             Embedding::I8 { values, .. } => values.len() + 4,
+            Embedding::Q4 { codes, .. } => codes.len() + 8,
         }
     }
 }
@@ -188,8 +199,9 @@ impl Tier {
 /// What one chunk carries.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Item {
-    /// A class summary: whole (a new class: centroid and most diverse members), a header (key,
-    /// swarm id, size; empty centroid, no members), or members of a class the peer has.
+    /// A class summary: whole (a new class: its most diverse members, or its centroid if it has
+    /// none to send), a header (key, swarm id, size; empty centroid, no members), or members of a
+    /// class the peer has.
     Class(ClassSummary),
     /// One of the sender's own unknown samples.
     Unknown(SharedSample),
@@ -560,11 +572,28 @@ mod tests {
         }
     }
 
+    /// 4-bit vectors: two codes a byte over the padded length, eight bytes of scale and length;
+    /// the decoding has the vector's length and points where it points.
+    #[test]
+    fn q4_vectors_cost_half_a_byte_a_value_and_keep_the_direction() {
+        let mut rng = crate::synth::SplitMix64::new(11);
+        for (len, codes) in [(512usize, 256usize), (256, 128), (300, 256), (3, 2)] {
+            let v = rng.unit(len);
+            let e = Embedding::encode(&v, Precision::Q4);
+            assert_eq!(e.len(), len);
+            assert_eq!(e.payload_bytes(), codes + 8);
+            let d = e.to_f32();
+            assert_eq!(d.len(), len);
+            let cos = crate::kernels::dot(&v, &d) / crate::kernels::dot(&d, &d).sqrt();
+            assert!(cos > if len >= 256 { 0.99 } else { 0.9 }, "{len}: {cos}");
+        }
+    }
+
     /// Decoding onto a buffer gives `to_sample`'s row; a bad sample leaves the buffer as it was.
     #[test]
     fn decode_onto_is_to_sample_and_refuses_in_place() {
         let mut rows = vec![7.0f32];
-        let encoded = [Precision::F16, Precision::I8].map(|p| Embedding::encode(&[0.6, 0.8, 0.0], p));
+        let encoded = [Precision::F16, Precision::I8, Precision::Q4].map(|p| Embedding::encode(&[0.6, 0.8, 0.0], p));
         for e in [Embedding::F32(vec![3.0, 4.0, 0.0])].into_iter().chain(encoded) {
             let s = shared(e);
             let start = rows.len();
@@ -577,6 +606,12 @@ mod tests {
             Embedding::encode(&[f32::INFINITY, 1.0, 0.0], Precision::I8),
             Embedding::I8 { scale: f32::NAN, values: vec![1, 2, 3] },
             Embedding::I8 { scale: 1.0, values: vec![1, 2, 3, 4] },
+            Embedding::encode(&[0.0; 3], Precision::Q4),
+            Embedding::Q4 { scale: f32::NAN, len: 3, codes: vec![0x12, 0x34] },
+            // Codes for 2 values, not the 4 that 3 values pad to; a length far beyond the codes.
+            Embedding::Q4 { scale: 1.0, len: 3, codes: vec![0x12] },
+            Embedding::Q4 { scale: 1.0, len: u32::MAX, codes: vec![0x12, 0x34] },
+            Embedding::Q4 { scale: 1.0, len: 4, codes: vec![0x12, 0x34] },
         ];
         let bad_f32 = [vec![f32::NAN, 1.0, 0.0], vec![0.0; 3], vec![1.0; 4]].map(Embedding::F32);
         for bad in bad_f32.into_iter().chain(bad_i8) {

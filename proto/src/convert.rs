@@ -54,6 +54,9 @@ fn embedding_to_wire(e: &core::Embedding) -> wire::Embedding {
         core::Embedding::F32(v) => wire::Embedding::F32(v.clone()),
         core::Embedding::F16(v) => wire::Embedding::F16(v.iter().map(|x| x.to_bits()).collect()),
         core::Embedding::I8 { scale, values } => wire::Embedding::I8 { scale: *scale, values: values.clone() },
+        core::Embedding::Q4 { scale, len, codes } => {
+            wire::Embedding::Q4 { scale: *scale, len: *len, codes: codes.clone() }
+        }
     }
 }
 
@@ -62,6 +65,7 @@ fn embedding_from_wire(e: wire::Embedding) -> core::Embedding {
         wire::Embedding::F32(v) => core::Embedding::F32(v),
         wire::Embedding::F16(v) => core::Embedding::F16(v.into_iter().map(half::f16::from_bits).collect()),
         wire::Embedding::I8 { scale, values } => core::Embedding::I8 { scale, values },
+        wire::Embedding::Q4 { scale, len, codes } => core::Embedding::Q4 { scale, len, codes },
     }
 }
 

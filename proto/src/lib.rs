@@ -60,7 +60,17 @@ pub struct Observation {
 pub enum Embedding {
     F32(Vec<f32>),
     F16(Vec<u16>),
-    I8 { scale: f32, values: Vec<i8> },
+    I8 {
+        scale: f32,
+        values: Vec<i8>,
+    },
+    /// Four bits a value of a rotated vector (`len` values; two codes a byte, covering the next
+    /// power of two of `len`): the fourth variant, appended, a compatible change.
+    Q4 {
+        scale: f32,
+        len: u32,
+        codes: Vec<u8>,
+    },
 }
 
 /// A class id: the robot that created it and its counter there.
@@ -526,6 +536,19 @@ mod tests {
         let e = Embedding::I8 { scale: 0.5, values: vec![1, -1, 127, -127] };
         let bytes = postcard::to_allocvec(&e).unwrap();
         assert_eq!(bytes, [2, 0, 0, 0, 0x3f, 4, 0x01, 0xff, 0x7f, 0x81]);
+        assert_eq!(postcard::from_bytes::<Embedding>(&bytes).unwrap(), e);
+        let mut short = bytes.clone();
+        short.pop();
+        assert!(postcard::from_bytes::<Embedding>(&short).is_err());
+    }
+
+    /// The 4-bit vector is the fourth variant: its tag, the scale's four bytes, the length (a
+    /// varint), then the codes with their own length; an old peer refuses it as malformed.
+    #[test]
+    fn q4_embeddings_have_golden_bytes_and_round_trip() {
+        let e = Embedding::Q4 { scale: 0.5, len: 3, codes: vec![0x1f, 0x80] };
+        let bytes = postcard::to_allocvec(&e).unwrap();
+        assert_eq!(bytes, [3, 0, 0, 0, 0x3f, 3, 2, 0x1f, 0x80]);
         assert_eq!(postcard::from_bytes::<Embedding>(&bytes).unwrap(), e);
         let mut short = bytes.clone();
         short.pop();

@@ -715,10 +715,10 @@ fn oracle_cmd(args: OracleArgs) -> anyhow::Result<()> {
 /// `bad`.
 /// `--precision`: the names `[exchange] precision` takes in a config.
 fn parse_precision(v: &str) -> Result<Precision, String> {
-    [Precision::F32, Precision::F16, Precision::I8]
+    [Precision::F32, Precision::F16, Precision::I8, Precision::Q4]
         .into_iter()
         .find(|p| p.as_str() == v)
-        .ok_or_else(|| format!("{v:?} is not a precision (f32, f16 or i8)"))
+        .ok_or_else(|| format!("{v:?} is not a precision (f32, f16, i8 or q4)"))
 }
 
 fn number_or_word(flag: &str, v: &str, unit: &str, word: &str, bad: &mut Vec<String>) -> Option<f64> {

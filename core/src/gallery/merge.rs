@@ -121,7 +121,11 @@ impl SwarmReidGallery {
         let mut after = req.after[Tier::NewClass.index()];
         for &(stamp, i) in new.iter().take(max) {
             let c = &self.classes[i];
-            let item = Item::Class(self.summary(c, c.diverse_cached(), true));
+            // The centroid goes only with a class that has no member to send: the receiver
+            // places a class it lacks by the members' own rows (duplicates included) and only
+            // falls back to the centroid when none decodes; sent beside them it was a
+            // tenth of the class's bytes, never read.
+            let item = Item::Class(self.summary(c, c.diverse_cached(), c.diverse_cached().is_empty()));
             chunks.push(Chunk { tier: Tier::NewClass, after, stamp, item });
             after = stamp;
         }
@@ -294,8 +298,8 @@ impl SwarmReidGallery {
         }
     }
 
-    /// Class `class` with the members `picked` (indices), with its centroid if `whole`.
-    fn summary(&self, class: &Class, picked: &[usize], whole: bool) -> ClassSummary {
+    /// Class `class` with the members `picked` (indices), with its centroid if `centroid`.
+    fn summary(&self, class: &Class, picked: &[usize], centroid: bool) -> ClassSummary {
         let q = self.xcfg.precision;
         let members = picked
             .iter()
@@ -305,7 +309,7 @@ impl SwarmReidGallery {
             key: class.key,
             swarm_id: class.swarm_id,
             size: class.len() as u32,
-            centroid: if whole { Embedding::encode(class.centroid(), q) } else { Embedding::F32(Vec::new()) },
+            centroid: if centroid { Embedding::encode(class.centroid(), q) } else { Embedding::F32(Vec::new()) },
             members,
         }
     }

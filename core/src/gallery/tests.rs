@@ -399,11 +399,35 @@ fn invalid_remote_samples_are_refused_and_counted() {
     assert_eq!(b.snapshot().samples(), 4);
 }
 
+/// A new class travels as its most diverse members, without its centroid (the receiver places
+/// it by the members' rows); a receiver that holds every member already still places it.
+#[test]
+fn new_classes_travel_without_their_centroid() {
+    let mut a = gallery(small_cfg());
+    two_people(&mut a);
+    let offer = offer_all(&mut a);
+    assert_eq!(offer.classes().count(), 2);
+    assert!(offer.classes().all(|c| c.centroid.is_empty() && !c.members.is_empty()));
+    let mut b = SwarmReidGallery::new(RobotId(2), 4, small_cfg(), ExchangeConfig::default());
+    b.merge(SimTime(1), &offer);
+    assert_eq!(b.class_count(), 2);
+    // The same classes under new keys, every member a duplicate: placed into b's own classes.
+    let mut again = offer.clone();
+    for c in again.chunks.iter_mut() {
+        if let Item::Class(s) = &mut c.item {
+            s.key.counter += 100;
+        }
+    }
+    let r = b.merge(SimTime(2), &again);
+    assert_eq!((r.classes_merged, r.classes_added, b.class_count()), (2, 0, 2));
+}
+
 /// Quantised offers decode close to the sender's rows: within half a step after the receiver's
 /// normalisation (f16: 2^-11 relative; i8: the vector's largest magnitude / 254, here <= 0.004).
 #[test]
 fn quantised_offers_round_trip_closely() {
-    for (precision, tol) in [(Precision::F16, 1e-3f32), (Precision::I8, 5e-3)] {
+    // (Four values: the 4-bit rotation mixes only four, so the error is far above 512 values'.)
+    for (precision, tol) in [(Precision::F16, 1e-3f32), (Precision::I8, 5e-3), (Precision::Q4, 0.15)] {
         let mut a = SwarmReidGallery::new(
             RobotId(1),
             4,
@@ -412,10 +436,11 @@ fn quantised_offers_round_trip_closely() {
         );
         two_people(&mut a);
         let offer = offer_all(&mut a);
-        let centroid = &offer.classes().next().unwrap().centroid;
+        let member = &offer.classes().next().unwrap().members[0].embedding;
         match precision {
-            Precision::F16 => assert!(matches!(centroid, Embedding::F16(_))),
-            _ => assert!(matches!(centroid, Embedding::I8 { .. })),
+            Precision::F16 => assert!(matches!(member, Embedding::F16(_))),
+            Precision::I8 => assert!(matches!(member, Embedding::I8 { .. })),
+            _ => assert!(matches!(member, Embedding::Q4 { .. })),
         }
         // Without the optimisation every member is taken (no diversity gate).
         let plain = GalleryConfig { optimize: false, ..small_cfg() };
