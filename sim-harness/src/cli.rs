@@ -214,7 +214,7 @@ pub struct RunArgs {
     /// Link capacity for offers in bytes/s per direction, or "unlimited".
     #[arg(long)]
     pub capacity: Option<String>,
-    /// How offered vectors are encoded: f32, f16 or i8 (the default: [exchange] precision).
+    /// How offered vectors are encoded: f32, f16, i8 or q4 (the default: [exchange] precision).
     #[arg(long, value_parser = parse_precision)]
     pub precision: Option<Precision>,
     #[arg(long)]

@@ -118,7 +118,7 @@ fn bad_run_values_are_all_named() {
         .output()
         .unwrap();
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("f32, f16 or i8"));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("f32, f16, i8 or q4"));
     let dir = tempfile::tempdir().unwrap();
     for (text, named) in
         [("[exchange]\nprecision = \"i4\"\n", "`i8`"), ("[exchange]\nquantize_f16 = true\n", "`precision`")]
