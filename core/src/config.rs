@@ -90,8 +90,9 @@ impl Profile {
     }
 }
 
-/// How offered vectors are encoded (`[exchange] precision`).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+/// How offered vectors are encoded (`[exchange] precision`); ordered from the most bytes to the
+/// fewest.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     /// Full precision, as the paper's robots send them (4 bytes a value).

@@ -8,30 +8,35 @@ use crate::report::RunReport;
 use crate::svg;
 use std::collections::BTreeMap;
 use std::path::Path;
-use swarm_reid_core::{Precision, Strategy};
+use swarm_reid_core::Strategy;
 
-/// Strict CMC@1 against link capacity (the bandwidth grid), one line per radius; unlimited is
-/// drawn at 10^8 B/s.
+/// Strict CMC@1 against link capacity (the bandwidth grid), one line per radius and offer
+/// precision; unlimited is drawn at 10^8 B/s.
 fn capacity_figure(dir: &Path, reports: &[RunReport]) -> std::io::Result<()> {
     if !reports.iter().any(|r| r.capacity.is_some()) {
         return Ok(());
     }
     let mut series = Vec::new();
     for radius in [1.5, 10.0] {
-        let mut by_cap: BTreeMap<u64, Mean> = BTreeMap::new();
-        for r in reports.iter().filter(|r| {
-            r.method == "swarm-reid"
-                && r.comm == Strategy::Both
-                && r.behaviour == "random-walk"
-                && !r.optimize
-                && r.precision == Precision::F32
-                && r.loss == 0.0
-                && r.radius == Some(radius)
-        }) {
-            by_cap.entry(r.capacity.map_or(100_000_000, |c| c as u64)).or_default().add(r);
+        for precision in super::BANDWIDTH_PRECISIONS {
+            let mut by_cap: BTreeMap<u64, Mean> = BTreeMap::new();
+            for r in reports.iter().filter(|r| {
+                r.method == "swarm-reid"
+                    && r.comm == Strategy::Both
+                    && r.behaviour == "random-walk"
+                    && !r.optimize
+                    && r.precision == precision
+                    && r.loss == 0.0
+                    && r.radius == Some(radius)
+            }) {
+                by_cap.entry(r.capacity.map_or(100_000_000, |c| c as u64)).or_default().add(r);
+            }
+            if by_cap.is_empty() {
+                continue;
+            }
+            let pts = by_cap.iter().map(|(&c, m)| ((c as f64).log10(), m.strict_cmc1())).collect();
+            series.push((format!("R_c = {radius} m, {}", precision.as_str()), pts));
         }
-        let pts = by_cap.iter().map(|(&c, m)| ((c as f64).log10(), m.strict_cmc1())).collect();
-        series.push((format!("R_c = {radius} m"), pts));
     }
     std::fs::write(
         dir.join("fig_capacity_strict_cmc1.svg"),

@@ -37,13 +37,16 @@ pub enum Grid {
     Quick,
     /// Packet loss 0 / 10 / 30 / 50% at R_c = 10 m.
     Loss,
-    /// Link capacity 25 kB/s, 250 kB/s, 2.5 MB/s and unlimited, at R_c = 1.5 and 10 m
-    /// (Swarm-ReID, random walk, both exchanged).
+    /// Link capacity 25 kB/s, 250 kB/s, 2.5 MB/s and unlimited, at R_c = 1.5 and 10 m, with
+    /// f32, 8-bit and 4-bit offers (Swarm-ReID, random walk, both exchanged).
     Bandwidth,
 }
 
 /// The link capacities of the bandwidth grid (bytes/s; `None`: unlimited).
 pub const CAPACITIES: [Option<f64>; 4] = [Some(25e3), Some(250e3), Some(2.5e6), None];
+
+/// The offer precisions of the bandwidth grid: the paper's, the default and the smallest.
+pub const BANDWIDTH_PRECISIONS: [Precision; 3] = [Precision::F32, Precision::I8, Precision::Q4];
 
 pub(crate) const RADII: [f64; 3] = [1.5, 5.0, 10.0];
 
@@ -108,10 +111,13 @@ pub fn grid(kind: Grid, seeds: u64) -> Vec<RunConfig> {
             }
             if kind == Grid::Bandwidth {
                 for r in [1.5, 10.0] {
-                    for cap in CAPACITIES {
-                        let mut c = variant(&b, Method::SwarmReid, Behaviour::RandomWalk, Strategy::Both, r, false);
-                        c.radio.link_bytes_per_sec = cap;
-                        runs.push(c);
+                    for precision in BANDWIDTH_PRECISIONS {
+                        for cap in CAPACITIES {
+                            let mut c = variant(&b, Method::SwarmReid, Behaviour::RandomWalk, Strategy::Both, r, false);
+                            c.radio.link_bytes_per_sec = cap;
+                            c.exchange.precision = precision;
+                            runs.push(c);
+                        }
                     }
                 }
                 continue;

@@ -200,7 +200,7 @@ pub(crate) fn section(reports: &[&RunReport]) -> String {
     let mut caps: Vec<f64> = reports.iter().filter_map(|r| r.capacity).collect();
     caps.sort_by(f64::total_cmp);
     caps.dedup();
-    for c in caps {
+    for &c in &caps {
         for r in [1.5, 10.0] {
             let slow = Side { capacity: Some(c), ..side(SR, Both, r) };
             rows.push((
@@ -208,6 +208,20 @@ pub(crate) fn section(reports: &[&RunReport]) -> String {
                 "",
                 vec![(slow, side(SR, Both, r))],
             ));
+        }
+    }
+    // The bandwidth grid's precisions: 4-bit against the default 8-bit offers, per link.
+    if !caps.is_empty() {
+        for c in caps.iter().map(|&c| Some(c)).chain([Option::<f64>::None]) {
+            for r in [1.5, 10.0] {
+                let at = |precision| Side { capacity: c, precision, ..side(SR, Both, r) };
+                let link = c.map_or("unlimited".into(), |c| format!("{:.0} kB/s", c / 1000.0));
+                rows.push((
+                    format!("Swarm-ReID: q4 - i8 offers, {link}, comm {r} m"),
+                    "",
+                    vec![(at(Precision::Q4), at(Precision::I8))],
+                ));
+            }
         }
     }
 

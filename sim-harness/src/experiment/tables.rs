@@ -108,10 +108,11 @@ pub fn tables(reports: &[RunReport]) -> String {
     let mut meet: BTreeMap<&str, Mean> = BTreeMap::new();
     let mut loss: BTreeMap<(&str, u64), Mean> = BTreeMap::new();
     // Capacity-limited runs are the bandwidth grid's alone.
-    let mut bandwidth: BTreeMap<(u64, u64), Mean> = BTreeMap::new();
+    // Keyed by (capacity, precision, radius in tenths of a metre).
+    let mut bandwidth: BTreeMap<(u64, Precision, u64), Mean> = BTreeMap::new();
     for r in reports.iter().filter(|r| r.capacity.is_some()) {
         let cap = r.capacity.map_or(u64::MAX, |c| c as u64);
-        bandwidth.entry((cap, r.radius.map_or(0, |x| (x * 10.0) as u64))).or_default().add(r);
+        bandwidth.entry((cap, r.precision, r.radius.map_or(0, |x| (x * 10.0) as u64))).or_default().add(r);
     }
     // Every run, for the paired comparisons; the tables below leave the bandwidth grid's out.
     let kept: Vec<&RunReport> = reports.iter().collect();
@@ -220,24 +221,25 @@ pub fn tables(reports: &[RunReport]) -> String {
                 && r.loss == 0.0
                 && matches!(r.radius, Some(x) if x == 1.5 || x == 10.0)
         }) {
-            bandwidth.entry((u64::MAX, r.radius.map_or(0, |x| (x * 10.0) as u64))).or_default().add(r);
+            bandwidth.entry((u64::MAX, r.precision, r.radius.map_or(0, |x| (x * 10.0) as u64))).or_default().add(r);
         }
         let _ = write!(
             s,
             "\n## Link capacity (Swarm-ReID, random walk, comm both)\n\nEach cell: CMC@1 / mAP (strict CMC@1 / strict mAP), \
-             bytes per meeting, share of offers that arrived complete.\n\n| capacity | R_c = 1.5 m | R_c = 10 m |\n|---|---|---|\n"
+             bytes per meeting, share of offers that arrived complete.\n\n| capacity | offers | R_c = 1.5 m | R_c = 10 m |\n\
+             |---|---|---|---|\n"
         );
-        let caps: std::collections::BTreeSet<u64> = bandwidth.keys().map(|k| k.0).collect();
-        for cap in caps {
+        let rows: std::collections::BTreeSet<(u64, Precision)> = bandwidth.keys().map(|k| (k.0, k.1)).collect();
+        for (cap, precision) in rows {
             let cell = |r: u64| {
-                bandwidth.get(&(cap, r)).map_or("-".into(), |m| {
+                bandwidth.get(&(cap, precision, r)).map_or("-".into(), |m| {
                     let complete =
                         if m.complete_n > 0.0 { format!("{:.2}", m.complete / m.complete_n) } else { "-".into() };
                     format!("{}, {:.0} B, {complete}", m.pair(), m.get(m.bytes_meeting))
                 })
             };
             let name = if cap == u64::MAX { "unlimited".into() } else { format!("{} kB/s", cap / 1000) };
-            let _ = writeln!(s, "| {name} | {} | {} |", cell(15), cell(100));
+            let _ = writeln!(s, "| {name} | {} | {} | {} |", precision.as_str(), cell(15), cell(100));
         }
     }
     if loss.keys().any(|k| k.1 > 0) {
