@@ -102,11 +102,13 @@ pub enum Precision {
     /// *chosen* default: one byte a value, symmetric around zero with one f32 scale per vector
     /// (the vector's largest magnitude maps to 127). A unit vector of 512 values moves by about
     /// 1e-4 in cosine similarity; the measured scores moved by at most 0.001 (README, "The
-    /// exchange"), where 4 bits a value cost 0.01-0.015 strict CMC@1.
+    /// exchange").
     #[default]
     I8,
     /// Four bits a value after a fixed random rotation, with one f32 scale ([`crate::q4`]):
-    /// 264 bytes for 512 values.
+    /// 264 bytes for 512 values, a cosine of about 0.995 to the sender's vector. Against 8-bit
+    /// offers it cost 0.000-0.009 strict CMC@1 on an unlimited link and gained 0.05 on a 25 kB/s
+    /// link at R_c = 1.5 m (README, "The exchange"): for thin radios, not the default.
     Q4,
 }
 
