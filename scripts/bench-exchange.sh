@@ -75,9 +75,10 @@ if "scale" in parts:
              run("head", 16, 100, 10, 1, ("--config", f"{out}/arena40.toml"))]
 json.dump({"grid": grid, "speed": speed, "scale": scale}, open(f"{out}/runs.json", "w"), indent=1)
 
-lines = [f"head precision: {precision or 'default'}", "",
-         "| scenario | R_c | bytes/meeting base | head | ratio | strict CMC@1 base / head | strict mAP base / head |",
-         "|---|---|---|---|---|---|---|"]
+lines = [f"head precision: {precision or 'default'}"]
+if grid:
+    lines += ["", "| scenario | R_c | bytes/meeting base | head | ratio | strict CMC@1 base / head | strict mAP base / head |",
+              "|---|---|---|---|---|---|---|"]
 for (ro, pe) in ([(4, 25), (8, 50)] if grid else []):
     for ra in [1.5, 10]:
         sel = lambda w: [g for g in grid if g["which"] == w and g["robots"] == ro and g["radius"] == ra]

@@ -296,6 +296,8 @@ mod tests {
         let sample = core::SharedSample { meta, embedding: core::Embedding::F32(vec![1.0, 0.0]) };
         let quantised =
             core::SharedSample { meta, embedding: core::Embedding::I8 { scale: 0.25, values: vec![-3, 4] } };
+        let four_bit =
+            core::SharedSample { meta, embedding: core::Embedding::Q4 { scale: 0.5, len: 2, codes: vec![0x3c] } };
         let unknown = |stamp, sample| core::Chunk {
             tier: core::Tier::Unknowns,
             after: stamp - 1,
@@ -306,7 +308,7 @@ mod tests {
             from: core::RobotId(2),
             created_at: core::SimTime(9),
             epoch: 5,
-            chunks: vec![unknown(2, sample), unknown(3, quantised)],
+            chunks: vec![unknown(2, sample), unknown(3, quantised), unknown(4, four_bit)],
         };
         assert_eq!(offer_from_wire(offer_to_wire(&offer)), Some(offer.clone()));
         let mut bad = offer_to_wire(&offer);

@@ -176,9 +176,15 @@ fn experiment_outputs_are_complete_and_rows_repeat() {
     let mut slow = a.clone();
     slow.radio.link_bytes_per_sec = Some(25e3);
     let none = RunConfig { strategy: Strategy::None, ..a.clone() };
-    let cfgs = vec![a.clone(), b, slow, none];
+    // And 4-bit offers (the bandwidth grid's smallest).
+    let mut four_bit = a.clone();
+    four_bit.exchange.precision = swarm_reid_core::Precision::Q4;
+    let cfgs = vec![a.clone(), b, slow, none, four_bit];
     let reports = experiment::run_all(&cfgs, 2, |_| {});
-    assert_eq!(reports.len(), 4);
+    assert_eq!(reports.len(), 5);
+    // 264 + 48 bytes a 512-value sample against 2,048 + 48 (the same world, the same meetings).
+    assert_eq!(reports[4].meetings, reports[0].meetings);
+    assert!(reports[4].bytes_total > 0 && reports[4].bytes_total * 5 < reports[0].bytes_total);
     // A link carries at most its capacity while the meeting lasts, in each direction.
     let met: f64 = reports[2].meeting_log.iter().map(|m| m.ended - m.started).sum();
     assert!(reports[2].bytes_total > 0 && reports[2].bytes_total as f64 <= 2.0 * 25e3 * met, "{met}");
