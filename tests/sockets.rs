@@ -30,7 +30,7 @@ fn four_daemons_equal_the_in_process_swarm() {
 fn daemons_equal_the_in_process_swarm_under_loss_and_a_slow_link() {
     let mut cfg = short(4, 240.0);
     cfg.radio.packet_loss = 0.2;
-    cfg.radio.link_bytes_per_sec = Some(5e3);
+    cfg.radio.link_bytes_per_sec = Some(3e3);
     cfg.radio.partition = Some(swarm_reid_core::radio::Partition { from_secs: 60.0, until_secs: 120.0, split: 2 });
     let (sockets, local) = both_modes(&cfg, "lossy");
     assert!(local.offers > 0 && local.bytes_dropped > 0, "{local:?}");

@@ -182,9 +182,10 @@ fn experiment_outputs_are_complete_and_rows_repeat() {
     let cfgs = vec![a.clone(), b, slow, none, four_bit];
     let reports = experiment::run_all(&cfgs, 2, |_| {});
     assert_eq!(reports.len(), 5);
-    // 264 + 48 bytes a 512-value sample against 2,048 + 48 (the same world, the same meetings).
+    // 32 + 8 + 48 bytes a sample of 64 values against 256 + 48 (the same world, the same
+    // meetings; 3.45x).
     assert_eq!(reports[4].meetings, reports[0].meetings);
-    assert!(reports[4].bytes_total > 0 && reports[4].bytes_total * 5 < reports[0].bytes_total);
+    assert!(reports[4].bytes_total > 0 && reports[4].bytes_total * 3 < reports[0].bytes_total);
     // A link carries at most its capacity while the meeting lasts, in each direction.
     let met: f64 = reports[2].meeting_log.iter().map(|m| m.ended - m.started).sum();
     assert!(reports[2].bytes_total > 0 && reports[2].bytes_total as f64 <= 2.0 * 25e3 * met, "{met}");
