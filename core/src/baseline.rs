@@ -200,7 +200,8 @@ impl BaselineGallery {
     }
 
     fn merge_cluster(&mut self, from: RobotId, summary: &ClassSummary, report: &mut MergeReport) {
-        let mut centroid = summary.centroid.to_f32();
+        // (The length checked before decoding: a 4-bit vector's claimed length sizes it.)
+        let mut centroid = if summary.centroid.len() == self.dim { summary.centroid.to_f32() } else { Vec::new() };
         if centroid.len() != self.dim || centroid.iter().any(|v| !v.is_finite()) || !kernels::normalize(&mut centroid) {
             report.samples_rejected += 1;
             return;

@@ -130,12 +130,21 @@ pub struct SharedSample {
 impl SharedSample {
     /// Validate and normalise, exactly as a local observation is.
     pub fn to_sample(&self, dim: usize, joints_total: u8) -> Result<Sample, SampleError> {
+        self.check_len(dim)?;
         Sample::new(self.embedding.to_f32(), self.meta, dim, joints_total)
+    }
+
+    /// A vector of the wrong length is refused before it is decoded: a 4-bit vector's claimed
+    /// length sizes the decoding (a 32 MB message could otherwise claim 64 million values).
+    fn check_len(&self, dim: usize) -> Result<(), SampleError> {
+        let got = self.embedding.len();
+        if got == dim { Ok(()) } else { Err(SampleError::WrongDimension { expected: dim, got }) }
     }
 
     /// [`Self::to_sample`] decoded onto the end of `rows` (validated and normalised there, no
     /// allocation of its own); on error `rows` is as it was.
     pub fn decode_onto(&self, rows: &mut Vec<f32>, dim: usize, joints_total: u8) -> Result<(), SampleError> {
+        self.check_len(dim)?;
         let start = rows.len();
         self.embedding.extend_f32(rows);
         let r = Sample::validate_in_place(&mut rows[start..], &self.meta, dim, joints_total);

@@ -259,8 +259,9 @@ impl SwarmReidGallery {
             }
             None => {
                 let probe = if all.is_empty() {
-                    // Every member was ours or already seen: place the class by its centroid.
-                    let mut c = summary.centroid.to_f32();
+                    // No member sent or none decoded: place the class by its centroid (its
+                    // length checked before it is decoded, as a member's is).
+                    let mut c = if summary.centroid.len() == self.dim { summary.centroid.to_f32() } else { Vec::new() };
                     if c.len() != self.dim || c.iter().any(|v| !v.is_finite()) || !kernels::normalize(&mut c) {
                         report.samples_rejected += 1;
                         return;
