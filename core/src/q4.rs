@@ -57,9 +57,10 @@ fn sign(i: usize) -> f32 {
     if z & 1 == 0 { 1.0 } else { -1.0 }
 }
 
-/// The padded length for `len` values (the next power of two; `None` if that overflows).
+/// The padded length for `len` values: the next power of two, at least 2 (a whole byte of
+/// codes); `None` if that overflows.
 pub fn padded_len(len: usize) -> Option<usize> {
-    len.max(1).checked_next_power_of_two()
+    len.max(2).checked_next_power_of_two()
 }
 
 /// The Walsh-Hadamard transform in place, unnormalised (`x.len()` a power of two).
@@ -193,7 +194,7 @@ mod tests {
     #[test]
     fn decodings_keep_the_direction_better_than_a_uniform_grid() {
         let mut rng = SplitMix64::new(21);
-        for (n, relu) in [(512, false), (512, true), (256, false), (300, true), (7, false)] {
+        for (n, relu) in [(512, false), (512, true), (256, false), (300, true), (7, false), (1, false)] {
             let (mut worst, mut mean, mut uniform) = (1.0f32, 0.0f32, 0.0f32);
             for _ in 0..50 {
                 let v = unit(&mut rng, n, relu);
