@@ -335,6 +335,10 @@ mod tests {
         let cfg = DaemonConfig::load(&Layers { file: Some(path), ..Layers::default() }).unwrap();
         assert_eq!(cfg.robot_id, 1);
         assert!(cfg.snapshot_dir.is_some());
+        assert_eq!(cfg.exchange.precision, swarm_reid_core::Precision::I8);
+        // The 4-bit offers a thin radio wants, by `--set` as by the file.
+        let q4 = DaemonConfig::load(&layers(&[("exchange.precision", "\"q4\"")])).unwrap();
+        assert_eq!(q4.exchange.precision, swarm_reid_core::Precision::Q4);
         let k8s = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/k8s/robot.toml");
         DaemonConfig::load(&Layers { file: Some(k8s), ..Layers::default() }).unwrap();
         let camera = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/robot-camera.toml");
