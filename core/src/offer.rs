@@ -170,6 +170,8 @@ pub struct ClassSummary {
     pub swarm_id: ClassKey,
     /// Members the class holds (or, for the baseline, samples it has absorbed).
     pub size: u32,
+    /// Empty unless needed: the baseline's cluster centre, or a Swarm-ReID class offered new
+    /// without a member to send.
     pub centroid: Embedding,
     /// Up to `k_share` members, the most diverse first.
     pub members: Vec<SharedSample>,
