@@ -143,16 +143,17 @@ mod tests {
     use super::*;
     use crate::synth::SplitMix64;
 
+    /// A random unit vector, or (`relu`) one of nonnegative, sparse values.
     fn unit(rng: &mut SplitMix64, n: usize, relu: bool) -> Vec<f32> {
-        let mut v: Vec<f32> = (0..n)
-            .map(|_| {
-                let x = rng.normal() as f32;
-                if relu { x.max(0.0) } else { x }
-            })
-            .collect();
-        let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
-        v.iter_mut().for_each(|x| *x /= norm);
-        v
+        if !relu {
+            return rng.unit(n);
+        }
+        loop {
+            let mut v: Vec<f32> = (0..n).map(|_| (rng.normal() as f32).max(0.0)).collect();
+            if crate::kernels::normalize(&mut v) {
+                return v;
+            }
+        }
     }
 
     fn cosine(a: &[f32], b: &[f32]) -> f32 {

@@ -719,18 +719,12 @@ pub(crate) fn shifted_exp(s: f32, inv_nu: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::{Class, rows_for};
-    use crate::ids::{ClassKey, ObservationId, RobotId, SimTime};
+    use crate::ids::{ClassKey, RobotId};
     use crate::sample::SampleMeta;
 
     /// Member `i` of robot 0, seen at time `i`.
     fn meta(i: u64) -> SampleMeta {
-        SampleMeta {
-            id: ObservationId(i),
-            origin: RobotId(0),
-            joints_visible: 17,
-            observed_at: SimTime(i),
-            track: None,
-        }
+        crate::gallery::tests::meta(i, 0, 17)
     }
 
     /// A class fills its room up to the bound and no further, a clone included (its vectors

@@ -507,17 +507,10 @@ fn nearest_centroids<'t, const K: usize>(row: &[f32], top: &'t mut [usize; K]) -
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ids::{ObservationId, RobotId, SimTime};
     use crate::synth::SplitMix64;
 
     fn meta(i: u64) -> SampleMeta {
-        SampleMeta {
-            id: ObservationId(i),
-            origin: RobotId(0),
-            joints_visible: 17,
-            observed_at: SimTime(i),
-            track: None,
-        }
+        crate::gallery::tests::meta(i, 0, 17)
     }
 
     /// A unit row near `centre`: Gaussian noise of norm about `spread` added, normalised.
