@@ -353,6 +353,7 @@ impl Engine for BaselineGallery {
                     size: size.min(u64::from(u32::MAX)) as u32,
                     centroid: Embedding::encode(&centroid, q),
                     members,
+                    held: Vec::new(),
                 });
                 chunks.push(Chunk { tier, after: after[tier.index()], stamp, item });
                 after[tier.index()] = stamp;

@@ -95,6 +95,8 @@ pub struct MergeTotals {
     pub truncated: u64,
     pub samples_not_diverse: u64,
     pub headers_orphaned: u64,
+    pub samples_referenced: u64,
+    pub references_missing: u64,
 }
 
 impl MergeTotals {
@@ -108,6 +110,8 @@ impl MergeTotals {
         self.truncated += u64::from(r.truncated);
         self.samples_not_diverse += u64::from(r.samples_not_diverse);
         self.headers_orphaned += u64::from(r.headers_orphaned);
+        self.samples_referenced += u64::from(r.samples_referenced);
+        self.references_missing += u64::from(r.references_missing);
     }
 }
 

@@ -38,6 +38,7 @@ pub use ids::{ClassKey, ObservationId, RobotId, SimTime, TrackId};
 pub use method::Method;
 pub use node::{Beacon, Node, NodeConfig, NodeStats, Outgoing, Pose, Strategy, Traffic};
 pub use offer::{
-    Chunk, ClassSummary, Digest, DigestEntry, Embedding, Item, MergeReport, Offer, OfferRequest, SharedSample, Tier,
+    Chunk, ClassSummary, Digest, DigestEntry, Embedding, HELD_KEY_BYTES, Item, MergeReport, Offer, OfferRequest,
+    SampleKey, SharedSample, Tier,
 };
 pub use sample::{Observation, RejectReason, Sample, SampleError, SampleMeta};

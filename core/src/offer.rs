@@ -7,7 +7,7 @@
 //! members and unknowns are read from one offer, and the alias and seen tables have a capacity).
 
 use crate::config::Precision;
-use crate::ids::{ClassKey, RobotId, SimTime};
+use crate::ids::{ClassKey, ObservationId, RobotId, SimTime};
 use crate::sample::{Sample, SampleError, SampleMeta};
 use half::f16;
 use half::slice::HalfFloatSliceExt;
@@ -175,11 +175,24 @@ pub struct ClassSummary {
     pub centroid: Embedding,
     /// Up to `k_share` members, the most diverse first.
     pub members: Vec<SharedSample>,
+    /// Members the receiver is known to hold already (it observed them, or received them from
+    /// this sender: see `gallery/held.rs`), named rather than sent: a class new to the receiver
+    /// is placed with its own copies of these rows.
+    pub held: Vec<SampleKey>,
 }
+
+/// A sample's swarm-wide name: the robot that observed it and its id there.
+pub type SampleKey = (RobotId, ObservationId);
+
+/// What naming a held member costs on the wire (its origin and id, as varints).
+pub const HELD_KEY_BYTES: usize = 12;
 
 impl ClassSummary {
     pub fn payload_bytes(&self) -> usize {
-        self.centroid.payload_bytes() + 24 + self.members.iter().map(SharedSample::payload_bytes).sum::<usize>()
+        self.centroid.payload_bytes()
+            + 24
+            + self.members.iter().map(SharedSample::payload_bytes).sum::<usize>()
+            + HELD_KEY_BYTES * self.held.len()
     }
 }
 
@@ -337,6 +350,10 @@ pub struct MergeReport {
     pub truncated: u32,
     /// Remote members the receiver's diversity gate refused (optimisation on).
     pub samples_not_diverse: u32,
+    /// Members named as held here rather than sent (see [`ClassSummary::held`]).
+    pub samples_referenced: u32,
+    /// Named members whose row this robot no longer holds (evicted): placed without them.
+    pub references_missing: u32,
     /// Headers of classes not held here (nothing to apply them to).
     pub headers_orphaned: u32,
 }
@@ -485,7 +502,6 @@ impl<K: Eq + Hash + Clone, V> BoundedMap<K, V> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ids::ObservationId;
 
     fn shared(embedding: Embedding) -> SharedSample {
         let meta = SampleMeta {

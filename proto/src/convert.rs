@@ -94,6 +94,7 @@ fn summary_from_wire(c: wire::ClassSummary) -> core::ClassSummary {
         size: c.size,
         centroid: embedding_from_wire(c.centroid),
         members: c.members.into_iter().map(shared_from_wire).collect(),
+        held: Vec::new(),
     }
 }
 
@@ -127,7 +128,11 @@ pub fn offer_to_wire(o: &core::Offer) -> wire::Offer {
                 after: c.after,
                 stamp: c.stamp,
                 item: match &c.item {
-                    core::Item::Class(s) => wire::Item::Class(summary_to_wire(s)),
+                    core::Item::Class(s) if s.held.is_empty() => wire::Item::Class(summary_to_wire(s)),
+                    core::Item::Class(s) => wire::Item::ClassWithHeld {
+                        class: summary_to_wire(s),
+                        held: s.held.iter().map(|&(o, id)| wire::SampleRef { origin: o.0, id: id.0 }).collect(),
+                    },
                     core::Item::Unknown(s) => wire::Item::Unknown(shared_to_wire(s)),
                 },
             })
@@ -148,6 +153,10 @@ pub fn offer_from_wire(o: wire::Offer) -> Option<core::Offer> {
                 stamp: c.stamp,
                 item: match c.item {
                     wire::Item::Class(s) => core::Item::Class(summary_from_wire(s)),
+                    wire::Item::ClassWithHeld { class, held } => core::Item::Class(core::ClassSummary {
+                        held: held.iter().map(|r| (core::RobotId(r.origin), core::ObservationId(r.id))).collect(),
+                        ..summary_from_wire(class)
+                    }),
                     wire::Item::Unknown(s) => core::Item::Unknown(shared_from_wire(s)),
                 },
             })
@@ -308,9 +317,32 @@ mod tests {
             from: core::RobotId(2),
             created_at: core::SimTime(9),
             epoch: 5,
-            chunks: vec![unknown(2, sample), unknown(3, quantised), unknown(4, four_bit)],
+            chunks: vec![unknown(2, sample.clone()), unknown(3, quantised), unknown(4, four_bit)],
         };
         assert_eq!(offer_from_wire(offer_to_wire(&offer)), Some(offer.clone()));
+        // A class that names members the receiver holds travels as the appended variant; one
+        // that names none as the plain class.
+        let key = core::ClassKey { origin: core::RobotId(2), counter: 1 };
+        let class = |held: Vec<core::SampleKey>| core::Chunk {
+            tier: core::Tier::NewClass,
+            after: 0,
+            stamp: 1,
+            item: core::Item::Class(core::ClassSummary {
+                key,
+                swarm_id: key,
+                size: 3,
+                centroid: core::Embedding::F32(Vec::new()),
+                members: vec![sample.clone()],
+                held,
+            }),
+        };
+        let named =
+            core::Offer { chunks: vec![class(vec![(core::RobotId(7), core::ObservationId(300))])], ..offer.clone() };
+        let wire_named = offer_to_wire(&named);
+        assert!(matches!(&wire_named.chunks[0].item, wire::Item::ClassWithHeld { held, .. } if held.len() == 1));
+        assert_eq!(offer_from_wire(wire_named), Some(named));
+        let plain = core::Offer { chunks: vec![class(Vec::new())], ..offer.clone() };
+        assert!(matches!(offer_to_wire(&plain).chunks[0].item, wire::Item::Class(_)));
         let mut bad = offer_to_wire(&offer);
         bad.chunks[0].tier = 9;
         assert_eq!(offer_from_wire(bad), None);

@@ -95,11 +95,24 @@ pub struct ClassSummary {
     pub members: Vec<SharedSample>,
 }
 
+/// A sample named rather than sent: the robot that observed it and its id there.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SampleRef {
+    pub origin: u32,
+    pub id: u64,
+}
+
 /// What one chunk of an offer carries.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Item {
     Class(ClassSummary),
     Unknown(SharedSample),
+    /// A class with members the receiver holds already, named rather than sent (appended: a
+    /// compatible change; a class with none travels as `Class`).
+    ClassWithHeld {
+        class: ClassSummary,
+        held: Vec<SampleRef>,
+    },
 }
 
 /// One piece of an offer: its tier (0 new class, 1 header, 2 members, 3 unknowns), the stamp
@@ -576,6 +589,18 @@ mod tests {
                 3, 8, 9, 1, 7, 2, 17, 0xc0, 0x84, 0x3d, 1, 3, 0, 2, 0, 0, 0, 0, 0, 0, 0x80, 0x3f
             ]
         );
+    }
+
+    /// A class naming held members: the third `Item` variant, its names after the class.
+    #[test]
+    fn named_members_have_golden_bytes() {
+        let key = ClassKey { origin: 2, counter: 1 };
+        let class = ClassSummary { key, swarm_id: key, size: 1, centroid: Embedding::F32(vec![]), members: vec![] };
+        let item = Item::ClassWithHeld { class, held: vec![SampleRef { origin: 3, id: 300 }] };
+        let bytes = postcard::to_allocvec(&item).unwrap();
+        // variant 2; key, swarm id, size, empty f32 centroid, no members; 1 name: 3, 300
+        assert_eq!(bytes, [2, 2, 1, 2, 1, 1, 0, 0, 0, 1, 3, 0xac, 0x02]);
+        assert_eq!(postcard::from_bytes::<Item>(&bytes).unwrap(), item);
     }
 
     #[test]

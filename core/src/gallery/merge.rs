@@ -15,8 +15,18 @@ use super::class::Class;
 use super::{Placement, SwarmReidGallery};
 use crate::ids::{ObservationId, RobotId, SimTime};
 use crate::kernels;
-use crate::offer::{Chunk, ClassSummary, Embedding, Item, MergeReport, Offer, OfferRequest, SharedSample, Tier};
+use crate::offer::{
+    Chunk, ClassSummary, Embedding, Item, MergeReport, Offer, OfferRequest, SampleKey, SharedSample, Tier,
+};
 use crate::sample::SampleMeta;
+use std::collections::{HashMap, HashSet};
+
+/// Our own rows for the samples an offer names as held here: key -> row index in `rows`.
+#[derive(Default)]
+struct NamedRows {
+    index: HashMap<SampleKey, usize>,
+    rows: Vec<f32>,
+}
 
 impl SwarmReidGallery {
     /// Stamp what changed since the last offer: a class offered for the first time is born
@@ -65,6 +75,11 @@ impl SwarmReidGallery {
     pub(super) fn build_offer(&mut self, now: SimTime, req: &OfferRequest) -> Offer {
         self.stats.offers_built += 1;
         let mut chunks = Vec::new();
+        if let Some(to) = req.to {
+            let me = self.robot;
+            let buffered = self.unknowns.iter().filter(|u| u.1.origin == me).map(|u| (u.1.id, u.2));
+            self.held.confirm(to, &req.after, buffered);
+        }
         if req.galleries {
             self.publish();
             self.class_chunks(req, &mut chunks);
@@ -86,7 +101,7 @@ impl SwarmReidGallery {
     /// The class tiers of an offer for a peer holding our stamps through `req.after`: classes
     /// it lacks (whole), then changed headers, then new members of the classes it has; nothing
     /// it gave us or holds already.
-    fn class_chunks(&self, req: &OfferRequest, chunks: &mut Vec<Chunk>) {
+    fn class_chunks(&mut self, req: &OfferRequest, chunks: &mut Vec<Chunk>) {
         let to = req.to;
         let mut new = Vec::new();
         let mut headers = Vec::new();
@@ -109,7 +124,12 @@ impl SwarmReidGallery {
                 // Later members: our own observations only. A member another robot observed
                 // reaches the peer from its origin (or with a class it lacks); forwarded, it
                 // was a duplicate there 7 times in 10 (8 robots, 50 people, 10 m).
-                if stamp > after && stamp > c.published.born && c.metas()[m].origin == self.robot {
+                let meta = &c.metas()[m];
+                if stamp > after
+                    && stamp > c.published.born
+                    && meta.origin == self.robot
+                    && !to.is_some_and(|p| self.held.holds(p, meta.id))
+                {
                     members.push((stamp, i, m));
                 }
             }
@@ -121,12 +141,32 @@ impl SwarmReidGallery {
         let mut after = req.after[Tier::NewClass.index()];
         for &(stamp, i) in new.iter().take(max) {
             let c = &self.classes[i];
-            // The centroid goes only with a class that has no member to send: the receiver
-            // places a class it lacks by the members' own rows (duplicates included) and only
-            // falls back to the centroid when none decodes; sent beside them it was a
-            // tenth of the class's bytes, never read.
-            let item = Item::Class(self.summary(c, c.diverse_cached(), c.diverse_cached().is_empty()));
-            chunks.push(Chunk { tier: Tier::NewClass, after, stamp, item });
+            // Members the peer holds (it observed them, or the digest proves it has them from
+            // us) are named, not sent: it places the class with its own copies of their rows.
+            let me = self.robot;
+            let (mut sent, mut held, mut own) = (Vec::new(), Vec::new(), Vec::new());
+            for &m in c.diverse_cached() {
+                let meta = c.metas()[m];
+                let holds = to.is_some_and(|p| meta.origin == p || (meta.origin == me && self.held.holds(p, meta.id)));
+                if holds {
+                    held.push((meta.origin, meta.id));
+                } else {
+                    sent.push(m);
+                }
+                if meta.origin == me {
+                    own.push(meta.id);
+                }
+            }
+            // The centroid goes only with a class that has no member to send or name: the
+            // receiver places a class it lacks by the members' rows and only falls back to the
+            // centroid when it has none; sent beside them it was a tenth of the class's bytes,
+            // never read.
+            let mut summary = self.summary(c, &sent, c.diverse_cached().is_empty());
+            summary.held = held;
+            if let Some(p) = to {
+                self.held.sent_whole(p, summary.key, c.published.born, own);
+            }
+            chunks.push(Chunk { tier: Tier::NewClass, after, stamp, item: Item::Class(summary) });
             after = stamp;
         }
         let mut after = req.after[Tier::Summary.index()];
@@ -164,13 +204,14 @@ impl SwarmReidGallery {
         let max_classes = self.xcfg.max_classes_per_offer.saturating_mul(3);
         let samples = offer.classes().map(|c| c.members.len()).sum::<usize>() + offer.unknowns().count();
         self.seen.reserve(samples);
+        let own = self.rows_named(offer);
         let mut classes = 0;
         let mut unknowns = Vec::new();
         for chunk in &offer.chunks {
             match &chunk.item {
                 Item::Class(summary) if classes < max_classes => {
                     classes += 1;
-                    self.merge_class(offer.from, summary, &mut report);
+                    self.merge_class(offer.from, summary, &own, &mut report);
                 }
                 Item::Unknown(u) if unknowns.len() < self.xcfg.max_unknowns_per_offer => unknowns.push(u),
                 _ => report.truncated += 1,
@@ -239,19 +280,59 @@ impl SwarmReidGallery {
         (all, fresh, metas)
     }
 
-    fn merge_class(&mut self, from: RobotId, summary: &ClassSummary, report: &mut MergeReport) {
-        let cap = self.xcfg.k_share.max(self.cfg.memory_per_class);
-        if summary.members.len() > cap {
-            report.truncated += (summary.members.len() - cap) as u32;
+    /// Our own copies of the rows an offer names as held here (`ClassSummary::held`), wherever
+    /// they are: class members, candidates, the unknown buffer. One pass over the gallery, and
+    /// only for an offer that names any.
+    fn rows_named(&self, offer: &Offer) -> NamedRows {
+        let mut named = NamedRows::default();
+        let wanted: HashSet<SampleKey> = offer.classes().flat_map(|c| c.held.iter().copied()).collect();
+        if wanted.is_empty() {
+            return named;
         }
-        let members = &summary.members[..summary.members.len().min(cap)];
+        let mut take = |meta: &SampleMeta, row: &[f32]| {
+            let key = (meta.origin, meta.id);
+            if wanted.contains(&key) && !named.index.contains_key(&key) {
+                named.index.insert(key, named.rows.len() / self.dim);
+                named.rows.extend_from_slice(row);
+            }
+        };
+        let stored = self.classes.iter().chain(self.candidates.iter().map(|c| &c.class));
+        for c in stored {
+            for (m, meta) in c.metas().iter().enumerate() {
+                take(meta, c.member(m));
+            }
+        }
+        for (row, meta, _) in self.unknowns.iter() {
+            take(meta, row);
+        }
+        named
+    }
+
+    fn merge_class(&mut self, from: RobotId, summary: &ClassSummary, own: &NamedRows, report: &mut MergeReport) {
+        let cap = self.xcfg.k_share.max(self.cfg.memory_per_class);
+        let sent = summary.members.len().min(cap);
+        let named = summary.held.len().min(cap - sent);
+        report.truncated += (summary.members.len() + summary.held.len() - sent - named) as u32;
+        let members = &summary.members[..sent];
+        let held = &summary.held[..named];
+        report.samples_referenced += named as u32;
         let known = self.by_key.get(&summary.key).or_else(|| self.aliases.get(&summary.key)).copied();
-        if known.is_none() && members.is_empty() && summary.centroid.is_empty() {
+        if known.is_none() && members.is_empty() && held.is_empty() && summary.centroid.is_empty() {
             // A header of a class we do not hold (forgotten, or never placed): nothing to place.
             report.headers_orphaned += 1;
             return;
         }
-        let (all, fresh, metas) = self.screen(members.iter(), known.is_none(), report);
+        let (mut all, fresh, metas) = self.screen(members.iter(), known.is_none(), report);
+        if known.is_none() {
+            // Named members: placed by our own rows (they are duplicates here, never stored
+            // again); one we no longer hold is placed without.
+            for key in held {
+                match own.index.get(key) {
+                    Some(&r) => all.extend_from_slice(&own.rows[r * self.dim..(r + 1) * self.dim]),
+                    None => report.references_missing += 1,
+                }
+            }
+        }
         let target = match known {
             Some(i) => {
                 report.classes_updated += 1;
@@ -312,6 +393,7 @@ impl SwarmReidGallery {
             size: class.len() as u32,
             centroid: if centroid { Embedding::encode(class.centroid(), q) } else { Embedding::F32(Vec::new()) },
             members,
+            held: Vec::new(),
         }
     }
 }

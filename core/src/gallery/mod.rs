@@ -14,6 +14,7 @@
 mod class;
 mod classify;
 mod eviction;
+mod held;
 mod init;
 mod merge;
 mod optimise;
@@ -89,6 +90,8 @@ pub struct SwarmReidGallery {
     scratch: Vec<f32>,
     sims: Vec<f32>,
     evict: eviction::EvictionScratch,
+    /// What each peer is known to hold of our own samples (named in offers, not sent).
+    held: held::PeerHeld,
     trace: Option<Box<Tracer>>,
 }
 
@@ -99,6 +102,7 @@ impl SwarmReidGallery {
         SwarmReidGallery {
             aliases: BoundedMap::new(xcfg.max_aliases),
             seen: BoundedSet::new(xcfg.max_seen),
+            held: held::PeerHeld::new(xcfg.max_seen),
             cfg,
             xcfg,
             robot,

@@ -422,6 +422,114 @@ fn new_classes_travel_without_their_centroid() {
     assert_eq!((r.classes_merged, r.classes_added, b.class_count()), (2, 0, 2));
 }
 
+/// What each tier of `offer` continues through, as the receiver's digest would hold it (an
+/// offer built against a digest of zeros is one chain per tier).
+fn through(offer: &Offer) -> [u64; 4] {
+    let mut t = [0; 4];
+    for c in &offer.chunks {
+        t[c.tier.index()] = t[c.tier.index()].max(c.stamp);
+    }
+    t
+}
+
+fn to_robot_two(after: [u64; 4]) -> OfferRequest {
+    OfferRequest { to: Some(RobotId(2)), after, ..OfferRequest::all(true, true) }
+}
+
+/// Members sorted by key, per class key: what a gallery holds, for comparing two of them.
+fn holdings(g: &SwarmReidGallery) -> Vec<(ClassKey, Vec<(RobotId, ObservationId)>)> {
+    let mut v: Vec<_> = g
+        .snapshot()
+        .classes
+        .iter()
+        .map(|c| {
+            let mut m: Vec<_> = c.members.iter().map(|m| (m.origin, m.id)).collect();
+            m.sort();
+            (c.key, m)
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+/// A class new to the peer names the members the peer observed itself instead of sending
+/// them; the peer places it with its own rows, exactly as it places the class sent whole.
+#[test]
+fn members_the_peer_observed_are_named_and_placed_by_its_own_rows() {
+    let plain = GalleryConfig { optimize: false, ..small_cfg() };
+    let mut a = gallery(plain.clone());
+    two_people(&mut a);
+    let mut b = SwarmReidGallery::new(RobotId(2), 4, plain, ExchangeConfig::default());
+    let mut id = 1000;
+    for k in 0..3 {
+        for axis in [0, 1] {
+            b.observe(SimTime(id), Observation { embedding: at(4, axis, 3, 1.0 + k as f32), meta: meta(id, 2, 17) });
+            id += 1;
+        }
+    }
+    // a takes b's members into its own classes (not yet offered to b)...
+    let r = a.merge(SimTime(10), &b.offer(SimTime(10), &OfferRequest::all(true, true)));
+    assert_eq!(r.classes_merged, 2);
+    // ...and offers its classes to b: b's own members are named, not sent.
+    let mut whole = a.clone();
+    let named = a.offer(SimTime(20), &to_robot_two([0; 4]));
+    let full = whole.offer(SimTime(20), &OfferRequest::all(true, true));
+    let held: usize = named.classes().map(|c| c.held.len()).sum();
+    assert!(held > 0 && named.classes().all(|c| c.held.iter().all(|k| k.0 == RobotId(2))));
+    assert_eq!(
+        named.classes().map(|c| c.members.len() + c.held.len()).collect::<Vec<_>>(),
+        full.classes().map(|c| c.members.len()).collect::<Vec<_>>()
+    );
+    assert!(named.payload_bytes() < full.payload_bytes());
+    let mut b_full = b.clone();
+    let r = b.merge(SimTime(21), &named);
+    let r_full = b_full.merge(SimTime(21), &full);
+    assert_eq!((r.samples_referenced as usize, r.references_missing), (held, 0));
+    assert_eq!((r.classes_merged, r.samples_taken), (r_full.classes_merged, r_full.samples_taken));
+    assert_eq!(holdings(&b), holdings(&b_full));
+}
+
+/// Own unknowns the peer's digest shows it holds, still buffered, are named once they form a
+/// class new to the peer; one it no longer holds is counted and the class placed without it.
+#[test]
+fn unknowns_the_peer_holds_are_named_when_they_become_a_class() {
+    let mut a = gallery(small_cfg());
+    let mut id = two_people(&mut a);
+    let third = |k: u64| at(4, 3, 2, k as f32);
+    for k in 0..3 {
+        a.observe(SimTime(id), obs(third(k), id));
+        id += 1;
+    }
+    assert_eq!(a.unknown_len(), 3);
+    let mut b = robot_two_with_the_same_two_people();
+    let o1 = a.offer(SimTime(30), &to_robot_two([0; 4]));
+    assert_eq!(o1.unknowns().count(), 3);
+    b.merge(SimTime(30), &o1);
+    // The digest covering them arrives while they are still buffered: a believes b holds them.
+    let after = through(&o1);
+    assert!(a.offer(SimTime(31), &to_robot_two(after)).is_empty());
+    // A fourth sample: the four cluster into a class new to b, three of them named.
+    a.observe(SimTime(id), obs(third(3), id));
+    assert_eq!(a.class_count(), 3);
+    let mut whole = a.clone();
+    let named = a.offer(SimTime(32), &to_robot_two(after));
+    let new = named.classes().next().unwrap();
+    assert_eq!((new.members.len(), new.held.len()), (1, 3), "{new:?}");
+    assert!(new.held.iter().all(|k| k.0 == RobotId(1)));
+    // Any other peer, or a digest that went backwards, gets them sent.
+    let other = whole.offer(SimTime(32), &OfferRequest { to: Some(RobotId(3)), ..to_robot_two(after) });
+    assert!(other.classes().all(|c| c.held.is_empty()));
+    let mut b_full = b.clone();
+    let r = b.merge(SimTime(33), &named);
+    b_full.merge(SimTime(33), &other);
+    assert_eq!((r.samples_referenced, r.references_missing), (3, 0));
+    assert_eq!(holdings(&b), holdings(&b_full));
+    // A receiver that no longer holds a named row places the class without it.
+    let mut forgetful = robot_two_with_the_same_two_people();
+    let r = forgetful.merge(SimTime(33), &named);
+    assert_eq!((r.samples_referenced, r.references_missing), (3, 3));
+}
+
 /// Quantised offers decode close to the sender's rows: within half a step after the receiver's
 /// normalisation (f16: 2^-11 relative; i8: the vector's largest magnitude / 254, here <= 0.004).
 #[test]
@@ -566,6 +674,7 @@ fn a_later_summary_sees_classes_added_earlier_in_the_same_offer() {
                 embedding: Embedding::F32(at(4, 0, 1, deg + i as f32 % 3.0)),
             })
             .collect(),
+        held: Vec::new(),
     };
     let chunk =
         |stamp: u64, s: ClassSummary| Chunk { tier: Tier::NewClass, after: stamp - 1, stamp, item: Item::Class(s) };

@@ -431,6 +431,8 @@ impl Daemon {
                 ("duplicate", r.samples_duplicate),
                 ("rejected", r.samples_rejected),
                 ("not_diverse", r.samples_not_diverse),
+                ("named", r.samples_referenced),
+                ("named_missing", r.references_missing),
             ] {
                 self.metrics.merged_samples.get_or_create(&ResultLabel { result }).inc_by(n.into());
             }
