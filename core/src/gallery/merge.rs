@@ -5,6 +5,8 @@
 //! for the first time with its k most diverse members, a lowered swarm id, a member that joined
 //! the k most diverse later, an own unknown) carries a stamp of its tier, and the peer's digest
 //! says through which stamp it holds each tier. What came from the peer is never sent back.
+//! Members of a class new to the peer that it is known to hold ([`super::held`]) are named, not
+//! sent, and the receiver places the class with its own copies of their rows.
 //!
 //! On merge, a remote class is placed like a new cluster (Eq. 5 against the local classes): into
 //! the matching local class, whose key is then an alias of it, or as a class of its own; a later
