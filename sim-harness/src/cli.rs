@@ -144,6 +144,10 @@ pub struct RunArgs {
     /// Run the robots in this process (the fast mode for sweeps) instead of as daemons.
     #[arg(long)]
     pub inprocess: bool,
+    /// --inprocess: threads the robots step and the galleries are ranked on (default: the
+    /// machine's cores). The report is the same for any number.
+    #[arg(long, requires = "inprocess")]
+    pub threads: Option<usize>,
     /// The daemon program (default: swarm-reid-daemon next to this program).
     #[arg(long, conflicts_with = "inprocess")]
     pub daemon: Option<PathBuf>,
@@ -459,7 +463,12 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
         ));
     };
     let r = if args.inprocess {
-        swarm::run(&cfg, show)
+        let workers = match args.threads {
+            Some(0) => anyhow::bail!("--threads must be at least 1"),
+            Some(n) => crate::parallel::Workers::new(n),
+            None => crate::parallel::Workers::all_cores(),
+        };
+        swarm::run_on(&cfg, std::sync::Arc::new(workers), show)
     } else {
         if !(args.ack_timeout > 0.0 && args.ack_timeout.is_finite()) {
             anyhow::bail!("--ack-timeout must be a positive number of seconds");

@@ -10,6 +10,7 @@ pub mod experiment;
 pub mod fleet;
 pub mod malloc;
 pub mod oracle;
+pub mod parallel;
 pub mod partition;
 pub mod replay;
 pub mod report;

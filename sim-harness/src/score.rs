@@ -10,6 +10,7 @@
 //! no class in a robot's gallery and are the mean over the robots with at least one query left
 //! (`robots_scored`); the strict figures count them as misses and are the mean over every robot.
 
+use crate::parallel::Workers;
 use crate::run_config::RunConfig;
 use crate::world::World;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -309,7 +310,12 @@ impl Gathered {
     }
 
     /// Score every gallery against `queries`.
-    pub fn score(mut self, queries: &Queries) -> SwarmScores {
+    pub fn score(self, queries: &Queries) -> SwarmScores {
+        self.score_on(queries, &Workers::one())
+    }
+
+    /// [`Self::score`], the galleries ranked side by side on `workers` (the same bits).
+    pub fn score_on(mut self, queries: &Queries, workers: &Workers) -> SwarmScores {
         self.rows.shrink_to_fit();
         let nq = queries.len();
         let mut out = SwarmScores {
@@ -322,7 +328,7 @@ impl Gathered {
             hits: Vec::with_capacity(self.galleries.len()),
             quality: self.galleries.iter().map(eval::quality).collect(),
         };
-        for s in self.evaluate(queries.rows(), queries.persons()) {
+        for s in self.evaluate(queries.rows(), queries.persons(), workers) {
             if s.evaluated > 0 {
                 out.robots_scored += 1;
                 for (m, v) in out.cmc.iter_mut().zip(&s.cmc) {
@@ -357,7 +363,7 @@ impl Gathered {
 
     /// Every gallery against the queries (`nq x dim`, row-major), as [`eval::evaluate`] scores
     /// each.
-    fn evaluate(&self, queries: &[f32], labels: &[i64]) -> Vec<eval::Scores> {
+    fn evaluate(&self, queries: &[f32], labels: &[i64], workers: &Workers) -> Vec<eval::Scores> {
         let (nq, dim) = (labels.len(), self.dim);
         let distinct = self.rows.len().checked_div(dim).unwrap_or(0);
         let mut rankers: Vec<Option<eval::Ranker<'_>>> = self
@@ -365,40 +371,53 @@ impl Gathered {
             .iter()
             .map(|g| self.shared(g.len(), g.dim).then(|| eval::Ranker::new(g, labels, None, MAX_RANK)))
             .collect();
-        let (mut all, mut own) = (Vec::new(), Vec::new());
-        for start in (0..nq).step_by(eval::BLOCK) {
+        // The blocks' products, two at a time side by side when there are threads (each block
+        // the same shape as alone, so the same bits), then each block's rankers in order.
+        let product = |start: usize, all: &mut Vec<f32>| {
             let end = (start + eval::BLOCK).min(nq);
-            if distinct == 0 {
-                break;
-            }
             all.clear();
             all.resize((end - start) * distinct, 0.0);
-            swarm_reid_core::kernels::gemm_nt(&queries[start * dim..end * dim], &self.rows, dim, &mut all);
-            for (ranker, map) in rankers.iter_mut().zip(&self.maps) {
-                let Some(ranker) = ranker else { continue };
-                // This gallery's similarities gathered from the block's (`get`, not indexing:
-                // a gather with no panic in it, which the compiler vectorises).
-                own.clear();
-                own.resize((end - start) * map.len(), 0.0);
-                swarm_reid_core::kernels::wide(|| {
-                    for (dst, src) in own.chunks_exact_mut(map.len().max(1)).zip(all.chunks_exact(distinct)) {
-                        for (d, &u) in dst.iter_mut().zip(map) {
-                            *d = src.get(u as usize).copied().unwrap_or(0.0);
+            swarm_reid_core::kernels::gemm_nt(&queries[start * dim..end * dim], &self.rows, dim, all);
+        };
+        let starts: Vec<usize> = if distinct == 0 { Vec::new() } else { (0..nq).step_by(eval::BLOCK).collect() };
+        let per_turn = if workers.threads() > 1 { 2 } else { 1 };
+        let (mut first, mut second) = (Vec::new(), Vec::new());
+        for turn in starts.chunks(per_turn) {
+            match *turn {
+                [a, b] => {
+                    workers.join(|| product(a, &mut first), || product(b, &mut second));
+                }
+                [a] => product(a, &mut first),
+                _ => continue,
+            }
+            for (&start, all) in turn.iter().zip([&first, &second]) {
+                let end = (start + eval::BLOCK).min(nq);
+                // Each gallery's ranker over this block, side by side (each its own state, its
+                // blocks in order), with a buffer of gathered similarities per thread.
+                let mut work: Vec<(&mut eval::Ranker<'_>, &Vec<u32>)> =
+                    rankers.iter_mut().zip(&self.maps).filter_map(|(r, m)| Some((r.as_mut()?, m))).collect();
+                workers.each_with(&mut work, Vec::new, |own: &mut Vec<f32>, (ranker, map)| {
+                    // This gallery's similarities gathered from the block's (`get`, not
+                    // indexing: a gather with no panic in it, which the compiler vectorises).
+                    own.clear();
+                    own.resize((end - start) * map.len(), 0.0);
+                    swarm_reid_core::kernels::wide(|| {
+                        for (dst, src) in own.chunks_exact_mut(map.len().max(1)).zip(all.chunks_exact(distinct)) {
+                            for (d, &u) in dst.iter_mut().zip(map.iter()) {
+                                *d = src.get(u as usize).copied().unwrap_or(0.0);
+                            }
                         }
-                    }
+                    });
+                    ranker.block(start, own);
                 });
-                ranker.block(start, &own);
             }
         }
-        self.galleries
-            .iter()
-            .zip(rankers)
-            .map(|(g, ranker)| match ranker {
-                Some(r) => r.finish(),
-                None if g.is_empty() => eval::Scores::all_skipped(nq, MAX_RANK),
-                None => eval::evaluate(g, queries, labels, None, MAX_RANK),
-            })
-            .collect()
+        let mut work: Vec<(&LabelledGallery, Option<eval::Ranker<'_>>)> = self.galleries.iter().zip(rankers).collect();
+        workers.each(&mut work, |_, (g, ranker)| match ranker.take() {
+            Some(r) => r.finish(),
+            None if g.is_empty() => eval::Scores::all_skipped(nq, MAX_RANK),
+            None => eval::evaluate(g, queries, labels, None, MAX_RANK),
+        })
     }
 }
 
@@ -604,7 +623,10 @@ mod tests {
         assert_eq!(gathered.rows.len(), 400 * dim);
         assert!(gathered.galleries()[0].features.is_empty() && gathered.galleries()[2].features.is_empty());
         assert_eq!(gathered.galleries()[3].features.len(), 50 * dim);
-        let together = gathered.evaluate(&queries, &labels);
+        let together = gathered.evaluate(&queries, &labels, &Workers::one());
+        // On threads (three blocks: two products side by side, then one; the rankers side by
+        // side): the same bits.
+        assert_eq!(gathered.evaluate(&queries, &labels, &Workers::new(3)), together);
         for (g, t) in galleries.iter().zip(&together) {
             let alone = if g.is_empty() {
                 eval::Scores::all_skipped(labels.len(), MAX_RANK)
@@ -620,7 +642,8 @@ mod tests {
             solo.add(g);
         }
         assert!(solo.rows.is_empty() && solo.galleries()[0].features.len() == 300 * dim);
-        assert_eq!(solo.evaluate(&queries, &labels), together);
+        assert_eq!(solo.evaluate(&queries, &labels, &Workers::one()), together);
+        assert_eq!(solo.evaluate(&queries, &labels, &Workers::new(2)), together);
     }
 
     /// Gathered from snapshots (each class's rows straight into the block) is the same as from

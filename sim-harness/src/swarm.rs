@@ -3,10 +3,12 @@
 //! is the one loop both fleets ([`crate::fleet`]) use.
 
 use crate::fleet::{Fleet, InProcessFleet, MeetingRecord, RobotStep, SocketFleet, SocketOptions};
+use crate::parallel::Workers;
 use crate::report::{CurvePoint, Initialising, RunReport};
 use crate::run_config::RunConfig;
 use crate::score::{self, Queries, QueryPlan, Truth};
 use crate::world::World;
+use std::sync::Arc;
 use swarm_reid_core::{Pose, Strategy};
 
 /// Where a run is, for a progress line.
@@ -28,14 +30,29 @@ pub fn run(cfg: &RunConfig, progress: impl FnMut(&Progress)) -> RunReport {
     run_planned(cfg, &QueryPlan::of(cfg), progress)
 }
 
+/// [`run`] on `workers`' threads: the robots step side by side and the galleries are ranked
+/// side by side (the same report, timing aside).
+pub fn run_on(cfg: &RunConfig, workers: Arc<Workers>, progress: impl FnMut(&Progress)) -> RunReport {
+    run_planned_on(cfg, &QueryPlan::of(cfg), workers, progress)
+}
+
 /// [`run`] with the query plan given (the grid counts each world once for all its runs).
+pub fn run_planned(cfg: &RunConfig, plan: &QueryPlan, progress: impl FnMut(&Progress)) -> RunReport {
+    run_planned_on(cfg, plan, Arc::new(Workers::one()), progress)
+}
+
 #[allow(clippy::disallowed_methods)] // wall-clock timing of the run is reported, never used
-pub fn run_planned(cfg: &RunConfig, plan: &QueryPlan, mut progress: impl FnMut(&Progress)) -> RunReport {
+fn run_planned_on(
+    cfg: &RunConfig,
+    plan: &QueryPlan,
+    workers: Arc<Workers>,
+    mut progress: impl FnMut(&Progress),
+) -> RunReport {
     let started = std::time::Instant::now();
     let mut world = World::new(cfg.world.clone(), cfg.seed);
     let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
     let mut fleet = InProcessFleet::new(cfg, poses).releasing();
-    let report = drive_planned(cfg, plan, &mut world, &mut fleet, &mut progress);
+    let report = drive_planned_on(cfg, plan, &mut world, &mut fleet, &workers, &mut progress);
     RunReport { wall_secs: started.elapsed().as_secs_f64(), ..report }
 }
 
@@ -100,7 +117,59 @@ pub fn drive_planned(
     fleet: &mut dyn Fleet,
     progress: &mut dyn FnMut(&Progress),
 ) -> RunReport {
+    drive_planned_on(cfg, plan, world, fleet, &Workers::one(), progress)
+}
+
+/// How many steps the world may run ahead of the robots on a thread of its own.
+const WORLD_AHEAD: usize = 4;
+
+/// [`drive_planned`] on `workers`' threads: with more than one, the world steps ahead of the
+/// robots on a thread of its own (it does not depend on them: its robots move by their
+/// behaviours, not by what their galleries hold) and the galleries are ranked side by side.
+/// The same frames in the same order either way, so the same report.
+fn drive_planned_on(
+    cfg: &RunConfig,
+    plan: &QueryPlan,
+    world: &mut World,
+    fleet: &mut dyn Fleet,
+    workers: &Workers,
+    progress: &mut dyn FnMut(&Progress),
+) -> RunReport {
     let steps = score::steps(cfg);
+    let start = world.now();
+    if workers.threads() < 2 {
+        let mut next = || {
+            let frames = world.step();
+            Some((frames, world.now()))
+        };
+        return drive_frames(cfg, plan, steps, start, &mut next, fleet, workers, progress);
+    }
+    std::thread::scope(|s| {
+        let (tx, rx) = std::sync::mpsc::sync_channel(WORLD_AHEAD);
+        s.spawn(move || {
+            for _ in 0..steps {
+                let frames = world.step();
+                if tx.send((frames, world.now())).is_err() {
+                    break; // (the loop below stopped early)
+                }
+            }
+        });
+        drive_frames(cfg, plan, steps, start, &mut || rx.recv().ok(), fleet, workers, progress)
+    })
+}
+
+/// The run over `steps` frames from `next` (the world's, in order), from time `start`.
+#[allow(clippy::too_many_arguments)]
+fn drive_frames(
+    cfg: &RunConfig,
+    plan: &QueryPlan,
+    steps: u64,
+    start: swarm_reid_core::SimTime,
+    next: &mut dyn FnMut() -> Option<(Vec<crate::world::Frame>, swarm_reid_core::SimTime)>,
+    fleet: &mut dyn Fleet,
+    workers: &Workers,
+    progress: &mut dyn FnMut(&Progress),
+) -> RunReport {
     let eval_every = ((cfg.eval_every_secs / cfg.world.dt_secs).round() as u64).max(1);
     // Robots that do not communicate share no sample: each gallery is scored alone.
     let solo = cfg.strategy == Strategy::None;
@@ -111,9 +180,10 @@ pub fn drive_planned(
     let mut curve = Vec::new();
     let mut observations = 0u64;
     let mut classes = None;
+    let mut end = start;
     for step in 1..=steps {
-        let frames = world.step();
-        let now = world.now();
+        let Some((frames, now)) = next() else { break };
+        end = now;
         let mut robot_steps = Vec::with_capacity(frames.len());
         for f in frames {
             let mut obs = Vec::with_capacity(f.detections.len());
@@ -132,7 +202,7 @@ pub fn drive_planned(
         if step % eval_every == 0 && step < steps {
             let (snaps, gathered) = gather(fleet, &truth, solo, false);
             let agreement = score::swarm_id_agreement(&snaps, gathered.galleries());
-            let s = gathered.score(&queries.sample(now, cfg.curve_queries));
+            let s = gathered.score_on(&queries.sample(now, cfg.curve_queries), workers);
             classes = Some(snaps.iter().map(|g| g.classes.len()).sum::<usize>() as f64 / snaps.len().max(1) as f64);
             curve.push(CurvePoint {
                 t_secs: now.as_secs_f64(),
@@ -153,7 +223,6 @@ pub fn drive_planned(
             });
         }
     }
-    let end = world.now();
     meetings.extend(fleet.close(end));
     meetings.sort_by(|x, y| x.started.total_cmp(&y.started).then((x.a, x.b).cmp(&(y.a, y.b))));
     // What the report reads from the fleet, before it may let its robots go.
@@ -161,7 +230,7 @@ pub fn drive_planned(
     let ids = score::id_correctness(&fleet.identities(), &truth, cfg.world.robots);
     let (snaps, gathered) = gather(fleet, &truth, solo, true);
     let agreement = score::swarm_id_agreement(&snaps, gathered.galleries());
-    let s = gathered.score(&queries);
+    let s = gathered.score_on(&queries, workers);
     curve.push(CurvePoint {
         t_secs: end.as_secs_f64(),
         cmc1: s.cmc_at(1),

@@ -30,8 +30,18 @@ fn the_same_seed_gives_the_same_report() {
     assert_eq!(a, b);
     assert!(a.observations > 500, "{a:?}");
     assert!(a.meetings > 0 && a.offers > 0, "{a:?}");
-    let other = swarm::run(&RunConfig { seed: 12, ..cfg }, |_| {});
+    let other = swarm::run(&RunConfig { seed: 12, ..cfg.clone() }, |_| {});
     assert_ne!(a.cmc, other.cmc);
+    // On three threads (robots stepped and galleries ranked side by side): the same report,
+    // with and without communication (the latter scores each gallery alone).
+    for cfg in [cfg.clone(), short(Strategy::None)] {
+        let workers = std::sync::Arc::new(swarm_reid_sim::parallel::Workers::new(3));
+        let mut one = swarm::run(&cfg, |_| {});
+        let mut three = swarm::run_on(&cfg, workers, |_| {});
+        one.wall_secs = 0.0;
+        three.wall_secs = 0.0;
+        assert_eq!(one, three, "{:?}", cfg.strategy);
+    }
 }
 
 /// With communication off, every robot's gallery is exactly what a lone robot builds from the

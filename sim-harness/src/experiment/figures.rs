@@ -5,6 +5,7 @@
 use super::RADII;
 use super::tables::Mean;
 use crate::report::RunReport;
+use crate::run_config::RunConfig;
 use crate::svg;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -51,28 +52,113 @@ fn capacity_figure(dir: &Path, reports: &[RunReport]) -> std::io::Result<()> {
 }
 
 /// Every figure of the grid into `dir`.
+/// What the figures pick a run by: the same fields of a report and of the config it ran.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Key<'a> {
+    method: &'a str,
+    comm: Strategy,
+    people: usize,
+    robots: usize,
+    obstacles: bool,
+    behaviour: &'a str,
+    radius: Option<f64>,
+    optimize: bool,
+    seed: u64,
+    capped: bool,
+}
+
+impl<'a> Key<'a> {
+    fn of_report(r: &'a RunReport) -> Key<'a> {
+        Key {
+            method: &r.method,
+            comm: r.comm,
+            people: r.people,
+            robots: r.robots,
+            obstacles: r.obstacles,
+            behaviour: &r.behaviour,
+            radius: r.radius,
+            optimize: r.optimize,
+            seed: r.seed,
+            capped: r.capacity.is_some(),
+        }
+    }
+
+    fn of_config(c: &'a RunConfig) -> Key<'a> {
+        Key {
+            method: c.method.as_str(),
+            comm: c.strategy,
+            people: c.world.people,
+            robots: c.world.robots,
+            obstacles: c.world.obstacles,
+            behaviour: c.world.behaviour.as_str(),
+            radius: c.radio.radius_m,
+            optimize: c.gallery.optimize,
+            seed: c.seed,
+            capped: c.radio.link_bytes_per_sec.is_some(),
+        }
+    }
+}
+
+/// The runs of Figs. 5-6, as (label, method, strategy, radius: any if `None`).
+const CURVES: [(&str, &str, Strategy, Option<f64>); 4] = [
+    ("Swarm-ReID, comm 10 m", "swarm-reid", Strategy::Both, Some(10.0)),
+    ("Swarm-ReID, no comm", "swarm-reid", Strategy::None, None),
+    ("Baseline, comm 10 m", "baseline", Strategy::Both, Some(10.0)),
+    ("Baseline, no comm", "baseline", Strategy::None, None),
+];
+
+/// The run (an index into `keys`) the figures draw for `method`, `comm` and `radius`: in the
+/// largest scenario of the grid (its first seed, no obstacles; the paper: 50 people, 8 robots),
+/// random walk, no optimisation, an unlimited link, the first in grid order.
+fn pick(keys: &[Key], method: &str, comm: Strategy, radius: Option<f64>) -> Option<usize> {
+    let top = top(keys)?;
+    keys.iter()
+        .enumerate()
+        .filter(|(_, k)| !k.capped)
+        .find(|(_, k)| {
+            k.people == top.people
+                && k.robots == top.robots
+                && k.obstacles == top.obstacles
+                && k.seed == top.seed
+                && k.method == method
+                && k.behaviour == "random-walk"
+                && k.comm == comm
+                && !k.optimize
+                && (radius.is_none() || k.radius == radius)
+        })
+        .map(|(i, _)| i)
+}
+
+/// The largest scenario of the grid's runs on an unlimited link, first seed, no obstacles.
+fn top<'a>(keys: &[Key<'a>]) -> Option<Key<'a>> {
+    keys.iter()
+        .filter(|k| !k.capped)
+        .max_by_key(|k| (k.people * k.robots, std::cmp::Reverse(k.seed), !k.obstacles))
+        .copied()
+}
+
+/// Which runs of a grid Figs. 5-6 draw over time: the only curves anything reads, so the grid
+/// scores the others' galleries at the end alone. [`write`] picks the same runs from the
+/// reports (tested).
+pub(crate) fn curve_runs(cfgs: &[RunConfig]) -> Vec<bool> {
+    let keys: Vec<Key> = cfgs.iter().map(Key::of_config).collect();
+    let mut drawn = vec![false; cfgs.len()];
+    for (_, method, comm, radius) in CURVES {
+        if let Some(i) = pick(&keys, method, comm, radius) {
+            drawn[i] = true;
+        }
+    }
+    drawn
+}
+
 pub(crate) fn write(dir: &Path, reports: &[RunReport]) -> std::io::Result<()> {
     capacity_figure(dir, reports)?;
-    let reports: Vec<RunReport> = reports.iter().filter(|r| r.capacity.is_none()).cloned().collect();
-    let reports = &reports[..];
-    // The largest scenario of the grid, first seed, no obstacles (the paper: 50 people, 8 robots).
-    let Some(top) = reports.iter().max_by_key(|r| (r.people * r.robots, std::cmp::Reverse(r.seed), !r.obstacles))
-    else {
+    let keys: Vec<Key> = reports.iter().map(Key::of_report).collect();
+    let Some(top) = top(&keys) else {
         return Ok(());
     };
-    let pick = |method: &str, comm: Strategy, radius: Option<f64>| {
-        reports.iter().find(|r| {
-            r.people == top.people
-                && r.robots == top.robots
-                && r.obstacles == top.obstacles
-                && r.seed == top.seed
-                && r.method == method
-                && r.behaviour == "random-walk"
-                && r.comm == comm
-                && !r.optimize
-                && (radius.is_none() || r.radius == radius)
-        })
-    };
+    let pick =
+        |method: &str, comm: Strategy, radius: Option<f64>| pick(&keys, method, comm, radius).map(|i| &reports[i]);
     for radius in RADII {
         if let Some(r) = pick("swarm-reid", Strategy::Both, Some(radius)) {
             let mut counts: BTreeMap<(u32, u32), usize> = BTreeMap::new();
@@ -92,12 +178,7 @@ pub(crate) fn write(dir: &Path, reports: &[RunReport]) -> std::io::Result<()> {
             )?;
         }
     }
-    let curves = [
-        ("Swarm-ReID, comm 10 m", pick("swarm-reid", Strategy::Both, Some(10.0))),
-        ("Swarm-ReID, no comm", pick("swarm-reid", Strategy::None, None)),
-        ("Baseline, comm 10 m", pick("baseline", Strategy::Both, Some(10.0))),
-        ("Baseline, no comm", pick("baseline", Strategy::None, None)),
-    ];
+    let curves = CURVES.map(|(label, method, comm, radius)| (label, pick(method, comm, radius)));
     // Each curve twice: torchreid-style (solid: skipped queries left out) and strict (dashed:
     // counted as misses).
     for (file, title, metric) in [
@@ -138,4 +219,34 @@ pub(crate) fn write(dir: &Path, reports: &[RunReport]) -> std::io::Result<()> {
         svg::line_pairs("CMC curve", "rank k", "CMC@k (dashed: strict)", &series, Some(1.0)),
     )?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::experiment::{Grid, grid};
+
+    /// The paper grid scores over time exactly the four runs Figs. 5-6 draw: its largest
+    /// scenario, first seed, no obstacles, random walk, no optimisation.
+    #[test]
+    fn only_the_runs_the_figures_draw_get_curves() {
+        let cfgs = grid(Grid::Paper, 3);
+        let drawn = curve_runs(&cfgs);
+        let picked: Vec<&RunConfig> = cfgs.iter().zip(&drawn).filter(|(_, d)| **d).map(|(c, _)| c).collect();
+        assert_eq!(picked.len(), 4);
+        for c in &picked {
+            assert_eq!((c.world.people, c.world.robots, c.world.obstacles, c.seed), (50, 8, false, 1));
+            assert_eq!(c.world.behaviour.as_str(), "random-walk");
+            assert!(!c.gallery.optimize && c.radio.link_bytes_per_sec.is_none());
+        }
+        let combos: Vec<(&str, Strategy)> = picked.iter().map(|c| (c.method.as_str(), c.strategy)).collect();
+        for (_, method, comm, _) in CURVES {
+            assert!(combos.contains(&(method, comm)), "{method} {comm:?}");
+        }
+        // The bandwidth grid's capped runs are never drawn over time.
+        let cfgs = grid(Grid::Bandwidth, 1);
+        for (c, d) in cfgs.iter().zip(curve_runs(&cfgs)) {
+            assert!(!d || c.radio.link_bytes_per_sec.is_none());
+        }
+    }
 }

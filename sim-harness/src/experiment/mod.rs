@@ -208,6 +208,14 @@ pub fn grid_with(kind: Grid, seeds: u64, duration_secs: Option<f64>) -> Vec<RunC
     if let Some(d) = duration_secs {
         g.iter_mut().for_each(|c| c.duration_secs = d);
     }
+    // Only the runs Figs. 5-6 draw are scored over time: nothing reads another run's curve,
+    // and its scorings were a fifth of a grid's time. The others are scored once, at the end.
+    let drawn = figures::curve_runs(&g);
+    for (c, drawn) in g.iter_mut().zip(drawn) {
+        if !drawn {
+            c.eval_every_secs = c.duration_secs;
+        }
+    }
     g
 }
 
