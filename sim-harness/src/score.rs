@@ -371,46 +371,59 @@ impl Gathered {
             .iter()
             .map(|g| self.shared(g.len(), g.dim).then(|| eval::Ranker::new(g, labels, None, MAX_RANK)))
             .collect();
-        // The blocks' products, two at a time side by side when there are threads (each block
-        // the same shape as alone, so the same bits), then each block's rankers in order.
-        let product = |start: usize, all: &mut Vec<f32>| {
-            let end = (start + eval::BLOCK).min(nq);
-            all.clear();
-            all.resize((end - start) * distinct, 0.0);
-            swarm_reid_core::kernels::gemm_nt(&queries[start * dim..end * dim], &self.rows, dim, all);
+        // With threads, each block's product is split by the distinct rows into two halves
+        // computed side by side, into one buffer of the block's size ([left | right], each
+        // row-major). Each half keeps the kernel the whole would take (both sides above
+        // `THIN`), and an entry of that product does not depend on the other rows and columns,
+        // so the same bits. Then the block's rankers side by side.
+        let split = if workers.threads() > 1 && distinct > 2 * swarm_reid_core::kernels::THIN {
+            distinct / 2
+        } else {
+            distinct
         };
-        let starts: Vec<usize> = if distinct == 0 { Vec::new() } else { (0..nq).step_by(eval::BLOCK).collect() };
-        let per_turn = if workers.threads() > 1 { 2 } else { 1 };
-        let (mut first, mut second) = (Vec::new(), Vec::new());
-        for turn in starts.chunks(per_turn) {
-            match *turn {
-                [a, b] => {
-                    workers.join(|| product(a, &mut first), || product(b, &mut second));
-                }
-                [a] => product(a, &mut first),
-                _ => continue,
+        let rows = &self.rows;
+        let mut all = Vec::new();
+        for start in (0..nq).step_by(eval::BLOCK) {
+            let end = (start + eval::BLOCK).min(nq);
+            if distinct == 0 {
+                break;
             }
-            for (&start, all) in turn.iter().zip([&first, &second]) {
-                let end = (start + eval::BLOCK).min(nq);
-                // Each gallery's ranker over this block, side by side (each its own state, its
-                // blocks in order), with a buffer of gathered similarities per thread.
-                let mut work: Vec<(&mut eval::Ranker<'_>, &Vec<u32>)> =
-                    rankers.iter_mut().zip(&self.maps).filter_map(|(r, m)| Some((r.as_mut()?, m))).collect();
-                workers.each_with(&mut work, Vec::new, |own: &mut Vec<f32>, (ranker, map)| {
-                    // This gallery's similarities gathered from the block's (`get`, not
-                    // indexing: a gather with no panic in it, which the compiler vectorises).
-                    own.clear();
-                    own.resize((end - start) * map.len(), 0.0);
-                    swarm_reid_core::kernels::wide(|| {
-                        for (dst, src) in own.chunks_exact_mut(map.len().max(1)).zip(all.chunks_exact(distinct)) {
+            let n = end - start;
+            let block = &queries[start * dim..end * dim];
+            all.clear();
+            all.resize(n * distinct, 0.0);
+            let (left, right) = all.split_at_mut(n * split);
+            workers.join(
+                || swarm_reid_core::kernels::gemm_nt(block, &rows[..split * dim], dim, left),
+                || swarm_reid_core::kernels::gemm_nt(block, &rows[split * dim..], dim, right),
+            );
+            let (left, right) = all.split_at(n * split);
+            let rest = distinct - split;
+            let mut work: Vec<(&mut eval::Ranker<'_>, &Vec<u32>)> =
+                rankers.iter_mut().zip(&self.maps).filter_map(|(r, m)| Some((r.as_mut()?, m))).collect();
+            workers.each_with(&mut work, Vec::new, |own: &mut Vec<f32>, (ranker, map)| {
+                // This gallery's similarities gathered from the block's (`get`, not indexing:
+                // a gather with no panic in it, which the compiler vectorises).
+                own.clear();
+                own.resize(n * map.len(), 0.0);
+                swarm_reid_core::kernels::wide(|| {
+                    for (q, dst) in own.chunks_exact_mut(map.len().max(1)).enumerate() {
+                        let l = left.get(q * split..(q + 1) * split).unwrap_or(&[]);
+                        if rest == 0 {
                             for (d, &u) in dst.iter_mut().zip(map.iter()) {
-                                *d = src.get(u as usize).copied().unwrap_or(0.0);
+                                *d = l.get(u as usize).copied().unwrap_or(0.0);
                             }
+                            continue;
                         }
-                    });
-                    ranker.block(start, own);
+                        let r = right.get(q * rest..(q + 1) * rest).unwrap_or(&[]);
+                        for (d, &u) in dst.iter_mut().zip(map.iter()) {
+                            let u = u as usize;
+                            *d = if u < split { l.get(u) } else { r.get(u - split) }.copied().unwrap_or(0.0);
+                        }
+                    }
                 });
-            }
+                ranker.block(start, own);
+            });
         }
         let mut work: Vec<(&LabelledGallery, Option<eval::Ranker<'_>>)> = self.galleries.iter().zip(rankers).collect();
         workers.each(&mut work, |_, (g, ranker)| match ranker.take() {
