@@ -206,7 +206,7 @@ impl SwarmReidGallery {
         let max_classes = self.xcfg.max_classes_per_offer.saturating_mul(3);
         let samples = offer.classes().map(|c| c.members.len()).sum::<usize>() + offer.unknowns().count();
         self.seen.reserve(samples);
-        let own = self.rows_named(offer);
+        let own = self.rows_named(offer, max_classes);
         let mut classes = 0;
         let mut unknowns = Vec::new();
         for chunk in &offer.chunks {
@@ -284,10 +284,13 @@ impl SwarmReidGallery {
 
     /// Our own copies of the rows an offer names as held here (`ClassSummary::held`), wherever
     /// they are: class members, candidates, the unknown buffer. One pass over the gallery, and
-    /// only for an offer that names any.
-    fn rows_named(&self, offer: &Offer) -> NamedRows {
+    /// only for an offer that names any; only the names [`Self::merge_class`] reads are looked
+    /// up (a peer naming millions does not size anything here).
+    fn rows_named(&self, offer: &Offer, max_classes: usize) -> NamedRows {
         let mut named = NamedRows::default();
-        let wanted: HashSet<SampleKey> = offer.classes().flat_map(|c| c.held.iter().copied()).collect();
+        let cap = self.xcfg.k_share.max(self.cfg.memory_per_class);
+        let wanted: HashSet<SampleKey> =
+            offer.classes().take(max_classes).flat_map(|c| c.held.iter().take(cap).copied()).collect();
         if wanted.is_empty() {
             return named;
         }

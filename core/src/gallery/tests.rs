@@ -528,6 +528,15 @@ fn unknowns_the_peer_holds_are_named_when_they_become_a_class() {
     let mut forgetful = robot_two_with_the_same_two_people();
     let r = forgetful.merge(SimTime(33), &named);
     assert_eq!((r.samples_referenced, r.references_missing), (3, 3));
+    // A peer that names far more members than a class holds: read up to the bound, the rest
+    // counted as truncated.
+    let mut flood = named.clone();
+    let names = (0..100_000).map(|i| (RobotId(2), ObservationId(i)));
+    class_mut(&mut flood, 0).held.extend(names);
+    let cap = small_cfg().memory_per_class.max(ExchangeConfig::default().k_share);
+    let r = b_full.merge(SimTime(34), &flood);
+    assert_eq!(r.samples_referenced as usize + 1, cap, "one member sent, the rest of the bound named");
+    assert_eq!(r.truncated as usize, 100_003 + 1 - cap);
 }
 
 /// Quantised offers decode close to the sender's rows: within half a step after the receiver's
