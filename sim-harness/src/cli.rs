@@ -144,8 +144,9 @@ pub struct RunArgs {
     /// Run the robots in this process (the fast mode for sweeps) instead of as daemons.
     #[arg(long)]
     pub inprocess: bool,
-    /// --inprocess: threads the robots step and the galleries are ranked on (default: the
-    /// machine's cores). The report is the same for any number.
+    /// --inprocess: threads for the run (default: the machine's cores): the world steps ahead
+    /// of the robots on one, the galleries are ranked side by side. The report is the same for
+    /// any number.
     #[arg(long, requires = "inprocess")]
     pub threads: Option<usize>,
     /// The daemon program (default: swarm-reid-daemon next to this program).
@@ -468,7 +469,7 @@ fn run_cmd(args: RunArgs) -> anyhow::Result<()> {
             Some(n) => crate::parallel::Workers::new(n),
             None => crate::parallel::Workers::all_cores(),
         };
-        swarm::run_on(&cfg, std::sync::Arc::new(workers), show)
+        swarm::run_on(&cfg, &workers, show)
     } else {
         if !(args.ack_timeout > 0.0 && args.ack_timeout.is_finite()) {
             anyhow::bail!("--ack-timeout must be a positive number of seconds");

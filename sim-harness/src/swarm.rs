@@ -8,7 +8,6 @@ use crate::report::{CurvePoint, Initialising, RunReport};
 use crate::run_config::RunConfig;
 use crate::score::{self, Queries, QueryPlan, Truth};
 use crate::world::World;
-use std::sync::Arc;
 use swarm_reid_core::{Pose, Strategy};
 
 /// Where a run is, for a progress line.
@@ -30,29 +29,29 @@ pub fn run(cfg: &RunConfig, progress: impl FnMut(&Progress)) -> RunReport {
     run_planned(cfg, &QueryPlan::of(cfg), progress)
 }
 
-/// [`run`] on `workers`' threads: the robots step side by side and the galleries are ranked
-/// side by side (the same report, timing aside).
-pub fn run_on(cfg: &RunConfig, workers: Arc<Workers>, progress: impl FnMut(&Progress)) -> RunReport {
+/// [`run`] on `workers`' threads: the world steps ahead of the robots on a thread of its own and
+/// the galleries are ranked side by side (the same report, timing aside).
+pub fn run_on(cfg: &RunConfig, workers: &Workers, progress: impl FnMut(&Progress)) -> RunReport {
     run_planned_on(cfg, &QueryPlan::of(cfg), workers, progress)
 }
 
 /// [`run`] with the query plan given (the grid counts each world once for all its runs).
 pub fn run_planned(cfg: &RunConfig, plan: &QueryPlan, progress: impl FnMut(&Progress)) -> RunReport {
-    run_planned_on(cfg, plan, Arc::new(Workers::one()), progress)
+    run_planned_on(cfg, plan, &Workers::one(), progress)
 }
 
 #[allow(clippy::disallowed_methods)] // wall-clock timing of the run is reported, never used
 fn run_planned_on(
     cfg: &RunConfig,
     plan: &QueryPlan,
-    workers: Arc<Workers>,
+    workers: &Workers,
     mut progress: impl FnMut(&Progress),
 ) -> RunReport {
     let started = std::time::Instant::now();
     let mut world = World::new(cfg.world.clone(), cfg.seed);
     let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
     let mut fleet = InProcessFleet::new(cfg, poses).releasing();
-    let report = drive_planned_on(cfg, plan, &mut world, &mut fleet, &workers, &mut progress);
+    let report = drive_planned_on(cfg, plan, &mut world, &mut fleet, workers, &mut progress);
     RunReport { wall_secs: started.elapsed().as_secs_f64(), ..report }
 }
 

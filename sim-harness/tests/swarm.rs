@@ -35,9 +35,9 @@ fn the_same_seed_gives_the_same_report() {
     // On three threads (robots stepped and galleries ranked side by side): the same report,
     // with and without communication (the latter scores each gallery alone).
     for cfg in [cfg.clone(), short(Strategy::None)] {
-        let workers = std::sync::Arc::new(swarm_reid_sim::parallel::Workers::new(3));
+        let workers = swarm_reid_sim::parallel::Workers::new(3);
         let mut one = swarm::run(&cfg, |_| {});
-        let mut three = swarm::run_on(&cfg, workers, |_| {});
+        let mut three = swarm::run_on(&cfg, &workers, |_| {});
         one.wall_secs = 0.0;
         three.wall_secs = 0.0;
         assert_eq!(one, three, "{:?}", cfg.strategy);

@@ -51,7 +51,6 @@ fn capacity_figure(dir: &Path, reports: &[RunReport]) -> std::io::Result<()> {
     )
 }
 
-/// Every figure of the grid into `dir`.
 /// What the figures pick a run by: the same fields of a report and of the config it ran.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Key<'a> {
@@ -151,6 +150,7 @@ pub(crate) fn curve_runs(cfgs: &[RunConfig]) -> Vec<bool> {
     drawn
 }
 
+/// Every figure of the grid into `dir`.
 pub(crate) fn write(dir: &Path, reports: &[RunReport]) -> std::io::Result<()> {
     capacity_figure(dir, reports)?;
     let keys: Vec<Key> = reports.iter().map(Key::of_report).collect();
