@@ -17,6 +17,24 @@ pub struct Cli {
     pub command: Command,
 }
 
+impl Cli {
+    /// The allocator's arenas for this command ([`crate::malloc`]): one per job for the
+    /// commands that run simulations side by side, one otherwise.
+    pub fn arenas(&self) -> usize {
+        let jobs = |j: Option<usize>| j.unwrap_or_else(default_jobs);
+        match &self.command {
+            Command::Experiment(a) if a.action.is_none() => jobs(a.jobs),
+            Command::Partition(a) => jobs(a.jobs),
+            _ => 1,
+        }
+    }
+}
+
+/// Parallel runs when `--jobs` is not given: the machine's cores.
+fn default_jobs() -> usize {
+    std::thread::available_parallelism().map_or(1, usize::from)
+}
+
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run one gallery over a recorded feature stream (or a synthetic one) and score it.
@@ -283,7 +301,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 
 fn partition_cmd(args: PartitionArgs) -> anyhow::Result<()> {
     anyhow::ensure!((1..=100).contains(&args.seeds), "--seeds must be 1..=100");
-    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from));
+    let jobs = args.jobs.unwrap_or_else(default_jobs);
     let setup = crate::partition::Setup::default();
     let total = 2 * args.seeds;
     let reports = crate::partition::run(&setup, args.seeds, jobs, |done| eprint!("\r{done} of {total} runs"));
@@ -347,7 +365,7 @@ fn experiment_cmd(args: ExperimentArgs) -> anyhow::Result<()> {
     for c in &cfgs {
         c.validate()?;
     }
-    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let jobs = args.jobs.unwrap_or_else(default_jobs);
     let bar = indicatif::ProgressBar::new(cfgs.len() as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
@@ -751,5 +769,16 @@ mod tests {
         assert_eq!(super::speed_of(30.0 / 100.6), "0.30x");
         assert_eq!(super::speed_of(1.54), "1.54x");
         assert_eq!(super::speed_of(124.4), "124x");
+    }
+
+    #[test]
+    fn the_grid_commands_ask_for_an_arena_per_job() {
+        use clap::Parser;
+        let arenas = |args: &[&str]| super::Cli::try_parse_from(args).map(|c| c.arenas()).unwrap();
+        assert_eq!(arenas(&["swarm-sim", "experiment", "--grid", "paper", "--jobs", "3", "--out", "x"]), 3);
+        assert_eq!(arenas(&["swarm-sim", "partition", "--jobs", "2", "--out", "x"]), 2);
+        assert_eq!(arenas(&["swarm-sim", "experiment", "--grid", "paper", "--out", "x"]), super::default_jobs());
+        assert_eq!(arenas(&["swarm-sim", "experiment", "merge", "--out", "x", "a"]), 1);
+        assert_eq!(arenas(&["swarm-sim", "run", "--inprocess"]), 1);
     }
 }

@@ -3,10 +3,11 @@
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
-    if !swarm_reid_sim::malloc::fix_thresholds() {
+    // (Parsing starts no thread; the allocator is set before any does.)
+    let cli = swarm_reid_sim::cli::Cli::parse();
+    if !swarm_reid_sim::malloc::fix_thresholds(cli.arenas()) {
         eprintln!("swarm-sim: warning: the allocator refused its thresholds (memory figures may be higher)");
     }
-    let cli = swarm_reid_sim::cli::Cli::parse();
     match swarm_reid_sim::cli::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

@@ -17,12 +17,16 @@
 //! The trim threshold of 8 MiB (not 128 KiB) keeps the heap's top from being given back and
 //! faulted in again at every step.
 //!
-//! One arena: glibc gives each thread that allocates an arena of its own, whose freed memory
-//! stays with it. A run on two threads (`run --threads`: the world's thread, the scoring's) then
-//! peaked at 299,440 KiB for 8 robots x 50 people against 278,148 on one; with one arena,
-//! 281,976 KiB (2026-12-21, seed 1, 10 m; every report field the same). The threads allocate
-//! little and seldom at once (the world's frames, the scoring's buffers), so the shared lock
-//! costs nothing measurable.
+//! Arenas: glibc gives each thread that allocates an arena of its own, whose freed memory stays
+//! with it.
+//! - A lone run on two threads (`run --threads`: the world's thread, the scoring's) peaked at
+//!   299,440 KiB for 8 robots x 50 people against 278,148 on one; with one arena, 281,976 KiB
+//!   (2026-12-21, seed 1, 10 m; every report field the same). Its threads allocate little and
+//!   seldom at once (the world's frames, the scoring's buffers), so it keeps one arena.
+//! - A grid's jobs each run a whole simulation and allocate all the time. Sharing one arena,
+//!   they queue on its lock: the paper grid at 300 s, 2 jobs, took 22.7 s (37.9 s of CPU)
+//!   against 17.2 s (33.4 s) with an arena per job, the outputs identical (2026-12-21,
+//!   interleaved). So the grid commands ask for one arena per job ([`crate::cli::Cli::arenas`]).
 //!
 //! `libc::mallopt` is a foreign function, so this is the workspace's one `unsafe` block.
 
@@ -32,30 +36,28 @@ pub const MMAP_THRESHOLD_BYTES: i32 = 8 << 20;
 /// Free heap top kept before it is returned.
 pub const TRIM_THRESHOLD_BYTES: i32 = 8 << 20;
 
-/// Arenas for every thread together.
-pub const ARENAS: i32 = 1;
-
-/// Fix both thresholds and the arenas; false if the allocator refused any (an allocator other
-/// than glibc's ignores them: nothing changes but the memory figures). Called once, first thing
-/// in `main`, before any thread starts.
+/// Fix both thresholds and the number of arenas (at least 1); false if the allocator refused
+/// any (an allocator other than glibc's ignores them: nothing changes but the memory figures).
+/// Called once, in `main`, before any thread starts.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
-pub fn fix_thresholds() -> bool {
+pub fn fix_thresholds(arenas: usize) -> bool {
+    let arenas = i32::try_from(arenas.max(1)).unwrap_or(i32::MAX);
     #[allow(unsafe_code)]
     // SAFETY: `mallopt` only sets three of the allocator's parameters (under its own lock); it
     // takes no pointers and is sound to call at any time, from any thread.
-    let (mmap, trim, arenas) = unsafe {
+    let (mmap, trim, arena_max) = unsafe {
         (
             libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES),
             libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES),
-            libc::mallopt(libc::M_ARENA_MAX, ARENAS),
+            libc::mallopt(libc::M_ARENA_MAX, arenas),
         )
     };
-    mmap == 1 && trim == 1 && arenas == 1
+    mmap == 1 && trim == 1 && arena_max == 1
 }
 
 /// Elsewhere there is nothing to fix.
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-pub fn fix_thresholds() -> bool {
+pub fn fix_thresholds(_arenas: usize) -> bool {
     true
 }
 
@@ -64,6 +66,6 @@ mod tests {
     /// glibc takes every value (`mallopt` returns 1 for each).
     #[test]
     fn the_thresholds_are_taken() {
-        assert!(super::fix_thresholds());
+        assert!(super::fix_thresholds(1) && super::fix_thresholds(2));
     }
 }

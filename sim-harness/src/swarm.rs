@@ -7,7 +7,7 @@ use crate::parallel::Workers;
 use crate::report::{CurvePoint, Initialising, RunReport};
 use crate::run_config::RunConfig;
 use crate::score::{self, Queries, QueryPlan, Truth};
-use crate::world::World;
+use crate::world::{Recording, World};
 use swarm_reid_core::{Pose, Strategy};
 
 /// Where a run is, for a progress line.
@@ -52,6 +52,29 @@ fn run_planned_on(
     let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
     let mut fleet = InProcessFleet::new(cfg, poses).releasing();
     let report = drive_planned_on(cfg, plan, &mut world, &mut fleet, workers, &mut progress);
+    RunReport { wall_secs: started.elapsed().as_secs_f64(), ..report }
+}
+
+/// [`run_planned`] on a world recorded before ([`Recording`]): the same report, without
+/// stepping the world again. A recording of another world (config, seed or length) is not
+/// used: the run steps its own.
+#[allow(clippy::disallowed_methods)] // wall-clock timing of the run is reported, never used
+pub fn run_recorded(
+    cfg: &RunConfig,
+    plan: &QueryPlan,
+    recording: &Recording,
+    mut progress: impl FnMut(&Progress),
+) -> RunReport {
+    let steps = score::steps(cfg);
+    if !recording.fits(&cfg.world, cfg.seed, steps) {
+        return run_planned(cfg, plan, progress);
+    }
+    let started = std::time::Instant::now();
+    let mut fleet = InProcessFleet::new(cfg, recording.poses().to_vec()).releasing();
+    let mut frames = recording.replay();
+    let mut next = || frames.next();
+    let report =
+        drive_frames(cfg, plan, steps, recording.start(), &mut next, &mut fleet, &Workers::one(), &mut progress);
     RunReport { wall_secs: started.elapsed().as_secs_f64(), ..report }
 }
 

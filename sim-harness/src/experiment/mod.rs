@@ -8,6 +8,7 @@ mod figures;
 mod paired;
 mod shards;
 mod tables;
+mod worlds;
 
 pub use csv::csv;
 pub use shards::{MergeError, Shard, ShardFile, ShardRun, merge, run_shard};
@@ -17,7 +18,6 @@ use crate::replay::Method;
 use crate::report::RunReport;
 use crate::run_config::RunConfig;
 use crate::score::QueryPlan;
-use crate::swarm;
 use crate::world::Behaviour;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -183,7 +183,8 @@ fn world_key(cfg: &RunConfig) -> String {
 }
 
 /// Run every config on `jobs` threads; reports come back in grid order. Each distinct world is
-/// counted once for the query plans ([`QueryPlan`]), then every run goes.
+/// counted once for the query plans ([`QueryPlan`]), then every run goes, the runs of one world
+/// on one recording of it ([`worlds`]).
 pub fn run_all(cfgs: &[RunConfig], jobs: usize, progress: impl Fn(usize) + Sync) -> Vec<RunReport> {
     let mut worlds: BTreeMap<String, usize> = BTreeMap::new();
     let mut firsts: Vec<&RunConfig> = Vec::new();
@@ -194,12 +195,8 @@ pub fn run_all(cfgs: &[RunConfig], jobs: usize, progress: impl Fn(usize) + Sync)
         });
     }
     let counts = par_map(&firsts, jobs, |c| QueryPlan::of(c).true_detections, |_| {});
-    par_map(
-        cfgs,
-        jobs,
-        |c| swarm::run_planned(c, &QueryPlan::from_count(c, counts[worlds[&world_key(c)]]), |_| {}),
-        progress,
-    )
+    let plans: Vec<QueryPlan> = cfgs.iter().map(|c| QueryPlan::from_count(c, counts[worlds[&world_key(c)]])).collect();
+    worlds::run_all(cfgs, &plans, jobs, progress)
 }
 
 /// A grid, with every run's duration overridden when `duration_secs` is given.

@@ -13,9 +13,11 @@
 
 pub mod behaviour;
 pub mod config;
+pub mod recording;
 
 use behaviour::BehaviourState;
 pub use config::{Behaviour, WorldConfig};
+pub use recording::Recording;
 use std::collections::BTreeMap;
 use swarm_reid_core::synth::SplitMix64;
 use swarm_reid_core::{Observation, ObservationId, Pose, RobotId, SampleMeta, SimTime, TrackId, kernels};
