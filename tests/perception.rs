@@ -79,6 +79,11 @@ model = "{emb}"
 
 /// Start the daemon; its ready line.
 fn start(config: &Path, extra: &[&str]) -> (std::process::Child, serde_json::Value) {
+    try_start(config, extra).unwrap_or_else(|line| panic!("no ready line: {line:?}"))
+}
+
+/// Start the daemon: it and its ready line, or what it printed instead (it has exited).
+fn try_start(config: &Path, extra: &[&str]) -> Result<(std::process::Child, serde_json::Value), String> {
     let mut child = Command::new(daemon())
         .arg("--config")
         .arg(config)
@@ -90,8 +95,30 @@ fn start(config: &Path, extra: &[&str]) -> (std::process::Child, serde_json::Val
     let mut line = String::new();
     std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
     let ready: serde_json::Value = serde_json::from_str(&line).unwrap_or(serde_json::Value::Null);
-    assert!(ready["ready"]["metrics_url"].is_string(), "no ready line: {line:?}");
-    (child, ready)
+    if ready["ready"]["metrics_url"].is_string() {
+        Ok((child, ready))
+    } else {
+        let _ = child.kill();
+        let _ = child.wait();
+        Err(line)
+    }
+}
+
+/// Start the daemon listening on a free loopback port, with `extra`; it, its ready line and its
+/// endpoint. The port is found by binding port 0 and releasing it, so another process may take
+/// it before the daemon binds it (tests run side by side): the daemon then exits without a
+/// ready line, and this tries again on another port (at most five times).
+fn start_listening(config: &Path, extra: &[&str]) -> (std::process::Child, serde_json::Value, String) {
+    let mut last = String::new();
+    for _ in 0..5 {
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let listen = format!("tcp/127.0.0.1:{port}");
+        match try_start(config, &[&["--listen", &listen][..], extra].concat()) {
+            Ok((child, ready)) => return (child, ready, listen),
+            Err(line) => last = line,
+        }
+    }
+    panic!("no ready line on five ports: {last:?}")
 }
 
 /// Poll the metrics page until `done` holds (at most `within`); the last page.
@@ -159,13 +186,11 @@ fn a_daemon_fed_an_image_folder_builds_a_gallery_and_shows_it_in_its_metrics() {
 #[test]
 fn a_daemon_reads_ros2_images_over_zenoh_and_counts_what_it_refuses() {
     let dir = scratch("camera-ros2");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let source =
         "kind = \"ros2\"\nros_domain = 0\ntopic = \"/robot3/camera/image_raw\"\nqueue = 8\nbeacon_every_secs = 0.1";
-    let listen = format!("tcp/127.0.0.1:{port}");
     // The pose follows a JSON key (the fixed x = 1.5 holds until its first message).
     let pose = ["--set", "pose.key=\"robot3/pose\"", "--set", "pose.format=\"json\""];
-    let (child, ready) = start(&config(&dir, source), &[&["--listen", &listen][..], &pose[..]].concat());
+    let (child, ready, listen) = start_listening(&config(&dir, source), &pose);
     let url = ready["ready"]["metrics_url"].as_str().unwrap().to_string();
     // The photo, scaled down to keep messages small, as rgb8, bgr8 and mono8.
     let photo = image_small(&cache().join("photos/guggenheim-bilbao.jpg"));
@@ -217,10 +242,8 @@ fn a_daemon_reads_ros2_images_over_zenoh_and_counts_what_it_refuses() {
 fn a_camera_daemon_publishes_its_people_and_answers_identity_queries() {
     use swarm_reid_proto::{ClassKey, Message, PeopleFrame, PersonDecision, keys};
     let dir = scratch("camera-people");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let listen = format!("tcp/127.0.0.1:{port}");
     let source = "kind = \"ros2\"\nros_domain = 0\ntopic = \"/robot3/camera/image_raw\"\nqueue = 8";
-    let (child, ready) = start(&config(&dir, source), &["--listen", &listen]);
+    let (child, ready, listen) = start_listening(&config(&dir, source), &[]);
     let url = ready["ready"]["metrics_url"].as_str().unwrap().to_string();
     let photo = image_small(&cache().join("photos/guggenheim-bilbao.jpg"));
     let (w, h) = (photo.width as u32, photo.height as u32);
@@ -351,11 +374,8 @@ fn the_ros2_output_publishes_detections_that_rosbags_decodes() {
     use swarm_reid_daemon::output::ros2;
     use swarm_reid_proto::{Message, PersonDecision, keys};
     let dir = scratch("camera-ros2-out");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let listen = format!("tcp/127.0.0.1:{port}");
     let source = "kind = \"ros2\"\nros_domain = 0\ntopic = \"/robot3/camera/image_raw\"\nqueue = 8";
-    let (child, _) =
-        start(&config(&dir, source), &["--listen", &listen, "--set", "output.ros2.topic=\"/robot3/people\""]);
+    let (child, _, listen) = start_listening(&config(&dir, source), &["--set", "output.ros2.topic=\"/robot3/people\""]);
     let photo = image_small(&cache().join("photos/guggenheim-bilbao.jpg"));
     let (w, h) = (photo.width as u32, photo.height as u32);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
@@ -481,10 +501,8 @@ fn golden_frame() -> Vec<u8> {
 #[test]
 fn a_daemon_takes_compressed_ros2_images_and_counts_what_it_refuses() {
     let dir = scratch("camera-compressed");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let listen = format!("tcp/127.0.0.1:{port}");
     let source = "kind = \"ros2\"\nros_domain = 0\ntopic = \"/robot3/camera/image_raw/compressed\"\nqueue = 8";
-    let (child, ready) = start(&config(&dir, source), &["--listen", &listen]);
+    let (child, ready, listen) = start_listening(&config(&dir, source), &[]);
     let url = ready["ready"]["metrics_url"].as_str().unwrap().to_string();
     let jpeg = std::fs::read(cache().join("photos/guggenheim-bilbao.jpg")).unwrap();
     let small = image_small(&cache().join("photos/guggenheim-bilbao.jpg"));
@@ -567,8 +585,7 @@ fn under_load_the_frame_queue_drops_the_oldest_frames_and_counts_them() {
 fn two_camera_daemons_meet_and_exchange_on_the_wall_clock() {
     let dir = scratch("camera-pair");
     let photo = cache().join("photos/guggenheim-bilbao.jpg");
-    let port = || std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let endpoints = [format!("tcp/127.0.0.1:{}", port()), format!("tcp/127.0.0.1:{}", port())];
+    let mut endpoints = Vec::new();
     let mut started = Vec::new();
     for robot in [3u32, 4] {
         let frames = dir.join(format!("frames-{robot}"));
@@ -584,14 +601,11 @@ fn two_camera_daemons_meet_and_exchange_on_the_wall_clock() {
         );
         let node = "[node]\nexchange_period_secs = 0.5\npeer_timeout_secs = 3.0";
         let cfg = config_of(&dir, robot, &source, node);
-        // Each listens on a known port; robot 4 dials robot 3 (one side dials).
-        let i = (robot - 3) as usize;
-        let mut zenoh = vec!["--listen".to_string(), endpoints[i].clone()];
-        if robot == 4 {
-            zenoh.extend(["--connect".to_string(), endpoints[0].clone()]);
-        }
-        let args: Vec<&str> = zenoh.iter().map(String::as_str).collect();
-        started.push(start(&cfg, &args));
+        // Each listens on a port of its own; robot 4 dials robot 3 (one side dials).
+        let connect: Vec<&str> = endpoints.first().map(|e: &String| vec!["--connect", e.as_str()]).unwrap_or_default();
+        let (child, ready, listen) = start_listening(&cfg, &connect);
+        started.push((child, ready));
+        endpoints.push(listen);
     }
     let urls: Vec<String> =
         started.iter().map(|(_, r)| r["ready"]["metrics_url"].as_str().unwrap().to_string()).collect();

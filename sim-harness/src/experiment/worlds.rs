@@ -39,6 +39,7 @@ pub(super) fn run_all(
     std::thread::scope(|s| {
         for _ in 0..jobs.max(1) {
             s.spawn(|| {
+                let _abandon = Abandon { board: &board, changed: &changed };
                 while let Some((i, task)) = take(&board, &changed, &keys) {
                     let (cfg, plan) = (&cfgs[i], &plans[i]);
                     let report = match task {
@@ -124,6 +125,23 @@ fn take(board: &Mutex<Board<'_>>, changed: &Condvar, keys: &[String]) -> Option<
     }
 }
 
+/// Held by each job: if its run panics, no run starts any more and the jobs waiting for the
+/// world it was recording are woken (they find nothing to take and end), so the grid ends with
+/// the panic (the scope re-raises it) instead of waiting for a recording that never comes.
+struct Abandon<'a, 'k> {
+    board: &'a Mutex<Board<'k>>,
+    changed: &'a Condvar,
+}
+
+impl Drop for Abandon<'_, '_> {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            self.board.lock().unwrap_or_else(PoisonError::into_inner).pending.clear();
+            self.changed.notify_all();
+        }
+    }
+}
+
 /// The world of `key` is recorded: its runs left may start.
 fn ready(board: &Mutex<Board<'_>>, changed: &Condvar, key: &str, recording: &Arc<Recording>) {
     let mut b = board.lock().unwrap_or_else(PoisonError::into_inner);
@@ -183,6 +201,30 @@ mod tests {
             assert!(alone.queries > 0 && alone.observations > 0);
             assert_eq!(RunReport { wall_secs: 0.0, ..g }, RunReport { wall_secs: 0.0, ..alone }, "seed {}", c.seed);
         }
+    }
+
+    #[test]
+    fn a_job_that_panics_while_recording_does_not_leave_the_others_waiting() {
+        // Run 0 is being recorded by a job that then panics; run 1, on the same world, waits
+        // for that recording until the panicking job's guard gives up the board.
+        // Leaked, so that the waiting job can be a thread of its own, and a failing guard
+        // fails the test after the time-out instead of hanging it.
+        let keys: &'static [String] = Box::leak(vec!["w".to_string(), "w".to_string()].into_boxed_slice());
+        let worlds = HashMap::from([("w", World { runs: 2, left: 1, state: State::Recording })]);
+        let board: &'static Mutex<Board<'static>> =
+            Box::leak(Box::new(Mutex::new(Board { pending: BTreeSet::from([1]), worlds })));
+        let changed: &'static Condvar = Box::leak(Box::new(Condvar::new()));
+        let (tx, rx) = std::sync::mpsc::sync_channel(1);
+        std::thread::spawn(move || {
+            let _ = tx.send(take(board, changed, keys).map(|(i, _)| i));
+        });
+        let job = std::thread::spawn(move || {
+            let _abandon = Abandon { board, changed };
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            panic!("the run failed");
+        });
+        assert!(job.join().is_err(), "the job panicked");
+        assert_eq!(rx.recv_timeout(std::time::Duration::from_secs(10)), Ok(None));
     }
 
     #[test]
