@@ -105,20 +105,13 @@ fn try_start(config: &Path, extra: &[&str]) -> Result<(std::process::Child, serd
 }
 
 /// Start the daemon listening on a free loopback port, with `extra`; it, its ready line and its
-/// endpoint. The port is found by binding port 0 and releasing it, so another process may take
-/// it before the daemon binds it (tests run side by side): the daemon then exits without a
-/// ready line, and this tries again on another port (at most five times).
+/// endpoint. If another process took the port first, the daemon exits without a ready line and
+/// it is started again on another ([`swarm_reid_e2e::on_free_port`]).
 fn start_listening(config: &Path, extra: &[&str]) -> (std::process::Child, serde_json::Value, String) {
-    let mut last = String::new();
-    for _ in 0..5 {
-        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-        let listen = format!("tcp/127.0.0.1:{port}");
-        match try_start(config, &[&["--listen", &listen][..], extra].concat()) {
-            Ok((child, ready)) => return (child, ready, listen),
-            Err(line) => last = line,
-        }
-    }
-    panic!("no ready line on five ports: {last:?}")
+    swarm_reid_e2e::on_free_port(|listen| {
+        try_start(config, &[&["--listen", listen][..], extra].concat())
+            .map(|(child, ready)| (child, ready, listen.to_string()))
+    })
 }
 
 /// Poll the metrics page until `done` holds (at most `within`); the last page.

@@ -130,12 +130,21 @@ fn under_the_access_control_policy_the_swarm_works_and_other_keys_are_dropped() 
     // A session under the policy receives swarm/** but not another application's keys.
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
     rt.block_on(async {
-        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-        let mut guarded = zenoh::Config::from_file(&file).unwrap();
-        guarded.insert_json5("mode", r#""peer""#).unwrap();
-        guarded.insert_json5("listen/endpoints", &format!(r#"["tcp/127.0.0.1:{port}"]"#)).unwrap();
-        guarded.insert_json5("scouting/multicast/enabled", "false").unwrap();
-        let g = zenoh::open(guarded).await.unwrap();
+        // A free port, found by binding port 0 and releasing it: another process may take it
+        // before zenoh binds it, so a failed open tries another (at most five).
+        let mut opened = Err("no port tried".to_string());
+        for _ in 0..5 {
+            let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+            let mut guarded = zenoh::Config::from_file(&file).unwrap();
+            guarded.insert_json5("mode", r#""peer""#).unwrap();
+            guarded.insert_json5("listen/endpoints", &format!(r#"["tcp/127.0.0.1:{port}"]"#)).unwrap();
+            guarded.insert_json5("scouting/multicast/enabled", "false").unwrap();
+            opened = zenoh::open(guarded).await.map(|g| (g, port)).map_err(|e| e.to_string());
+            if opened.is_ok() {
+                break;
+            }
+        }
+        let (g, port) = opened.unwrap();
         let swarm_sub = g.declare_subscriber("swarm/**").await.unwrap();
         let other_sub = g.declare_subscriber("elsewhere/**").await.unwrap();
         let mut other = zenoh::Config::default();

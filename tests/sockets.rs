@@ -90,18 +90,14 @@ fn both_modes_with(
 /// through a zenoh endpoint, and computes what the in-process swarm computes.
 #[test]
 fn the_world_attaches_to_daemons_it_did_not_start() {
-    use std::io::BufRead;
     let cfg = short(2, 120.0);
     let dir = swarm_reid_e2e::scratch("attach");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let seed = format!("tcp/127.0.0.1:{port}");
-    let mut children = Vec::new();
-    for r in 0..2u32 {
+    let start = |r: u32, seed: &str| {
         let file = dir.join(format!("robot-{r}.toml"));
         let text = swarm_reid_sim::fleet::sockets::daemon_config(
             &cfg,
             r,
-            &seed,
+            seed,
             &swarm_reid_sim::fleet::sockets::Mesh::gossip("tcp"),
             &dir.join("snapshots"),
             &options("attach-opts"),
@@ -109,17 +105,20 @@ fn the_world_attaches_to_daemons_it_did_not_start() {
         .unwrap();
         std::fs::write(&file, text).unwrap();
         let mut cmd = std::process::Command::new(swarm_reid_e2e::daemon());
-        cmd.arg("--config").arg(&file).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::null());
+        cmd.arg("--config").arg(&file).stderr(std::process::Stdio::null());
         if r == 0 {
-            cmd.args(["--listen", &seed]);
+            cmd.args(["--listen", seed]);
         }
-        let mut child = cmd.spawn().unwrap();
-        let mut line = String::new();
-        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-        assert!(line.contains("ready"), "{line}");
-        children.push(child);
+        swarm_reid_e2e::spawn_ready(&mut cmd, "ready").map(|(child, _)| child)
+    };
+    // Robot 0 listens where the others and the world connect.
+    let (first, seed) = swarm_reid_e2e::on_free_port(|seed| start(0, seed).map(|c| (c, seed.to_string())));
+    let mut children = vec![first];
+    for r in 1..2u32 {
+        children.push(start(r, &seed).unwrap());
     }
-    let opts = swarm_reid_sim::fleet::sockets::SocketOptions { attach: Some(vec![seed]), ..options("attach-world") };
+    let opts =
+        swarm_reid_sim::fleet::sockets::SocketOptions { attach: Some(vec![seed.clone()]), ..options("attach-world") };
     let mut world = World::new(cfg.world.clone(), cfg.seed);
     let poses: Vec<Pose> = world.robots.iter().map(|r| r.pose).collect();
     let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
@@ -129,10 +128,8 @@ fn the_world_attaches_to_daemons_it_did_not_start() {
     drop(fleet);
     // A second run of a world against the same daemons: their step numbers start again (the
     // probe tells them), and the run completes with every robot alive.
-    let opts = swarm_reid_sim::fleet::sockets::SocketOptions {
-        attach: Some(vec![format!("tcp/127.0.0.1:{port}")]),
-        ..options("attach-again")
-    };
+    let opts =
+        swarm_reid_sim::fleet::sockets::SocketOptions { attach: Some(vec![seed.clone()]), ..options("attach-again") };
     let mut world2 = World::new(cfg.world.clone(), cfg.seed + 1);
     let mut fleet = SocketFleet::start(&cfg, &poses, opts).unwrap();
     let again = swarm::drive(&RunConfig { duration_secs: 30.0, ..cfg.clone() }, &mut world2, &mut fleet, &mut |_| {});
@@ -159,7 +156,6 @@ fn the_world_attaches_to_daemons_it_did_not_start() {
 /// in-process swarm computes.
 #[test]
 fn a_router_swarm_under_auth_equals_the_in_process_swarm() {
-    use std::io::BufRead;
     use std::process::{Command, Stdio};
     use swarm_reid_sim::fleet::sockets::{Mesh, SocketOptions, daemon_config};
     let cfg = short(4, 120.0);
@@ -172,33 +168,25 @@ fn a_router_swarm_under_auth_equals_the_in_process_swarm() {
         users.display()
     );
     std::fs::write(&zconf, auth).unwrap();
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let router_at = format!("tcp/127.0.0.1:{port}");
     let me = std::process::id().to_string();
     // Every child stops with this test's thread, however the test ends (--exit-with-parent).
-    let ready_line = |cmd: &mut Command| {
-        let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
-        let mut line = String::new();
-        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-        (child, line)
-    };
-    let (router, line) = ready_line(
-        Command::new(swarm_reid_e2e::daemon())
-            .args(["router", "--listen", &router_at, "--exit-with-parent", &me, "--set"])
-            .arg(format!("zenoh.config_file = {:?}", zconf.display().to_string())),
-    );
-    assert!(line.contains("\"router\""), "{line}");
+    let (router, router_at) = swarm_reid_e2e::on_free_port(|at| {
+        let mut cmd = Command::new(swarm_reid_e2e::daemon());
+        cmd.args(["router", "--listen", at, "--exit-with-parent", &me, "--set"])
+            .arg(format!("zenoh.config_file = {:?}", zconf.display().to_string()))
+            .stderr(Stdio::null());
+        swarm_reid_e2e::spawn_ready(&mut cmd, "\"router\"").map(|(child, _)| (child, at.to_string()))
+    });
     let mut children = vec![router];
     let secured = SocketOptions { zenoh_config: Some(zconf.clone()), ..options("router-opts") };
     for r in 0..4u32 {
         let file = dir.join(format!("robot-{r}.toml"));
         let text = daemon_config(&cfg, r, &router_at, &Mesh::gossip("tcp"), &dir.join("snapshots"), &secured).unwrap();
         std::fs::write(&file, text).unwrap();
-        let (child, line) = ready_line(
-            Command::new(swarm_reid_e2e::daemon()).arg("--config").arg(&file).args(["--exit-with-parent", &me]),
-        );
-        assert!(line.contains("ready"), "robot {r}: {line}");
-        children.push(child);
+        let mut cmd = Command::new(swarm_reid_e2e::daemon());
+        cmd.arg("--config").arg(&file).args(["--exit-with-parent", &me]).stderr(Stdio::null());
+        let started = swarm_reid_e2e::spawn_ready(&mut cmd, "ready");
+        children.push(started.unwrap_or_else(|line| panic!("robot {r}: {line}")).0);
     }
     let opts = SocketOptions { attach: Some(vec![router_at]), ..secured };
     let mut world = World::new(cfg.world.clone(), cfg.seed);
@@ -267,30 +255,27 @@ fn an_asynchronous_swarm_runs_free_and_scores_near_the_lockstep_one() {
 /// meetings lie within its own time.
 #[test]
 fn asynchronous_daemons_take_a_second_run_on_its_own_clock() {
-    use std::io::BufRead;
     use swarm_reid_sim::fleet::sockets::{Mesh, SocketOptions, daemon_config};
     let cfg = short(3, 90.0);
     let dir = swarm_reid_e2e::scratch("async-attach");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let seed = format!("tcp/127.0.0.1:{port}");
     let free = SocketOptions { time_scale: Some(20.0), ..options("async-attach-opts") };
     let me = std::process::id().to_string();
-    let mut children = Vec::new();
-    for r in 0..3u32 {
+    let start = |r: u32, seed: &str| {
         let file = dir.join(format!("robot-{r}.toml"));
-        let text = daemon_config(&cfg, r, &seed, &Mesh::gossip("tcp"), &dir.join("snapshots"), &free).unwrap();
+        let text = daemon_config(&cfg, r, seed, &Mesh::gossip("tcp"), &dir.join("snapshots"), &free).unwrap();
         std::fs::write(&file, text).unwrap();
         let mut cmd = std::process::Command::new(swarm_reid_e2e::daemon());
-        cmd.arg("--config").arg(&file).args(["--exit-with-parent", &me]);
-        cmd.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::null());
+        cmd.arg("--config").arg(&file).args(["--exit-with-parent", &me]).stderr(std::process::Stdio::null());
         if r == 0 {
-            cmd.args(["--listen", &seed]);
+            cmd.args(["--listen", seed]);
         }
-        let mut child = cmd.spawn().unwrap();
-        let mut line = String::new();
-        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-        assert!(line.contains("ready"), "{line}");
-        children.push(child);
+        swarm_reid_e2e::spawn_ready(&mut cmd, "ready").map(|(child, _)| child)
+    };
+    // Robot 0 listens where the others and the world connect.
+    let (first, seed) = swarm_reid_e2e::on_free_port(|seed| start(0, seed).map(|c| (c, seed.to_string())));
+    let mut children = vec![first];
+    for r in 1..3u32 {
+        children.push(start(r, &seed).unwrap());
     }
     for run in 0..2u64 {
         let opts = SocketOptions { attach: Some(vec![seed.clone()]), ..free.clone() };

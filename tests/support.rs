@@ -92,3 +92,66 @@ pub fn metric(page: &str, name: &str, labels: &str) -> f64 {
         .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
         .sum()
 }
+
+/// Call `start` with a free loopback endpoint (`tcp/127.0.0.1:PORT`) until it succeeds, at most
+/// five times; what it returned. The port is found by binding port 0 and releasing it, so another
+/// process may take it before `start` binds it (tests run side by side): `start` then fails, with
+/// what it saw, and this tries another port.
+pub fn on_free_port<T>(mut start: impl FnMut(&str) -> Result<T, String>) -> T {
+    let mut last = String::new();
+    for _ in 0..5 {
+        let free = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr());
+        let port = free.expect("a free loopback port").port();
+        match start(&format!("tcp/127.0.0.1:{port}")) {
+            Ok(started) => return started,
+            Err(said) => last = said,
+        }
+    }
+    panic!("nothing started on five free ports; the last said {last:?}")
+}
+
+/// Spawn `cmd` with its stdout piped; it and its first line if that line contains `ready`, or
+/// else the line (the child is stopped).
+pub fn spawn_ready(cmd: &mut std::process::Command, ready: &str) -> Result<(std::process::Child, String), String> {
+    use std::io::BufRead;
+    let mut child = cmd.stdout(std::process::Stdio::piped()).spawn().map_err(|e| e.to_string())?;
+    let mut line = String::new();
+    let read = std::io::BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line);
+    if read.is_ok() && line.contains(ready) {
+        Ok((child, line))
+    } else {
+        let _ = child.kill();
+        let _ = child.wait();
+        Err(line)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_start_that_finds_its_port_taken_is_tried_again_on_another() {
+        let mut tried = Vec::new();
+        let got = super::on_free_port(|at| {
+            tried.push(at.to_string());
+            if tried.len() < 3 { Err(format!("{at}: Address already in use")) } else { Ok(at.to_string()) }
+        });
+        assert_eq!(tried.len(), 3);
+        assert_eq!(Some(&got), tried.last());
+        assert!(got.starts_with("tcp/127.0.0.1:"), "{got}");
+    }
+
+    #[test]
+    #[should_panic(expected = "nothing started on five free ports")]
+    fn a_start_that_always_fails_stops_after_five_ports() {
+        super::on_free_port(|at| Err::<(), _>(format!("{at}: no")));
+    }
+
+    #[test]
+    fn a_program_without_a_ready_line_is_stopped_and_its_line_returned() {
+        let said = super::spawn_ready(std::process::Command::new("echo").arg("not yet"), "ready");
+        assert_eq!(said.err().as_deref(), Some("not yet\n"));
+        let (mut child, line) = super::spawn_ready(std::process::Command::new("echo").arg("ready"), "ready").unwrap();
+        assert_eq!(line, "ready\n");
+        assert!(child.wait().unwrap().success());
+    }
+}
