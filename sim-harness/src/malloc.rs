@@ -8,12 +8,12 @@
 //! so after the first few the threshold sits at megabytes, those blocks land in the heap
 //! between long-lived gallery storage, and the holes they leave stay resident. A fixed
 //! threshold keeps the large ones mapped. Measured on 2026-12-20 (20-minute in-process runs,
-//! seed 1, README "The exchange"): 8 robots x 50 people peaked at 382 MiB of RSS with the
-//! dynamic thresholds and 335 MiB with these, 4 x 25 at 98 and 87 MiB, 16 x 100 at 1,011 and
-//! 1,001 MiB, every report field the same and the wall times within their noise. The price is
-//! page faults: a block given back is faulted in again when it is next allocated (8 x 50: 0.2 s
-//! more of the kernel's time, 16 x 100: 0.6-1.0 s in a run of 30 s). A threshold of 1 MiB gave
-//! 330 MiB for 8 x 50 at twice that cost; 8 MiB is the knee.
+//! seed 1; `docs/notebook.md`, "Time and memory of a run"): 8 robots x 50 people peaked at 382
+//! MiB of RSS with the dynamic thresholds and 335 MiB with these, 4 x 25 at 98 and 87 MiB,
+//! 16 x 100 at 1,011 and 1,001 MiB, every report field the same and the wall times within their
+//! noise. The price is page faults: a block given back is faulted in again when it is next
+//! allocated (8 x 50: 0.2 s more of the kernel's time, 16 x 100: 0.6-1.0 s in a run of 30 s). A
+//! threshold of 1 MiB gave 330 MiB for 8 x 50 at twice that cost; 8 MiB is the knee.
 //! The trim threshold of 8 MiB (not 128 KiB) keeps the heap's top from being given back and
 //! faulted in again at every step.
 //!

@@ -63,8 +63,8 @@ pub(crate) struct Class {
 /// short of the bound (a swarm's classes hold some 32 members) in up to twice their storage
 /// (the member rows, the eviction cache and the Gram matrix are all per member). Growing by a
 /// quarter moves a class 13 times on its way to 51 members instead of 5, a few hundred
-/// kilobytes each: no measurable time; the 8 x 50 run's peak RSS fell by 3-5% (README "The
-/// exchange").
+/// kilobytes each: no measurable time; the 8 x 50 run's peak RSS fell by 3-5%
+/// (`docs/notebook.md`, "Time and memory of a run").
 fn rows_for(room: usize, need: usize, bound: usize) -> usize {
     // (Not `clamp(4, bound)`: a bound below 4 is valid, and clamp panics on it.)
     if need <= bound { (room + room / 4).max(4).min(bound).max(need) } else { need.max(room + room / 4) }
