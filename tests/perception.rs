@@ -331,6 +331,48 @@ fn a_camera_daemon_publishes_its_people_and_answers_identity_queries() {
     assert_eq!(metric(&page, "swarmreid_people_frames_total", "result=\"dropped\""), 0.0);
 }
 
+/// The same from software nobody here wrote: a client on Eclipse zenoh's own Python API
+/// (`eclipse-zenoh`, the release of our zenoh; `scripts/test.sh` installs it) feeds the daemon
+/// ROS 2 images, reads the people frames' JSON and asks the identity queryable, as a robot's
+/// own program would.
+#[test]
+fn a_python_zenoh_client_sends_images_and_hears_who_the_daemon_saw() {
+    use swarm_reid_proto::{ClassKey, PeopleFrame, PersonDecision, Sighting};
+    let dir = scratch("python-client");
+    let source = "kind = \"ros2\"\nros_domain = 0\ntopic = \"/robot3/camera/image_raw\"\nqueue = 8";
+    let (child, _, listen) = start_listening(&config(&dir, source), &[]);
+    let photo = image_small(&cache().join("photos/guggenheim-bilbao.jpg"));
+    let (w, h) = (photo.width as u32, photo.height as u32);
+    let image = dir.join("image.cdr");
+    std::fs::write(&image, image_msg(w, h, "rgb8", w * 3, &photo.data)).unwrap();
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/zenoh_client.py");
+    let out = Command::new("python3").arg(script).arg(&listen).arg("3").arg(IMAGE_KEY).arg(&image).arg("5").output();
+    stop(child);
+    let out = out.unwrap();
+    assert!(out.status.success(), "the Python client: {}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let frames: Vec<PeopleFrame> = serde_json::from_value(v["frames"].clone()).unwrap();
+    assert_eq!(frames.iter().map(|f| f.seq).collect::<Vec<_>>(), [1, 2, 3, 4, 5]);
+    // Three frames seed the first class (min_class_size 3), the last two are recognised.
+    let first_class = ClassKey { origin: 3, counter: 0 };
+    for (i, f) in frames.iter().enumerate() {
+        assert_eq!(f.people.len(), 1, "frame {i}: {f:?}");
+        match (i, &f.people[0].decision) {
+            (0..3, PersonDecision::Initialising { taken: true }) => {}
+            (3.., PersonDecision::Accepted { swarm_id, .. }) if *swarm_id == first_class => {}
+            (_, other) => panic!("frame {i}: {other:?}"),
+        }
+    }
+    assert_eq!(v["identity"], "r3c0");
+    let answers = v["sighting"].as_array().unwrap();
+    assert_eq!(answers.len(), 1, "{answers:?}");
+    let sighting: Sighting = serde_json::from_value(answers[0]["ok"].clone()).unwrap();
+    assert_eq!((sighting.robot, sighting.swarm_id, sighting.sightings), (3, first_class, 2));
+    assert_eq!(sighting.seen_at_us, frames[4].now_us);
+    assert_eq!(sighting.bbox, frames[4].people[0].bbox);
+    assert_eq!(v["unseen_replies"], 0, "an identity never seen: no answer");
+}
+
 /// With `sample_every_secs`, a person the tracker follows gives one sample per interval: six
 /// frames of one standing person, one sample.
 #[test]
