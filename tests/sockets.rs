@@ -92,6 +92,8 @@ fn both_modes_with(
 fn the_world_attaches_to_daemons_it_did_not_start() {
     let cfg = short(2, 120.0);
     let dir = swarm_reid_e2e::scratch("attach");
+    let me = std::process::id().to_string();
+    // Every daemon stops with this test's thread, however the test ends (--exit-with-parent).
     let start = |r: u32, seed: &str| {
         let file = dir.join(format!("robot-{r}.toml"));
         let text = swarm_reid_sim::fleet::sockets::daemon_config(
@@ -105,7 +107,7 @@ fn the_world_attaches_to_daemons_it_did_not_start() {
         .unwrap();
         std::fs::write(&file, text).unwrap();
         let mut cmd = std::process::Command::new(swarm_reid_e2e::daemon());
-        cmd.arg("--config").arg(&file).stderr(std::process::Stdio::null());
+        cmd.arg("--config").arg(&file).args(["--exit-with-parent", &me]).stderr(std::process::Stdio::null());
         if r == 0 {
             cmd.args(["--listen", seed]);
         }
