@@ -86,25 +86,20 @@ fn both_modes_with(
     (over_sockets, in_process)
 }
 
-/// `--attach`: the world drives daemons it did not start (as in a compose or Kubernetes swarm)
-/// through a zenoh endpoint, and computes what the in-process swarm computes.
-#[test]
-fn the_world_attaches_to_daemons_it_did_not_start() {
-    let cfg = short(2, 120.0);
-    let dir = swarm_reid_e2e::scratch("attach");
+/// Daemons started as a compose swarm starts them, one per robot of `cfg`, for a world to
+/// attach to: robot 0 listens on a free loopback port and the others dial it. Every one stops
+/// with this test's thread, however the test ends (--exit-with-parent). The daemons and robot
+/// 0's endpoint.
+fn attachable_daemons(
+    cfg: &RunConfig,
+    dir: &std::path::Path,
+    opts: &swarm_reid_sim::fleet::SocketOptions,
+) -> (Vec<std::process::Child>, String) {
+    use swarm_reid_sim::fleet::sockets::{Mesh, daemon_config};
     let me = std::process::id().to_string();
-    // Every daemon stops with this test's thread, however the test ends (--exit-with-parent).
     let start = |r: u32, seed: &str| {
         let file = dir.join(format!("robot-{r}.toml"));
-        let text = swarm_reid_sim::fleet::sockets::daemon_config(
-            &cfg,
-            r,
-            seed,
-            &swarm_reid_sim::fleet::sockets::Mesh::gossip("tcp"),
-            &dir.join("snapshots"),
-            &options("attach-opts"),
-        )
-        .unwrap();
+        let text = daemon_config(cfg, r, seed, &Mesh::gossip("tcp"), &dir.join("snapshots"), opts).unwrap();
         std::fs::write(&file, text).unwrap();
         let mut cmd = std::process::Command::new(swarm_reid_e2e::daemon());
         cmd.arg("--config").arg(&file).args(["--exit-with-parent", &me]).stderr(std::process::Stdio::null());
@@ -113,12 +108,21 @@ fn the_world_attaches_to_daemons_it_did_not_start() {
         }
         swarm_reid_e2e::spawn_ready(&mut cmd, "ready").map(|(child, _)| child)
     };
-    // Robot 0 listens where the others and the world connect.
     let (first, seed) = swarm_reid_e2e::on_free_port(|seed| start(0, seed).map(|c| (c, seed.to_string())));
     let mut children = vec![first];
-    for r in 1..2u32 {
-        children.push(start(r, &seed).unwrap());
+    for r in 1..cfg.world.robots as u32 {
+        children.push(start(r, &seed).unwrap_or_else(|line| panic!("robot {r}: {line}")));
     }
+    (children, seed)
+}
+
+/// `--attach`: the world drives daemons it did not start (as in a compose or Kubernetes swarm)
+/// through a zenoh endpoint, and computes what the in-process swarm computes.
+#[test]
+fn the_world_attaches_to_daemons_it_did_not_start() {
+    let cfg = short(2, 120.0);
+    let dir = swarm_reid_e2e::scratch("attach");
+    let (children, seed) = attachable_daemons(&cfg, &dir, &options("attach-opts"));
     let opts =
         swarm_reid_sim::fleet::sockets::SocketOptions { attach: Some(vec![seed.clone()]), ..options("attach-world") };
     let mut world = World::new(cfg.world.clone(), cfg.seed);
@@ -257,28 +261,11 @@ fn an_asynchronous_swarm_runs_free_and_scores_near_the_lockstep_one() {
 /// meetings lie within its own time.
 #[test]
 fn asynchronous_daemons_take_a_second_run_on_its_own_clock() {
-    use swarm_reid_sim::fleet::sockets::{Mesh, SocketOptions, daemon_config};
+    use swarm_reid_sim::fleet::sockets::SocketOptions;
     let cfg = short(3, 90.0);
     let dir = swarm_reid_e2e::scratch("async-attach");
     let free = SocketOptions { time_scale: Some(20.0), ..options("async-attach-opts") };
-    let me = std::process::id().to_string();
-    let start = |r: u32, seed: &str| {
-        let file = dir.join(format!("robot-{r}.toml"));
-        let text = daemon_config(&cfg, r, seed, &Mesh::gossip("tcp"), &dir.join("snapshots"), &free).unwrap();
-        std::fs::write(&file, text).unwrap();
-        let mut cmd = std::process::Command::new(swarm_reid_e2e::daemon());
-        cmd.arg("--config").arg(&file).args(["--exit-with-parent", &me]).stderr(std::process::Stdio::null());
-        if r == 0 {
-            cmd.args(["--listen", seed]);
-        }
-        swarm_reid_e2e::spawn_ready(&mut cmd, "ready").map(|(child, _)| child)
-    };
-    // Robot 0 listens where the others and the world connect.
-    let (first, seed) = swarm_reid_e2e::on_free_port(|seed| start(0, seed).map(|c| (c, seed.to_string())));
-    let mut children = vec![first];
-    for r in 1..3u32 {
-        children.push(start(r, &seed).unwrap());
-    }
+    let (children, seed) = attachable_daemons(&cfg, &dir, &free);
     for run in 0..2u64 {
         let opts = SocketOptions { attach: Some(vec![seed.clone()]), ..free.clone() };
         let mut world = World::new(cfg.world.clone(), cfg.seed + run);
