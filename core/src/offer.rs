@@ -56,7 +56,11 @@ impl Embedding {
         let inv = 127.0 / max;
         // `x * inv` is within [-127, 127] up to rounding, so the clamp only guards that rounding;
         // NaN values (a vector with NaN and finite values) become 0.
-        let values = v.iter().map(|&x| round_half_away(x * inv).clamp(-127.0, 127.0) as i8).collect();
+        // In the widest vector unit (`kernels::wide`): compiled for the SSE2 baseline alone,
+        // `trunc` is a call to libm per value (1.5% of an 8 x 50 run, 2026-12-21), not one
+        // instruction. The same operations either way, so the same bits.
+        let values =
+            crate::kernels::wide(|| v.iter().map(|&x| round_half_away(x * inv).clamp(-127.0, 127.0) as i8).collect());
         Embedding::I8 { scale, values }
     }
 
