@@ -363,85 +363,94 @@ impl<'a> Ranker<'a> {
     /// Queries `start..start + n`, with `sims` their `n x gallery.len()` similarities
     /// (row-major); blocks come in query order.
     pub fn block(&mut self, start: usize, sims: &[f32]) {
-        let gallery = self.gallery;
-        let ng = gallery.len();
+        let ng = self.gallery.len();
         let n = sims.len().checked_div(ng).unwrap_or_else(|| BLOCK.min(self.query_labels.len() - start));
         for q in start..start + n {
             let row = if ng == 0 { &[][..] } else { &sims[(q - start) * ng..(q - start + 1) * ng] };
-            let ql = self.query_labels[q];
-            let qc = self.query_cams.map(|c| c[q]);
-            // Ranking order: higher similarity first, ties by gallery index. Rather than sort
-            // the whole gallery, sort the relevant samples and count, for each, the irrelevant
-            // ones ranked before it (binary search): O(M log R) instead of O(M log M).
-            let keep = |g: usize| match (qc, &gallery.cams) {
-                (Some(qc), Some(gc)) => !(gallery.labels[g] == ql && gc[g] == qc),
-                _ => true,
+            self.query(q, row);
+        }
+    }
+
+    /// Query `q` alone, with `row` its similarity to every gallery sample; queries come in
+    /// order (the next is `q + 1`). For a caller that gathers one query's row at a time (a row
+    /// stays in cache from its gathering to its ranking).
+    pub fn query(&mut self, q: usize, row: &[f32]) {
+        debug_assert_eq!(q, self.per_query.len(), "queries are ranked in order");
+        debug_assert_eq!(row.len(), self.gallery.len());
+        let gallery = self.gallery;
+        let ql = self.query_labels[q];
+        let qc = self.query_cams.map(|c| c[q]);
+        // Ranking order: higher similarity first, ties by gallery index. Rather than sort
+        // the whole gallery, sort the relevant samples and count, for each, the irrelevant
+        // ones ranked before it (binary search): O(M log R) instead of O(M log M).
+        let keep = |g: usize| match (qc, &gallery.cams) {
+            (Some(qc), Some(gc)) => !(gallery.labels[g] == ql && gc[g] == qc),
+            _ => true,
+        };
+        // The relevant samples, sorted in place. (`+ 0.0` ranks a similarity of -0 as 0, as
+        // the comparisons below do: sorted apart, a mix of both made the search's answer
+        // depend on its probes.)
+        let ranked = &mut self.ranked;
+        ranked.rel.clear();
+        let relevant = self.by_label.get(&ql).map_or(&[][..], Vec::as_slice);
+        ranked.rel.extend(relevant.iter().filter(|&&g| keep(g as usize)).map(|&g| (row[g as usize] + 0.0, g)));
+        ranked.rel.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        let ahead = &mut self.ahead;
+        ahead.clear();
+        ahead.resize(ranked.rel.len() + 1, 0);
+        if let Some(&(floor, _)) = ranked.rel.last() {
+            // Ranked after every relevant sample: it changes no precision. (The camera
+            // filter only removes samples of the query's label, so every irrelevant sample
+            // counts.) One bucket per relevant sample, and more when the samples to place
+            // outnumber them (an index costs about its buckets to build).
+            let above = kernels::wide(|| row.iter().filter(|&&sim| sim >= floor).count());
+            let per_sample = if above >= Ranked::MAX_BUCKETS_PER_SAMPLE * ranked.rel.len() {
+                Ranked::MAX_BUCKETS_PER_SAMPLE
+            } else {
+                1
             };
-            // The relevant samples, sorted in place. (`+ 0.0` ranks a similarity of -0 as 0, as
-            // the comparisons below do: sorted apart, a mix of both made the search's answer
-            // depend on its probes.)
-            let ranked = &mut self.ranked;
-            ranked.rel.clear();
-            let relevant = self.by_label.get(&ql).map_or(&[][..], Vec::as_slice);
-            ranked.rel.extend(relevant.iter().filter(|&&g| keep(g as usize)).map(|&g| (row[g as usize] + 0.0, g)));
-            ranked.rel.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-            let ahead = &mut self.ahead;
-            ahead.clear();
-            ahead.resize(ranked.rel.len() + 1, 0);
-            if let Some(&(floor, _)) = ranked.rel.last() {
-                // Ranked after every relevant sample: it changes no precision. (The camera
-                // filter only removes samples of the query's label, so every irrelevant sample
-                // counts.) One bucket per relevant sample, and more when the samples to place
-                // outnumber them (an index costs about its buckets to build).
-                let above = kernels::wide(|| row.iter().filter(|&&sim| sim >= floor).count());
-                let per_sample = if above >= Ranked::MAX_BUCKETS_PER_SAMPLE * ranked.rel.len() {
-                    Ranked::MAX_BUCKETS_PER_SAMPLE
-                } else {
-                    1
-                };
-                ranked.index(per_sample);
-                if ranked.buckets > 0 && qc.is_none() {
-                    // Every sample at or above the floor, the relevant ones included: each of
-                    // those lands at its own position, and is taken out again below.
-                    ranked.place_all(row, floor, &mut self.keys, ahead);
-                    for a in &mut ahead[..ranked.rel.len()] {
-                        *a -= 1;
+            ranked.index(per_sample);
+            if ranked.buckets > 0 && qc.is_none() {
+                // Every sample at or above the floor, the relevant ones included: each of
+                // those lands at its own position, and is taken out again below.
+                ranked.place_all(row, floor, &mut self.keys, ahead);
+                for a in &mut ahead[..ranked.rel.len()] {
+                    *a -= 1;
+                }
+            } else {
+                for (g, &sim) in row.iter().enumerate() {
+                    // Most of the gallery is here, so one comparison settles it.
+                    if sim < floor || gallery.labels[g] == ql {
+                        continue;
                     }
-                } else {
-                    for (g, &sim) in row.iter().enumerate() {
-                        // Most of the gallery is here, so one comparison settles it.
-                        if sim < floor || gallery.labels[g] == ql {
-                            continue;
-                        }
-                        ahead[ranked.position(sim, g as u32)] += 1;
-                    }
+                    ahead[ranked.position(sim, g as u32)] += 1;
                 }
             }
-            ahead.pop();
-            let mut first_hit = None;
-            let mut precision_sum = 0.0;
-            let mut irrelevant_ahead = 0usize;
-            for (k, &n) in ahead.iter().enumerate() {
-                irrelevant_ahead += n;
-                let rank = k + irrelevant_ahead; // 0-based
-                precision_sum += (k + 1) as f64 / (rank + 1) as f64;
-                first_hit.get_or_insert(rank);
-            }
-            let hits = ahead.len();
-            let Some(first) = first_hit else {
-                self.per_query.push(Outcome { first_rank: None, ap: 0.0 });
-                continue;
-            };
-            self.evaluated += 1;
-            let ap = precision_sum / hits as f64;
-            self.ap_sum += ap;
-            self.per_query.push(Outcome { first_rank: Some(first as u32), ap: ap as f32 });
-            if first == 0 {
-                self.strict_hits += 1;
-            }
-            for h in self.cmc_hits.iter_mut().skip(first) {
-                *h += 1;
-            }
+        }
+        ahead.pop();
+        let mut first_hit = None;
+        let mut precision_sum = 0.0;
+        let mut irrelevant_ahead = 0usize;
+        for (k, &n) in ahead.iter().enumerate() {
+            irrelevant_ahead += n;
+            let rank = k + irrelevant_ahead; // 0-based
+            precision_sum += (k + 1) as f64 / (rank + 1) as f64;
+            first_hit.get_or_insert(rank);
+        }
+        let hits = ahead.len();
+        let Some(first) = first_hit else {
+            self.per_query.push(Outcome { first_rank: None, ap: 0.0 });
+            return;
+        };
+        self.evaluated += 1;
+        let ap = precision_sum / hits as f64;
+        self.ap_sum += ap;
+        self.per_query.push(Outcome { first_rank: Some(first as u32), ap: ap as f32 });
+        if first == 0 {
+            self.strict_hits += 1;
+        }
+        for h in self.cmc_hits.iter_mut().skip(first) {
+            *h += 1;
         }
     }
 

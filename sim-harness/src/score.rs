@@ -13,7 +13,9 @@
 use crate::parallel::Workers;
 use crate::run_config::RunConfig;
 use crate::world::World;
+use std::collections::hash_map::Entry;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::hash::{BuildHasherDefault, Hasher};
 use swarm_reid_core::eval::{self, LabelledGallery};
 use swarm_reid_core::synth::SplitMix64;
 use swarm_reid_core::{GallerySnapshot, ObservationId, RobotId, SimTime};
@@ -216,9 +218,14 @@ pub fn score(galleries: Vec<LabelledGallery>, queries: &Queries) -> SwarmScores 
 #[derive(Debug, Default)]
 pub struct Gathered {
     dim: usize,
-    /// The distinct rows, and where each fingerprint's rows are in them.
+    /// The distinct rows; the first row of each fingerprint, and after each row the next of
+    /// its fingerprint (`NONE`: the last). One chain through the rows, not a vector per
+    /// fingerprint (an allocation per distinct row), under a hasher that only mixes the
+    /// fingerprint, which is a hash already (SipHash of it and the vectors were 2-3% of an
+    /// 8 x 50 run, 2026-12-21).
     rows: Vec<f32>,
-    index: HashMap<u64, Vec<u32>>,
+    index: HashMap<u64, u32, BuildHasherDefault<Fingerprint>>,
+    next: Vec<u32>,
     /// The galleries (without their rows when they are ranked from the block).
     galleries: Vec<LabelledGallery>,
     /// Per gallery, its rows' places in the block (empty for a gallery scored alone).
@@ -291,17 +298,33 @@ impl Gathered {
         // differ in every value, so the first eight and the last tell them apart, and the bit
         // comparison below settles any collision. (Hashing all 512 values was 4% of a run.)
         let key = row.iter().take(8).chain(row.last()).map(|v| u64::from(v.to_bits()));
-        let slot = self.index.entry(fnv1a(key)).or_default();
-        let found = slot.iter().copied().find(|&u| {
-            let u = u as usize;
-            rows[u * dim..(u + 1) * dim].iter().zip(row).all(|(a, b)| a.to_bits() == b.to_bits())
-        });
-        found.unwrap_or_else(|| {
-            let u = (rows.len() / dim) as u32;
-            rows.extend_from_slice(row);
-            slot.push(u);
-            u
-        })
+        let u = (rows.len() / dim) as u32;
+        let same = |v: u32| {
+            let v = v as usize;
+            rows[v * dim..(v + 1) * dim].iter().zip(row).all(|(a, b)| a.to_bits() == b.to_bits())
+        };
+        match self.index.entry(fnv1a(key)) {
+            Entry::Vacant(e) => {
+                e.insert(u);
+            }
+            Entry::Occupied(e) => {
+                let mut v = *e.get();
+                loop {
+                    if same(v) {
+                        return v;
+                    }
+                    match self.next[v as usize] {
+                        NONE => break,
+                        w => v = w,
+                    }
+                }
+                // A new row of a fingerprint that is there already: the chain's last links it.
+                self.next[v as usize] = u;
+            }
+        }
+        rows.extend_from_slice(row);
+        self.next.push(NONE);
+        u
     }
 
     /// The galleries gathered, in order (the rows of those ranked from the block are gone).
@@ -402,27 +425,29 @@ impl Gathered {
             let mut work: Vec<(&mut eval::Ranker<'_>, &Vec<u32>)> =
                 rankers.iter_mut().zip(&self.maps).filter_map(|(r, m)| Some((r.as_mut()?, m))).collect();
             workers.each_with(&mut work, Vec::new, |own: &mut Vec<f32>, (ranker, map)| {
-                // This gallery's similarities gathered from the block's (`get`, not indexing:
-                // a gather with no panic in it, which the compiler vectorises).
+                // One query's similarities to this gallery at a time, gathered from the
+                // block's (`get`, not indexing: a gather with no panic in it, which the
+                // compiler vectorises) and ranked while they are in cache: the whole block's
+                // gathered at once was 7.7 MB a gallery at 8 x 50, written out and read back.
                 own.clear();
-                own.resize(n * map.len(), 0.0);
-                swarm_reid_core::kernels::wide(|| {
-                    for (q, dst) in own.chunks_exact_mut(map.len().max(1)).enumerate() {
-                        let l = left.get(q * split..(q + 1) * split).unwrap_or(&[]);
+                own.resize(map.len(), 0.0);
+                for q in 0..n {
+                    let l = left.get(q * split..(q + 1) * split).unwrap_or(&[]);
+                    let r = right.get(q * rest..(q + 1) * rest).unwrap_or(&[]);
+                    swarm_reid_core::kernels::wide(|| {
                         if rest == 0 {
-                            for (d, &u) in dst.iter_mut().zip(map.iter()) {
+                            for (d, &u) in own.iter_mut().zip(map.iter()) {
                                 *d = l.get(u as usize).copied().unwrap_or(0.0);
                             }
-                            continue;
+                        } else {
+                            for (d, &u) in own.iter_mut().zip(map.iter()) {
+                                let u = u as usize;
+                                *d = if u < split { l.get(u) } else { r.get(u - split) }.copied().unwrap_or(0.0);
+                            }
                         }
-                        let r = right.get(q * rest..(q + 1) * rest).unwrap_or(&[]);
-                        for (d, &u) in dst.iter_mut().zip(map.iter()) {
-                            let u = u as usize;
-                            *d = if u < split { l.get(u) } else { r.get(u - split) }.copied().unwrap_or(0.0);
-                        }
-                    }
-                });
-                ranker.block(start, own);
+                    });
+                    ranker.query(start + q, own);
+                }
             });
         }
         let mut work: Vec<(&LabelledGallery, Option<eval::Ranker<'_>>)> = self.galleries.iter().zip(rankers).collect();
@@ -431,6 +456,35 @@ impl Gathered {
             None if g.is_empty() => eval::Scores::all_skipped(nq, MAX_RANK),
             None => eval::evaluate(g, queries, labels, None, MAX_RANK),
         })
+    }
+}
+
+/// The end of a chain of rows in [`Gathered`]'s index.
+const NONE: u32 = u32::MAX;
+
+/// The hasher of [`Gathered`]'s index, whose keys are FNV-1a fingerprints already: it only
+/// spreads their bits (the finaliser of MurmurHash3), so every bit counts in the table's
+/// buckets and tags.
+#[derive(Default)]
+struct Fingerprint(u64);
+
+impl Hasher for Fingerprint {
+    fn finish(&self) -> u64 {
+        let mut h = self.0;
+        h ^= h >> 33;
+        h = h.wrapping_mul(0xff51_afd7_ed55_8ccd);
+        h ^= h >> 33;
+        h = h.wrapping_mul(0xc4ce_b9fe_1a85_ec53);
+        h ^ (h >> 33)
+    }
+
+    fn write(&mut self, bytes: &[u8]) {
+        // (Only `write_u64` is used; any other key is folded in as FNV-1a would.)
+        self.0 = fnv1a(std::iter::once(self.0).chain(bytes.iter().map(|&b| u64::from(b))));
+    }
+
+    fn write_u64(&mut self, v: u64) {
+        self.0 = v;
     }
 }
 
@@ -605,7 +659,14 @@ mod tests {
             swarm_reid_core::kernels::normalize(&mut v);
             v
         };
-        let pool: Vec<(Vec<f32>, i64)> = (0..400).map(|i| (unit(&mut rng), (i % 23) as i64)).collect();
+        let mut pool: Vec<(Vec<f32>, i64)> = (0..400).map(|i| (unit(&mut rng), (i % 23) as i64)).collect();
+        // Three rows that share row 5's fingerprint (its first eight values and its last) and
+        // differ from it and each other in between: one chain of four in the index.
+        for k in 1..=3 {
+            let mut v = pool[5].0.clone();
+            v[20] += 0.01 * k as f32;
+            pool.push((v, 7));
+        }
         let make = |picks: &mut dyn Iterator<Item = usize>| {
             let rows: Vec<&(Vec<f32>, i64)> = picks.map(|i| &pool[i]).collect();
             LabelledGallery {
@@ -619,8 +680,8 @@ mod tests {
             }
         };
         let galleries = vec![
-            make(&mut (0..300)),
-            make(&mut (100..400).rev()),
+            make(&mut (0..300).chain(400..403)),
+            make(&mut (100..400).rev().chain([402, 5, 401])),
             make(&mut (0..400).step_by(3)),
             make(&mut (0..50)), // thin: scored alone
             make(&mut (0..0)),
@@ -633,7 +694,12 @@ mod tests {
         }
         // One copy of each distinct row; a gallery ranked from the block lets its own go, a
         // thin one keeps it.
-        assert_eq!(gathered.rows.len(), 400 * dim);
+        assert_eq!(gathered.rows.len(), 403 * dim);
+        // Row 5 and the three that share its fingerprint: four places, each found again.
+        let (first, second) = (&gathered.maps[0], &gathered.maps[1]);
+        assert_eq!(&first[300..], &[300, 301, 302]);
+        assert_eq!(first[5], 5);
+        assert_eq!(&second[300..], &[302, 5, 301]);
         assert!(gathered.galleries()[0].features.is_empty() && gathered.galleries()[2].features.is_empty());
         assert_eq!(gathered.galleries()[3].features.len(), 50 * dim);
         let together = gathered.evaluate(&queries, &labels, &Workers::one());
@@ -654,7 +720,7 @@ mod tests {
         for g in galleries.clone() {
             solo.add(g);
         }
-        assert!(solo.rows.is_empty() && solo.galleries()[0].features.len() == 300 * dim);
+        assert!(solo.rows.is_empty() && solo.galleries()[0].features.len() == 303 * dim);
         assert_eq!(solo.evaluate(&queries, &labels, &Workers::one()), together);
         assert_eq!(solo.evaluate(&queries, &labels, &Workers::new(2)), together);
     }
