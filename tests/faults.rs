@@ -231,6 +231,7 @@ fn bad_messages_are_counted_and_change_nothing() {
         now_us: 0,
         pose: wire::Pose::default(),
         digest: vec![],
+        no_exchange: false,
     }));
     let mut wrong_version = good.clone();
     wrong_version[0] = wrong_version[0].wrapping_add(1);

@@ -278,6 +278,7 @@ fn message_seeds() -> Vec<Vec<u8>> {
             now_us: 5,
             pose: wire::Pose::default(),
             digest: vec![wire::DigestEntry { robot: 1, epoch: 4, through: [1, 2, 3, 4] }],
+            no_exchange: true,
         }),
         Message::Step(wire::Step {
             step: 1,

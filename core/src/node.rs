@@ -277,6 +277,21 @@ impl Node {
         Beacon { pose: self.pose, digest: Digest { entries: self.received.values().copied().collect() } }
     }
 
+    /// Whether [`Node::on_step`] at `now` certainly sends `peer` nothing, whatever beacons
+    /// arrive before it: no communication at all, or a meeting under way whose next offer is
+    /// not due by `now` and whose link has nothing queued. (A beacon never moves a meeting's
+    /// next offer nor queues anything; a new or renewed meeting offers at once, and a queue may
+    /// send whenever its budget covers the next chunk, so those are never certain.) The lockstep
+    /// tells such a peer in its beacon, and the peer does not wait for this step's exchange.
+    pub fn sends_nothing_to(&self, now: SimTime, peer: RobotId) -> bool {
+        if self.cfg.strategy == Strategy::None {
+            return true;
+        }
+        self.peers
+            .get(&peer)
+            .is_some_and(|v| v.meeting_since.is_some() && now < v.next_exchange && v.link.chunks.is_empty())
+    }
+
     /// Does the simulated radio carry this message?
     fn gate(&self, kind: Kind, from: RobotId, to: RobotId, at: SimTime, from_pose: &Pose, to_pose: &Pose) -> bool {
         self.radio.as_ref().is_none_or(|r| r.delivers(Link { kind, from, to, at }, from_pose, to_pose))
@@ -735,6 +750,39 @@ mod tests {
 
     fn open_radio() -> RadioConfig {
         RadioConfig { radius_m: Some(5.0), link_bytes_per_sec: None, ..RadioConfig::default() }
+    }
+
+    /// What the lockstep tells a peer in its beacon (nothing comes this step) holds: over
+    /// meetings that begin, last, break off and begin again, on an open link and on one of
+    /// little capacity, with new people seen as they go, a node never sends a peer anything in
+    /// a step it said it would not; and it says so in most steps of a meeting.
+    #[test]
+    fn a_peer_told_that_nothing_comes_gets_nothing() {
+        for capacity in [None, Some(300.0)] {
+            let mut rng = SplitMix64::new(16);
+            let radio = RadioConfig { link_bytes_per_sec: capacity, ..open_radio() };
+            let (mut a, mut b, mut id) = one_knows_two(&mut rng, radio);
+            let (mut quiet, mut steps) = (0, 0);
+            for k in 0..300 {
+                let t = 10.0 + 0.2 * k as f64;
+                let now = SimTime::from_secs_f64(t);
+                // Together, apart for 12 s (past the peer time-out), together again.
+                let xb = if (100..160).contains(&k) { 50.0 } else { 1.0 };
+                let said = [a.sends_nothing_to(now, b.robot()), b.sends_nothing_to(now, a.robot())];
+                let obs = if k % 7 == 0 { seen(&mut rng, 2, 2 + k % 5, 2, &mut id) } else { Vec::new() };
+                let sent = step(&mut a, &mut b, t, 0.0, xb, (Vec::new(), obs));
+                for (i, from) in [RobotId(1), RobotId(2)].into_iter().enumerate() {
+                    let offered = sent.iter().any(|o| matches!(o, Outgoing::Offer { offer, .. } if offer.from == from));
+                    assert!(!(said[i] && offered), "robot {from:?} said nothing comes at {t} s, then offered");
+                    steps += 1;
+                    quiet += usize::from(said[i]);
+                }
+            }
+            assert!(quiet * 10 >= steps * 6, "{capacity:?}: {quiet} quiet of {steps}");
+        }
+        // Without communication nothing is ever sent.
+        let lone = node(1, Strategy::None, 0.0);
+        assert!(lone.sends_nothing_to(SimTime::ZERO, RobotId(2)));
     }
 
     #[test]

@@ -23,7 +23,7 @@ pub mod people;
 pub use people::{PeopleFrame, Person, PersonDecision, Sighting};
 
 /// Bumped on any change that an older peer would decode wrongly.
-pub const WIRE_VERSION: u16 = 4;
+pub const WIRE_VERSION: u16 = 5;
 
 /// Largest encoded message accepted by [`decode`]: a full gallery snapshot of 50 classes of 50
 /// 512-d members is ~5 MB; offers are bounded far below this by the exchange config.
@@ -185,6 +185,10 @@ pub struct Beacon {
     pub pose: Pose,
     /// What the sender holds of each robot's offers (anti-entropy).
     pub digest: Vec<DigestEntry>,
+    /// Lockstep: the sender sends this recipient no exchange message in this step (no offer
+    /// can be due to it), so the recipient does not wait for one. Always `false` outside the
+    /// lockstep. (Added in wire version 5.)
+    pub no_exchange: bool,
 }
 
 /// Robot -> one peer: this step's exchange, an offer or nothing (the empty message tells the
@@ -528,6 +532,7 @@ mod tests {
                 now_us: 400_000,
                 pose: Pose { x_m: 1.5, y_m: -2.0, heading_rad: 0.1 },
                 digest: vec![DigestEntry { robot: 2, epoch: 11, through: [4, 0, 7, 9] }],
+                no_exchange: true,
             }),
             Message::Ack(Ack {
                 robot: 1,
@@ -571,18 +576,26 @@ mod tests {
     /// Field and variant order are the protocol: these bytes change only with WIRE_VERSION.
     #[test]
     fn golden_bytes() {
-        let beacon = Message::Beacon(Beacon { from: 3, step: 2, now_us: 400, pose: Pose::default(), digest: vec![] });
+        let beacon = Message::Beacon(Beacon {
+            from: 3,
+            step: 2,
+            now_us: 400,
+            pose: Pose::default(),
+            digest: vec![],
+            no_exchange: true,
+        });
         let bytes = encode(&beacon);
         let mut want = vec![WIRE_VERSION as u8, 2, 3, 2, 0x90, 0x03];
         want.extend([0u8; 24]);
         want.push(0); // the empty digest
+        want.push(1); // no exchange follows
         assert_eq!(bytes, want);
         let offer = encode(&sample_offer());
         assert_eq!(
             offer,
             [
                 // version, Exchange, from, to, step, Some, from, created_at, epoch, 2 chunks
-                4, 3, 2, 1, 5, 1, 2, 0xc0, 0x84, 0x3d, 11, 2,
+                5, 3, 2, 1, 5, 1, 2, 0xc0, 0x84, 0x3d, 11, 2,
                 // tier 0, after 3, stamp 4, Class: key, swarm id, size, f16 centroid, 1 member
                 0, 3, 4, 0, 2, 1, 0, 4, 1, 1, 2, 0x80, 0x78, 0, 1, 7, 2, 17, 0xc0, 0x84, 0x3d, 1, 3, 0, 2, 0, 0, 0x80,
                 0x3f, 0, 0, 0, 0, // tier 3, after 8, stamp 9, Unknown

@@ -6,8 +6,14 @@
 //!    still shows); then [`Action::Run`]: the node applies the beacons through its radio gate,
 //!    takes the observations and makes its offers; every live peer gets one `Exchange(t)`
 //!    message, with the offer or empty, so that it knows when it has everything.
-//! 3. Wait for `Exchange(t)` from every live peer; then [`Action::Finish`]: merge the offers in
-//!    sender order, and `Ack(t)` to the world.
+//! 3. Wait for `Exchange(t)` from every live peer whose beacon did not say that none comes
+//!    (`no_exchange`: its node could not offer us anything in this step, and it sends us no
+//!    exchange message); then [`Action::Finish`]: merge the offers in sender order, and `Ack(t)`
+//!    to the world. Between a meeting's offers (every exchange period) no exchange message
+//!    crosses at all, and a step is one round of beacons, not two rounds.
+//!
+//! The runtime decides `no_exchange` per recipient ([`swarm_reid_core::Node::sends_nothing_to`])
+//! and sends no exchange message to a peer it told so.
 //!
 //! This is the order the in-process swarm computes in (all beacons, all steps, all merges), so
 //! both give the same galleries; every message carries its step, so arrival order across keys
@@ -258,7 +264,9 @@ impl Lockstep {
         }
         let peers: Vec<u32> = o.live.iter().copied().filter(|&p| p != self.me && self.alive.contains(&p)).collect();
         o.phase = Phase::Exchanges;
-        o.waiting = peers.iter().copied().filter(|p| !o.missed.contains(p)).collect();
+        // A peer whose beacon said no exchange comes is not waited for.
+        let comes = |p: &u32| !beacons.get(p).is_some_and(|b| b.no_exchange);
+        o.waiting = peers.iter().copied().filter(|p| !o.missed.contains(p) && comes(p)).collect();
         o.deadline = now + self.wait;
         Action::Run {
             step: o.step,
@@ -304,7 +312,14 @@ mod tests {
     }
 
     fn beacon(from: u32, step: u64) -> wire::Beacon {
-        wire::Beacon { from, step, now_us: step * 200_000, pose: wire::Pose::default(), digest: Vec::new() }
+        wire::Beacon {
+            from,
+            step,
+            now_us: step * 200_000,
+            pose: wire::Pose::default(),
+            digest: Vec::new(),
+            no_exchange: false,
+        }
     }
 
     fn exchange(from: u32, to: u32, step: u64) -> wire::Exchange {
@@ -351,6 +366,31 @@ mod tests {
         assert!(missed.is_empty());
         assert_eq!(m.last_done(), 1);
         assert!(!m.is_open());
+    }
+
+    /// A peer whose beacon says no exchange comes is not waited for in the exchange round: with
+    /// every peer saying so, the step finishes as its beacons are in; with one, only the other is
+    /// waited for.
+    #[test]
+    fn a_peer_that_sends_no_exchange_is_not_waited_for() {
+        let (mut m, t) = (machine(), Instant::now());
+        let quiet = |from, step| wire::Beacon { no_exchange: true, ..beacon(from, step) };
+        assert_eq!(kinds(&m.step(step(1, &[1, 2, 3]), t)), ["beacon"]);
+        assert!(m.beacon(quiet(2, 1), t).is_empty());
+        let done = m.beacon(quiet(3, 1), t);
+        assert_eq!(kinds(&done), ["run", "finish"]);
+        let Action::Finish { exchanges, missed, .. } = &done[1] else { panic!("{done:?}") };
+        assert!(exchanges.is_empty() && missed.is_empty());
+        // One of the two quiet: the step waits for the other's exchange alone.
+        assert_eq!(kinds(&m.step(step(2, &[1, 2, 3]), t)), ["beacon"]);
+        assert!(m.beacon(quiet(2, 2), t).is_empty());
+        let run = m.beacon(beacon(3, 2), t);
+        let [Action::Run { peers, .. }] = &run[..] else { panic!("{run:?}") };
+        // (Whom this robot sends to is the runtime's choice, from what it told each.)
+        assert_eq!(peers, &[2, 3]);
+        let fin = m.exchange(exchange(3, 1, 2), t);
+        assert_eq!(kinds(&fin), ["finish"]);
+        assert_eq!(m.last_done(), 2);
     }
 
     #[test]

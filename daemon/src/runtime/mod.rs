@@ -71,6 +71,8 @@ struct Daemon {
     /// Meetings since the last acknowledgement (lockstep and asynchronous world).
     meetings: Vec<wire::MeetingEvent>,
     last_now: SimTime,
+    /// Lockstep: the step whose beacons told these peers that no exchange message follows.
+    told_no_exchange: (u64, Vec<u32>),
     dirty: bool,
     tasks: TaskTracker,
     once: Arc<LogOnce>,
@@ -245,6 +247,7 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
         people,
         meetings: Vec::new(),
         last_now: SimTime(0),
+        told_no_exchange: (0, Vec::new()),
         dirty: false,
         tasks: tasks.clone(),
         once,
@@ -477,6 +480,7 @@ impl Daemon {
             now_us: now.0,
             pose: convert::pose_to_wire(pose),
             digest,
+            no_exchange: false,
         });
         self.publish_beacon(&beacon).await;
         self.free_step(now, pose, Vec::new(), step).await;

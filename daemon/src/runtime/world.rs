@@ -63,8 +63,18 @@ impl Daemon {
                     // The digest as it stands before this step: what the in-process swarm's
                     // beacons carry.
                     let digest = convert::digest_to_wire(&self.node.beacon().digest);
-                    let beacon = Message::Beacon(wire::Beacon { from: self.me, step, now_us, pose, digest });
-                    self.send_beacon(&beacon, &to).await;
+                    // Each peer hears whether an exchange message follows: none does when no
+                    // offer to it can be due in this step, and it need not wait for one.
+                    let (quiet, rest): (Vec<u32>, Vec<u32>) =
+                        to.iter().partition(|&&p| self.node.sends_nothing_to(SimTime(now_us), RobotId(p)));
+                    for (peers, no_exchange) in [(&rest, false), (&quiet, true)] {
+                        if !peers.is_empty() {
+                            let b =
+                                wire::Beacon { from: self.me, step, now_us, pose, digest: digest.clone(), no_exchange };
+                            self.send_beacon(&Message::Beacon(b), peers).await;
+                        }
+                    }
+                    self.told_no_exchange = (step, quiet);
                 }
                 Action::Late { step, peers } => {
                     if step > 0 {
@@ -136,7 +146,17 @@ impl Daemon {
             }
         }
         self.record_meetings(rest);
+        let (told_step, told) = std::mem::take(&mut self.told_no_exchange);
         for to in peers {
+            if told_step == step && told.contains(&to) {
+                // Told that nothing comes, so nothing goes: the node cannot have an offer for it
+                // (`sends_nothing_to`, tested); were one there, the digests would still lack it
+                // and a later offer carry it.
+                if offers.remove(&to).is_some() {
+                    tracing::error!(to, step, "an offer to a peer told that none comes: left for a later one");
+                }
+                continue;
+            }
             let offer = offers.remove(&to).map(|o| convert::offer_to_wire(&o));
             let kind = if offer.is_some() { "offer" } else { "exchange" };
             let msg = Message::Exchange(wire::Exchange { from: self.me, to, step, offer });
