@@ -85,7 +85,8 @@ pub fn load(dir: &Path, robot: u32) -> Result<Option<wire::Snapshot>, PersistErr
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
         Err(source) => return Err(PersistError::Io { path, source }),
     };
-    match wire::decode(&bytes) {
+    // A snapshot of an older wire version whose snapshot is the same is read too.
+    match wire::decode_snapshot(&bytes) {
         Err(source) => Err(PersistError::Decode { path, source }),
         Ok(Message::Snapshot(s)) if s.robot != robot => {
             Err(PersistError::WrongRobot { path, found: s.robot, want: robot })
@@ -204,6 +205,18 @@ mod tests {
         let mut other = good.clone();
         other[0] = other[0].wrapping_add(1);
         std::fs::write(&path, &other).unwrap();
+        assert!(matches!(
+            load(&dir, 1),
+            Err(PersistError::Decode { source: wire::DecodeError::WrongVersion { .. }, .. })
+        ));
+        // Written by a build of an older version whose snapshot is the same: read; older still,
+        // refused. (Versions below 128 are one byte.)
+        let mut older = good.clone();
+        older[0] = wire::SNAPSHOT_SINCE as u8;
+        std::fs::write(&path, &older).unwrap();
+        assert_eq!(load(&dir, 1).unwrap(), Some(snapshot(1)));
+        older[0] = wire::SNAPSHOT_SINCE as u8 - 1;
+        std::fs::write(&path, &older).unwrap();
         assert!(matches!(
             load(&dir, 1),
             Err(PersistError::Decode { source: wire::DecodeError::WrongVersion { .. }, .. })

@@ -25,6 +25,12 @@ pub use people::{PeopleFrame, Person, PersonDecision, Sighting};
 /// Bumped on any change that an older peer would decode wrongly.
 pub const WIRE_VERSION: u16 = 5;
 
+/// The oldest wire version whose snapshot this build reads ([`decode_snapshot`]): the
+/// snapshot's body, every type in it and its place among the messages are the same from this
+/// version on, so a robot's persisted gallery outlives an upgrade that changed other messages
+/// only (version 5 added the beacon's `no_exchange`).
+pub const SNAPSHOT_SINCE: u16 = 4;
+
 /// Largest encoded message accepted by [`decode`]: a full gallery snapshot of 50 classes of 50
 /// 512-d members is ~5 MB; offers are bounded far below this by the exchange config.
 pub const MAX_MESSAGE_BYTES: usize = 32 * 1024 * 1024;
@@ -399,12 +405,27 @@ pub fn decode(bytes: &[u8]) -> Result<Message, DecodeError> {
 
 /// Size first, then the version, then the body; no byte may be left over.
 pub fn decode_with_limit(bytes: &[u8], limit: usize) -> Result<Message, DecodeError> {
+    decode_versions(bytes, limit, WIRE_VERSION..=WIRE_VERSION)
+}
+
+/// [`decode`] of a snapshot file: a snapshot of this version or an older one back to
+/// [`SNAPSHOT_SINCE`] (the same body); any other message of an older version is refused as
+/// [`decode`] refuses it.
+pub fn decode_snapshot(bytes: &[u8]) -> Result<Message, DecodeError> {
+    match decode_versions(bytes, MAX_MESSAGE_BYTES, SNAPSHOT_SINCE..=WIRE_VERSION)? {
+        m @ Message::Snapshot(_) => Ok(m),
+        other => decode(bytes).map(|_| other),
+    }
+}
+
+/// The envelope's version within `accept`, then the body.
+fn decode_versions(bytes: &[u8], limit: usize, accept: std::ops::RangeInclusive<u16>) -> Result<Message, DecodeError> {
     if bytes.len() > limit {
         return Err(DecodeError::Oversized { len: bytes.len(), limit });
     }
     let (version, rest) =
         postcard::take_from_bytes::<u16>(bytes).map_err(|e| DecodeError::Malformed(format!("envelope: {e}")))?;
-    if version != WIRE_VERSION {
+    if !accept.contains(&version) {
         return Err(DecodeError::WrongVersion { got: version, want: WIRE_VERSION });
     }
     let (msg, rest) = postcard::take_from_bytes::<Message>(rest).map_err(|e| DecodeError::Malformed(e.to_string()))?;
@@ -705,6 +726,55 @@ mod tests {
         assert_eq!(encode_snapshot(&borrowed), encode(&owned));
         assert_eq!(encode_snapshot_to(&borrowed, Vec::new()).unwrap(), encode(&owned));
     }
+
+    /// A snapshot's bytes are pinned from [`SNAPSHOT_SINCE`] on: only the version before them
+    /// moves. A change to these bytes must raise `SNAPSHOT_SINCE` to the new version. A
+    /// snapshot of an older version within it is read; any other message of that version is
+    /// not.
+    #[test]
+    fn snapshots_read_back_to_snapshot_since_and_nothing_else_does() {
+        let meta = SampleMeta { id: 7, origin: 2, joints_visible: 17, observed_at_us: 5, track: None };
+        let key = ClassKey { origin: 2, counter: 1 };
+        let snapshot = Message::Snapshot(Snapshot {
+            robot: 2,
+            dim: 1,
+            step: 3,
+            now_us: 9,
+            classes: vec![SnapshotClass { key, swarm_id: key, members: vec![meta], embeddings: vec![1.0] }],
+            pending: vec![],
+            next_counter: 4,
+            aliases: vec![Alias { remote: ClassKey { origin: 5, counter: 0 }, local: key, fused: 3 }],
+            masses: vec![],
+            seen: vec![(5, 11)],
+        });
+        let bytes = encode(&snapshot);
+        assert_eq!(bytes[0] as u16, WIRE_VERSION);
+        assert_eq!(&bytes[1..], SNAPSHOT_BODY);
+        for version in SNAPSHOT_SINCE..=WIRE_VERSION {
+            let mut old = bytes.clone();
+            old[0] = version as u8;
+            assert_eq!(decode_snapshot(&old), Ok(snapshot.clone()), "version {version}");
+        }
+        let mut older = bytes.clone();
+        older[0] = SNAPSHOT_SINCE as u8 - 1;
+        assert_eq!(
+            decode_snapshot(&older),
+            Err(DecodeError::WrongVersion { got: older[0].into(), want: WIRE_VERSION })
+        );
+        // Another message of an older version: refused, as `decode` refuses it.
+        let mut offer = encode(&sample_offer());
+        offer[0] = SNAPSHOT_SINCE as u8;
+        assert_eq!(decode_snapshot(&offer), decode(&offer));
+        assert!(matches!(decode_snapshot(&offer), Err(DecodeError::WrongVersion { .. })));
+        // And this version's other messages read as ever.
+        assert_eq!(decode_snapshot(&encode(&sample_offer())), Ok(sample_offer()));
+    }
+
+    /// [`snapshots_read_back_to_snapshot_since_and_nothing_else_does`]'s snapshot after its
+    /// version: Snapshot, robot, dim, step, now_us, one class (key, swarm id, one member, one
+    /// value), no pending, next counter, one alias, no masses, one seen pair.
+    const SNAPSHOT_BODY: &[u8] =
+        &[4, 2, 1, 3, 9, 1, 2, 1, 2, 1, 1, 7, 2, 17, 5, 0, 1, 0, 0, 0x80, 0x3f, 0, 4, 1, 5, 0, 2, 1, 3, 0, 1, 5, 11];
 
     #[test]
     fn refusals() {

@@ -807,7 +807,7 @@ impl SocketFleet {
         let empty = GallerySnapshot { robot: RobotId(robot.id), dim: self.dim, classes: Vec::new(), pending: 0 };
         let from_disk = || {
             let path = wire::contract::snapshot_path(&self.opts.run_dir.join("snapshots"), robot.id);
-            std::fs::read(path).ok().and_then(|b| match wire::decode(&b) {
+            std::fs::read(path).ok().and_then(|b| match wire::decode_snapshot(&b) {
                 Ok(Message::Snapshot(s)) => Some(convert::state_from_wire(s).snapshot),
                 _ => None,
             })
