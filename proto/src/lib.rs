@@ -405,7 +405,7 @@ pub fn decode(bytes: &[u8]) -> Result<Message, DecodeError> {
 
 /// Size first, then the version, then the body; no byte may be left over.
 pub fn decode_with_limit(bytes: &[u8], limit: usize) -> Result<Message, DecodeError> {
-    decode_versions(bytes, limit, WIRE_VERSION..=WIRE_VERSION)
+    decode_versions(bytes, limit, WIRE_VERSION..=WIRE_VERSION).map(|(_, m)| m)
 }
 
 /// [`decode`] of a snapshot file: a snapshot of this version or an older one back to
@@ -413,13 +413,17 @@ pub fn decode_with_limit(bytes: &[u8], limit: usize) -> Result<Message, DecodeEr
 /// [`decode`] refuses it.
 pub fn decode_snapshot(bytes: &[u8]) -> Result<Message, DecodeError> {
     match decode_versions(bytes, MAX_MESSAGE_BYTES, SNAPSHOT_SINCE..=WIRE_VERSION)? {
-        m @ Message::Snapshot(_) => Ok(m),
-        other => decode(bytes).map(|_| other),
+        (version, m) if version == WIRE_VERSION || matches!(m, Message::Snapshot(_)) => Ok(m),
+        (version, _) => Err(DecodeError::WrongVersion { got: version, want: WIRE_VERSION }),
     }
 }
 
-/// The envelope's version within `accept`, then the body.
-fn decode_versions(bytes: &[u8], limit: usize, accept: std::ops::RangeInclusive<u16>) -> Result<Message, DecodeError> {
+/// The envelope's version within `accept`, then the body; the version and the message.
+fn decode_versions(
+    bytes: &[u8],
+    limit: usize,
+    accept: std::ops::RangeInclusive<u16>,
+) -> Result<(u16, Message), DecodeError> {
     if bytes.len() > limit {
         return Err(DecodeError::Oversized { len: bytes.len(), limit });
     }
@@ -432,7 +436,7 @@ fn decode_versions(bytes: &[u8], limit: usize, accept: std::ops::RangeInclusive<
     if !rest.is_empty() {
         return Err(DecodeError::Trailing(rest.len()));
     }
-    Ok(msg)
+    Ok((version, msg))
 }
 
 /// The key expressions of the protocol, all under `swarm/`.
