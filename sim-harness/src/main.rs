@@ -3,6 +3,8 @@
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
+    // Before any thread starts (see `zenoh_threads`).
+    swarm_reid_sim::fleet::zenoh_threads::for_this_process();
     // (Parsing starts no thread; the allocator is set before any does.)
     let cli = swarm_reid_sim::cli::Cli::parse();
     if !swarm_reid_sim::malloc::fix_thresholds(cli.arenas()) {

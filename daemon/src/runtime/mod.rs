@@ -21,6 +21,7 @@ pub mod forward;
 mod free;
 pub mod lockstep;
 mod people;
+mod publishers;
 mod snapshots;
 mod world;
 
@@ -64,8 +65,9 @@ struct Daemon {
     node: Node,
     mode: Mode,
     metrics: Arc<Metrics>,
-    session: zenoh::Session,
     beacon_pub: zenoh::pubsub::Publisher<'static>,
+    /// Lockstep beacons and exchange messages, one publisher per peer.
+    to_peer: publishers::PeerPublishers,
     ack_pub: zenoh::pubsub::Publisher<'static>,
     people: People,
     /// Meetings since the last acknowledgement (lockstep and asynchronous world).
@@ -241,8 +243,8 @@ pub async fn run(cfg: DaemonConfig, shutdown: CancellationToken, ready: impl FnO
         node,
         mode,
         metrics: metrics.clone(),
-        session: session.clone(),
         beacon_pub,
+        to_peer: publishers::PeerPublishers::new(session.clone(), me, congestion_of(cfg.source.kind)),
         ack_pub,
         people,
         meetings: Vec::new(),
@@ -380,14 +382,10 @@ impl Daemon {
         publish(&self.beacon_pub, msg, &self.metrics).await;
     }
 
-    async fn put_exchange(&self, to: u32, msg: &Message, kind: &'static str) {
+    async fn put_exchange(&mut self, to: u32, msg: &Message, kind: &'static str) {
         let bytes = wire::encode(msg);
         let n = bytes.len();
-        let res = self
-            .session
-            .put(keys::exchange(to, self.me), bytes)
-            .congestion_control(congestion_of(self.cfg.source.kind))
-            .await;
+        let res = self.to_peer.put(publishers::PeerKey::Exchange, to, bytes).await;
         match res {
             Ok(()) => self.metrics.message("out", kind, "ok", n),
             Err(e) => {

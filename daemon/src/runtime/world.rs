@@ -6,7 +6,7 @@ use super::people::Seen;
 use super::{Daemon, Mode, publish};
 use std::collections::BTreeMap;
 use swarm_reid_core::{Outgoing, RobotId, SimTime};
-use swarm_reid_proto::{self as wire, Message, convert, keys};
+use swarm_reid_proto::{self as wire, Message, convert};
 use tokio::time::Instant;
 
 impl Daemon {
@@ -166,14 +166,10 @@ impl Daemon {
 
     /// A lockstep beacon, to each peer in reach alone (one message each, not one to every
     /// robot of the swarm): counted once per copy sent.
-    async fn send_beacon(&self, msg: &Message, to: &[u32]) {
+    async fn send_beacon(&mut self, msg: &Message, to: &[u32]) {
         let bytes = wire::encode(msg);
         for &peer in to {
-            let res = self
-                .session
-                .put(keys::beacon_to(self.me, peer), bytes.clone())
-                .congestion_control(zenoh::qos::CongestionControl::Block)
-                .await;
+            let res = self.to_peer.put(super::publishers::PeerKey::Beacon, peer, bytes.clone()).await;
             match res {
                 Ok(()) => self.metrics.message("out", "beacon", "ok", bytes.len()),
                 Err(e) => {

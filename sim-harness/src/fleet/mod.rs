@@ -5,6 +5,7 @@
 pub mod cleanup;
 mod in_process;
 pub mod sockets;
+pub mod zenoh_threads;
 
 pub use in_process::InProcessFleet;
 pub use sockets::{Mesh, SocketFleet, SocketOptions, SocketStats};

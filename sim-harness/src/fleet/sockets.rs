@@ -170,6 +170,9 @@ struct Robot {
 pub struct SocketFleet {
     rt: tokio::runtime::Runtime,
     session: zenoh::Session,
+    /// Each robot's step publisher, declared at its first step (a put on a key string matches
+    /// the key against zenoh's routing tables every time).
+    step_pubs: BTreeMap<u32, zenoh::pubsub::Publisher<'static>>,
     /// The robots' acknowledgements, as they arrive. Unbounded, filled by a callback: zenoh's
     /// receive task never waits for this process. (A bounded queue that filled while the world
     /// was blocked publishing to a daemon, itself blocked publishing its acknowledgement to the
@@ -300,7 +303,7 @@ fn spawn_router(opts: &SocketOptions) -> anyhow::Result<(Child, String)> {
             cmd.arg("--set").arg(format!("zenoh.config_file = {:?}", file.display().to_string()));
         }
         let log = std::fs::File::create(&log_path)?;
-        let mut child = cmd
+        let mut child = super::zenoh_threads::for_child(&mut cmd)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(log)
@@ -349,7 +352,7 @@ fn spawn_daemon(
         let mesh = Mesh { listen: endpoint.clone(), connect: below.to_vec(), gossip: false, client: opts.router };
         std::fs::write(&file, daemon_config(cfg, r, seed_locator, &mesh, snapshots, opts)?)?;
         let log = std::fs::File::create(&log_path)?;
-        let mut child = Command::new(&opts.daemon)
+        let mut child = super::zenoh_threads::for_child(&mut Command::new(&opts.daemon))
             .arg("--config")
             .arg(&file)
             // Stop when this process dies, however it dies (see `cleanup`).
@@ -505,6 +508,7 @@ impl SocketFleet {
         let mut fleet = SocketFleet {
             rt,
             session,
+            step_pubs: BTreeMap::new(),
             acks: acks.0,
             _acks: acks.1,
             alive,
@@ -652,11 +656,18 @@ impl SocketFleet {
                 observations,
                 live: heard,
             });
-            self.session
-                .put(keys::step(r), wire::encode(&msg))
-                .congestion_control(CongestionControl::Block)
-                .await
-                .map_err(|e| anyhow::anyhow!("step to robot {r}: {e}"))?;
+            if !self.step_pubs.contains_key(&r) {
+                let p = self
+                    .session
+                    .declare_publisher(keys::step(r))
+                    .congestion_control(CongestionControl::Block)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("step publisher of robot {r}: {e}"))?;
+                self.step_pubs.insert(r, p);
+            }
+            if let Some(p) = self.step_pubs.get(&r) {
+                p.put(wire::encode(&msg)).await.map_err(|e| anyhow::anyhow!("step to robot {r}: {e}"))?;
+            }
         }
         Ok(live)
     }
