@@ -255,7 +255,7 @@ pub enum RestoreError {
 
 /// A re-id method as the drivers see it: observations and peer offers in, decisions and offers
 /// out, time as an argument.
-pub trait Engine: Send {
+pub trait Engine: Send + Sync {
     fn robot(&self) -> RobotId;
     fn dim(&self) -> usize;
     fn observe(&mut self, now: SimTime, obs: Observation) -> Decision;

@@ -45,7 +45,12 @@ fn main() -> ExitCode {
         if router {
             swarm_reid_daemon::router::run(&cfg.zenoh, shutdown).await
         } else {
-            swarm_reid_daemon::run(cfg, shutdown, cli::announce).await
+            // On the worker, beside the producers that feed its channel: an event then wakes
+            // the loop on the thread it is already on, not the main thread across a futex.
+            match tokio::spawn(swarm_reid_daemon::run(cfg, shutdown, cli::announce)).await {
+                Ok(r) => r,
+                Err(e) => Err(anyhow::Error::from(e).context("the daemon's loop")),
+            }
         }
     });
     match result {

@@ -2,21 +2,24 @@
 //!
 //! zenoh sizes its pools from its own `ZENOH_RUNTIME` variable, read once, when a process
 //! first uses zenoh. By default each process runs six zenoh threads (`app`, `acc`, `tx`, two
-//! `rx`, `net`), and a message crosses three of them on its way through. Nine such processes on
-//! two cores spent a fifth of the CPU switching between threads (perf: `finish_task_switch`
-//! and the scheduler's unlocks). A socket run therefore hands every pool over to the single
-//! `app` worker ([`SHARED`]). A 20-minute 8 x 50 socket run, 2026-12-21, three interleaved runs
-//! of each: 21.6 s (median) with zenoh's defaults, 20.3 s with the daemons' pools shared,
-//! 18.8 s with the world's shared too; the reports the same. A `ZENOH_RUNTIME` of the user's
-//! own is left alone, here and in the children (which inherit it).
+//! `rx`, `net`), and a message crosses several of them on its way through. Nine such processes
+//! on two cores spent a fifth of the CPU switching between threads (perf: `finish_task_switch`
+//! and the scheduler's unlocks). A socket run therefore hands the receiving, accepting and
+//! network pools over to the single `app` worker ([`SHARED`]). The `tx` pool keeps its own
+//! thread: a put under `CongestionControl::Block` (every lockstep message) waits for room in
+//! the transmission queue, and with `tx` handed over too the one thread that would make room
+//! could be the one waiting (the router test and the slow-link test lost daemons so). A
+//! `ZENOH_RUNTIME` of the user's own is left alone, here and in the children (which inherit
+//! it). Measured: README, "The swarm over sockets".
 
 use std::process::Command;
 
 /// The variable zenoh reads.
 pub const VAR: &str = "ZENOH_RUNTIME";
 
-/// Every pool handed over to the `app` runtime (one worker thread, zenoh's default).
-pub const SHARED: &str = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))";
+/// The `rx`, `acc` and `net` pools handed over to the `app` runtime (one worker thread,
+/// zenoh's default); `tx` keeps its own (see above).
+pub const SHARED: &str = "(rx: (handover: app), acc: (handover: app), net: (handover: app))";
 
 /// [`SHARED`] for a child process, unless the user set the variable.
 pub fn for_child(cmd: &mut Command) -> &mut Command {
