@@ -42,3 +42,23 @@ pub fn for_this_process() {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::ffi::OsStr;
+
+    /// A child gets the shared pools, unless this process's environment names pools of its own
+    /// (then the child inherits those and nothing is set on it). Whether zenoh takes [`SHARED`]
+    /// is shown by every socket test: zenoh panics at its first use on a value it cannot parse.
+    #[test]
+    fn a_child_gets_the_shared_pools_unless_the_user_chose_others() {
+        let mut cmd = Command::new("true");
+        for_child(&mut cmd);
+        let set: Vec<_> = cmd.get_envs().filter(|(k, _)| *k == OsStr::new(VAR)).collect();
+        match std::env::var_os(VAR) {
+            None => assert_eq!(set, [(OsStr::new(VAR), Some(OsStr::new(SHARED)))]),
+            Some(_) => assert!(set.is_empty(), "the user's {VAR} overridden: {set:?}"),
+        }
+    }
+}
