@@ -28,7 +28,8 @@
 //!   against 17.2 s (33.4 s) with an arena per job, the outputs identical (2026-12-21,
 //!   interleaved). So the grid commands ask for one arena per job ([`crate::cli::Cli::arenas`]).
 //!
-//! `libc::mallopt` is a foreign function, so this is the workspace's one `unsafe` block.
+//! `libc::mallopt` is a foreign function, so this is one of the workspace's two `unsafe` blocks
+//! (the other sets zenoh's thread pools: `fleet::zenoh_threads`).
 
 /// Mapped blocks from this size up (the galleries' own storage stays in the heap; the
 /// scoring's blocks, tens of megabytes, are mapped).

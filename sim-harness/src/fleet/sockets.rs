@@ -656,18 +656,17 @@ impl SocketFleet {
                 observations,
                 live: heard,
             });
-            if !self.step_pubs.contains_key(&r) {
-                let p = self
-                    .session
-                    .declare_publisher(keys::step(r))
-                    .congestion_control(CongestionControl::Block)
-                    .await
-                    .map_err(|e| anyhow::anyhow!("step publisher of robot {r}: {e}"))?;
-                self.step_pubs.insert(r, p);
-            }
-            if let Some(p) = self.step_pubs.get(&r) {
-                p.put(wire::encode(&msg)).await.map_err(|e| anyhow::anyhow!("step to robot {r}: {e}"))?;
-            }
+            let publisher = match self.step_pubs.entry(r) {
+                std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+                std::collections::btree_map::Entry::Vacant(e) => e.insert(
+                    self.session
+                        .declare_publisher(keys::step(r))
+                        .congestion_control(CongestionControl::Block)
+                        .await
+                        .map_err(|e| anyhow::anyhow!("step publisher of robot {r}: {e}"))?,
+                ),
+            };
+            publisher.put(wire::encode(&msg)).await.map_err(|e| anyhow::anyhow!("step to robot {r}: {e}"))?;
         }
         Ok(live)
     }
