@@ -437,11 +437,17 @@ pub(crate) struct BoundedSet<T: Eq + Hash + Clone> {
     set: HashSet<T>,
     order: VecDeque<T>,
     cap: usize,
+    /// Entries forgotten so far.
+    forgotten: u64,
 }
 
 impl<T: Eq + Hash + Clone> BoundedSet<T> {
     pub fn new(cap: usize) -> Self {
-        BoundedSet { set: HashSet::new(), order: VecDeque::new(), cap: cap.max(1) }
+        BoundedSet { set: HashSet::new(), order: VecDeque::new(), cap: cap.max(1), forgotten: 0 }
+    }
+    /// Whether an entry was ever forgotten to stay within the capacity.
+    pub fn has_forgotten(&self) -> bool {
+        self.forgotten > 0
     }
     pub fn contains(&self, t: &T) -> bool {
         self.set.contains(t)
@@ -466,6 +472,7 @@ impl<T: Eq + Hash + Clone> BoundedSet<T> {
         while self.order.len() > self.cap {
             if let Some(old) = self.order.pop_front() {
                 self.set.remove(&old);
+                self.forgotten += 1;
             }
         }
         true

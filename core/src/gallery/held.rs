@@ -35,6 +35,9 @@ pub(super) struct PeerHeld {
 struct PeerRecord {
     /// The peer's digest of our tiers at the last offer built for it.
     after: [u64; 4],
+    /// Through which stamp our buffered unknowns are all in `held` (while it has forgotten
+    /// nothing): the digest's, as far as we had published then.
+    unknowns_held_through: u64,
     held: BoundedSet<ObservationId>,
     /// Classes sent whole whose birth the digest did not cover yet: key, birth stamp, and the
     /// own members every such send carried.
@@ -47,30 +50,44 @@ impl PeerHeld {
     }
 
     /// Take in peer `to`'s digest of our tiers before an offer is built for it: confirm what it
-    /// covers, and forget everything if it went backwards. `buffered` lists our own unknowns
-    /// still in the buffer (id, stamp). False when `to` is one peer too many to track.
-    pub fn confirm(
+    /// covers, and forget everything if it went backwards. `buffered_after(s)` lists our own
+    /// unknowns still in the buffer (id, stamp) with a stamp above `s`, and `published` is the
+    /// highest unknown stamp we have given out. False when `to` is one peer too many to track.
+    ///
+    /// An own unknown buffered now whose stamp is no later than both the last digest's and what
+    /// we had published then was buffered then too (a stamp is given as a sample is buffered,
+    /// and it never comes back), so it was taken in then: only the later ones need a look, as
+    /// long as the set has forgotten nothing. The same samples are held as after a look at all.
+    pub fn confirm<I: Iterator<Item = (ObservationId, u64)>>(
         &mut self,
         to: RobotId,
         after: &[u64; 4],
-        buffered: impl Iterator<Item = (ObservationId, u64)>,
+        published: u64,
+        buffered_after: impl FnOnce(u64) -> I,
     ) -> bool {
         if !self.peers.contains_key(&to) && self.peers.len() >= MAX_PEERS {
             return false;
         }
         let per_peer = self.per_peer;
-        let fresh = || PeerRecord { after: [0; 4], held: BoundedSet::new(per_peer), pending: Vec::new() };
+        let fresh = || PeerRecord {
+            after: [0; 4],
+            unknowns_held_through: 0,
+            held: BoundedSet::new(per_peer),
+            pending: Vec::new(),
+        };
         let rec = self.peers.entry(to).or_insert_with(fresh);
         if after.iter().zip(&rec.after).any(|(now, before)| now < before) {
             *rec = fresh();
         }
         rec.after = *after;
         let through = after[Tier::Unknowns.index()];
-        for (id, stamp) in buffered {
+        let from = if rec.held.has_forgotten() { 0 } else { rec.unknowns_held_through };
+        for (id, stamp) in buffered_after(from) {
             if stamp <= through {
                 rec.held.insert(id);
             }
         }
+        rec.unknowns_held_through = through.min(published);
         let born_through = after[Tier::NewClass.index()];
         let mut k = 0;
         while k < rec.pending.len() {
@@ -108,6 +125,7 @@ impl PeerHeld {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::synth::SplitMix64;
 
     const P: RobotId = RobotId(7);
     const KEY: ClassKey = ClassKey { origin: RobotId(1), counter: 0 };
@@ -116,29 +134,37 @@ mod tests {
         v.iter().map(|&i| ObservationId(i)).collect()
     }
 
+    /// `confirm` of a buffer listing (id, stamp), stamps at most `published`.
+    fn confirm(h: &mut PeerHeld, to: RobotId, after: [u64; 4], published: u64, buffered: &[(u64, u64)]) -> bool {
+        let listed = |from: u64| buffered.iter().filter(move |e| e.1 > from).map(|&(i, s)| (ObservationId(i), s));
+        h.confirm(to, &after, published, listed)
+    }
+
+    const NONE: &[(u64, u64)] = &[];
+
     #[test]
     fn a_buffered_unknown_is_held_once_the_digest_covers_it() {
         let mut h = PeerHeld::new(100);
-        let buffered = || [(ObservationId(1), 3), (ObservationId(2), 5)].into_iter();
-        assert!(h.confirm(P, &[0, 0, 0, 4], buffered()));
+        let buffered = [(1, 3), (2, 5)];
+        assert!(confirm(&mut h, P, [0, 0, 0, 4], 5, &buffered));
         assert!(h.holds(P, ObservationId(1)));
         assert!(!h.holds(P, ObservationId(2)), "stamp 5 is beyond the digest");
         assert!(!h.holds(RobotId(8), ObservationId(1)), "beliefs are per peer");
         // Once out of the buffer, an unknown is not confirmed by a later digest.
-        assert!(h.confirm(P, &[0, 0, 0, 9], std::iter::empty()));
+        assert!(confirm(&mut h, P, [0, 0, 0, 9], 9, NONE));
         assert!(!h.holds(P, ObservationId(2)));
     }
 
     #[test]
     fn a_class_sent_whole_is_held_once_its_birth_is_covered() {
         let mut h = PeerHeld::new(100);
-        h.confirm(P, &[0; 4], std::iter::empty());
+        confirm(&mut h, P, [0; 4], 0, NONE);
         h.sent_whole(P, KEY, 6, ids(&[1, 2, 3]));
-        h.confirm(P, &[5, 0, 0, 0], std::iter::empty());
+        confirm(&mut h, P, [5, 0, 0, 0], 0, NONE);
         assert!(!h.holds(P, ObservationId(1)), "not covered yet");
         // Sent again before the digest showed it: only what both sends carried.
         h.sent_whole(P, KEY, 6, ids(&[2, 3, 4]));
-        h.confirm(P, &[6, 0, 0, 0], std::iter::empty());
+        confirm(&mut h, P, [6, 0, 0, 0], 0, NONE);
         let held: Vec<bool> = (1..=4).map(|i| h.holds(P, ObservationId(i))).collect();
         assert_eq!(held, [false, true, true, false]);
     }
@@ -146,23 +172,68 @@ mod tests {
     #[test]
     fn a_digest_that_goes_backwards_forgets_everything() {
         let mut h = PeerHeld::new(100);
-        h.confirm(P, &[0, 0, 0, 4], [(ObservationId(1), 3)].into_iter());
+        confirm(&mut h, P, [0, 0, 0, 4], 3, &[(1, 3)]);
         assert!(h.holds(P, ObservationId(1)));
-        h.confirm(P, &[0; 4], std::iter::empty());
+        confirm(&mut h, P, [0; 4], 3, &[(1, 3)]);
         assert!(!h.holds(P, ObservationId(1)), "the peer restarted");
+        confirm(&mut h, P, [0, 0, 0, 3], 3, &[(1, 3)]);
+        assert!(h.holds(P, ObservationId(1)), "covered again after the restart");
     }
 
     #[test]
     fn beliefs_are_bounded() {
         let mut h = PeerHeld::new(2);
-        h.confirm(P, &[0, 0, 0, 10], (1..=3).map(|i| (ObservationId(i), i)));
+        confirm(&mut h, P, [0, 0, 0, 10], 10, &[(1, 1), (2, 2), (3, 3)]);
         assert!(!h.holds(P, ObservationId(1)), "the oldest forgotten");
         assert!(h.holds(P, ObservationId(3)));
         for p in 0..MAX_PEERS as u32 {
-            h.confirm(RobotId(100 + p), &[0; 4], std::iter::empty());
+            confirm(&mut h, RobotId(100 + p), [0; 4], 0, NONE);
         }
-        assert!(!h.confirm(RobotId(9999), &[0; 4], std::iter::empty()), "one peer too many");
+        assert!(!confirm(&mut h, RobotId(9999), [0; 4], 0, NONE), "one peer too many");
         h.sent_whole(RobotId(9999), KEY, 1, ids(&[1]));
         assert!(!h.holds(RobotId(9999), ObservationId(1)));
+    }
+
+    /// Looking only at the unknowns after the last digest holds what a look at every buffered
+    /// one holds, through pushes, removals, digests that go forwards, stand still, run ahead of
+    /// what was published or go backwards, classes sent whole, and a bound that forgets.
+    #[test]
+    fn a_look_after_the_last_digest_holds_what_a_look_at_all_holds() {
+        let mut rng = SplitMix64::new(11);
+        for case in 0..200 {
+            let per_peer = if case % 3 == 0 { 1 + rng.below(12) } else { 1000 };
+            let (mut after_last, mut every) = (PeerHeld::new(per_peer), PeerHeld::new(per_peer));
+            let mut buffer: Vec<(u64, u64)> = Vec::new();
+            let (mut next_id, mut published, mut digest) = (0u64, 0u64, 0u64);
+            for step in 0..60 {
+                for _ in 0..rng.below(4) {
+                    published += 1;
+                    next_id += 1;
+                    buffer.push((next_id, published));
+                }
+                if rng.below(3) == 0 && !buffer.is_empty() {
+                    buffer.remove(rng.below(buffer.len()));
+                }
+                digest = match rng.below(8) {
+                    0 => digest.saturating_sub(1 + rng.below(4) as u64),
+                    1 => published + 1 + rng.below(3) as u64,
+                    2 => digest,
+                    _ => (digest + rng.below(4) as u64).min(published),
+                };
+                if rng.below(5) == 0 {
+                    let members: Vec<u64> = (0..3).map(|_| 1 + rng.below(next_id.max(1) as usize) as u64).collect();
+                    after_last.sent_whole(P, KEY, step, ids(&members));
+                    every.sent_whole(P, KEY, step, ids(&members));
+                }
+                let tiers = [step.min(digest), 0, 0, digest];
+                confirm(&mut after_last, P, tiers, published, &buffer);
+                let all = buffer.iter().map(|&(i, s)| (ObservationId(i), s));
+                every.confirm(P, &tiers, published, |_| all);
+                for id in 1..=next_id {
+                    let o = ObservationId(id);
+                    assert_eq!(after_last.holds(P, o), every.holds(P, o), "case {case}, step {step}, id {id}");
+                }
+            }
+        }
     }
 }

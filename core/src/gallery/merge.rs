@@ -79,8 +79,10 @@ impl SwarmReidGallery {
         let mut chunks = Vec::new();
         if let Some(to) = req.to {
             let me = self.robot;
-            let buffered = self.unknowns.iter().filter(|u| u.1.origin == me).map(|u| (u.1.id, u.2));
-            self.held.confirm(to, &req.after, buffered);
+            let unknowns = &self.unknowns;
+            let buffered_after =
+                |s: u64| unknowns.iter_after(s).filter(move |u| u.1.origin == me).map(|u| (u.1.id, u.2));
+            self.held.confirm(to, &req.after, self.next_seq, buffered_after);
         }
         if req.galleries {
             self.publish();
@@ -89,7 +91,7 @@ impl SwarmReidGallery {
         if req.unknowns {
             let base = req.after[Tier::Unknowns.index()];
             let mut after = base;
-            let own = self.unknowns.iter().filter(|u| u.2 > base && u.1.origin == self.robot);
+            let own = self.unknowns.iter_after(base).filter(|u| u.1.origin == self.robot);
             for (x, meta, seq) in own.take(self.xcfg.max_unknowns_per_offer) {
                 let item =
                     Item::Unknown(SharedSample { meta: *meta, embedding: Embedding::encode(x, self.xcfg.precision) });

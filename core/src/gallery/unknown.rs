@@ -240,11 +240,21 @@ impl UnknownBuffer {
 
     /// The live samples, oldest first: (vector, provenance, sequence number).
     pub fn iter(&self) -> impl Iterator<Item = (&[f32], &SampleMeta, u64)> {
-        self.order.iter().filter_map(|&s| {
-            let slot = self.slots[s as usize].as_ref()?;
-            let p = slot.pos as usize;
-            Some((&self.data[p * self.dim..(p + 1) * self.dim], &slot.meta, slot.seq))
-        })
+        self.order.iter().filter_map(|&s| self.entry(s))
+    }
+
+    /// The live samples whose sequence number is above `seq`, oldest first: [`Self::iter`]
+    /// without its first ones, found by a binary search. The numbers rise along the buffer
+    /// (each sample is pushed with the next one), so they are a suffix of it.
+    pub fn iter_after(&self, seq: u64) -> impl Iterator<Item = (&[f32], &SampleMeta, u64)> {
+        let start = self.order.partition_point(|&s| self.slots[s as usize].as_ref().is_some_and(|x| x.seq <= seq));
+        self.order.range(start..).filter_map(|&s| self.entry(s))
+    }
+
+    fn entry(&self, slot: u32) -> Option<(&[f32], &SampleMeta, u64)> {
+        let slot = self.slots[slot as usize].as_ref()?;
+        let p = slot.pos as usize;
+        Some((&self.data[p * self.dim..(p + 1) * self.dim], &slot.meta, slot.seq))
     }
 
     /// DBSCAN over the buffer; labels index the samples in [`Self::iter`] order.
@@ -522,7 +532,8 @@ mod tests {
     }
 
     /// The incremental graph gives the clusters that DBSCAN on the buffer's rows gives, through
-    /// arrivals one by one and in batches, evictions of the oldest and removals.
+    /// arrivals one by one and in batches, evictions of the oldest and removals; the samples
+    /// stay in sequence order, and `iter_after` finds the same suffix as a filter.
     #[test]
     fn incremental_graph_matches_dbscan_from_scratch() {
         let dim = 8;
@@ -554,6 +565,12 @@ mod tests {
                 // Oldest first, and the batch pushes kept arrival order.
                 let seqs: Vec<u64> = buf.iter().map(|e| e.2).collect();
                 assert!(seqs.windows(2).all(|w| w[0] < w[1]));
+                // The suffix after any number is the filter's.
+                for after in [0, i / 2, i.saturating_sub(3), i, i + 5] {
+                    let search: Vec<u64> = buf.iter_after(after).map(|e| e.2).collect();
+                    let filtered: Vec<u64> = seqs.iter().copied().filter(|&q| q > after).collect();
+                    assert_eq!(search, filtered, "after {after}");
+                }
             }
             if capacity.is_some() {
                 assert_eq!(buf.len(), 60);
