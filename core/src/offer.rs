@@ -437,17 +437,17 @@ pub(crate) struct BoundedSet<T: Eq + Hash + Clone> {
     set: HashSet<T>,
     order: VecDeque<T>,
     cap: usize,
-    /// Entries forgotten so far.
-    forgotten: u64,
+    /// Whether an entry was ever forgotten.
+    forgot: bool,
 }
 
 impl<T: Eq + Hash + Clone> BoundedSet<T> {
     pub fn new(cap: usize) -> Self {
-        BoundedSet { set: HashSet::new(), order: VecDeque::new(), cap: cap.max(1), forgotten: 0 }
+        BoundedSet { set: HashSet::new(), order: VecDeque::new(), cap: cap.max(1), forgot: false }
     }
     /// Whether an entry was ever forgotten to stay within the capacity.
     pub fn has_forgotten(&self) -> bool {
-        self.forgotten > 0
+        self.forgot
     }
     pub fn contains(&self, t: &T) -> bool {
         self.set.contains(t)
@@ -472,7 +472,7 @@ impl<T: Eq + Hash + Clone> BoundedSet<T> {
         while self.order.len() > self.cap {
             if let Some(old) = self.order.pop_front() {
                 self.set.remove(&old);
-                self.forgotten += 1;
+                self.forgot = true;
             }
         }
         true
